@@ -1,0 +1,54 @@
+//! `seeker`: one binary, one verb per job.
+
+mod bench;
+mod inspect;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Seeker: learn where a robot should look from its own demonstrations.
+#[derive(Parser, Debug)]
+#[command(name = "seeker", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Summarise a robomimic HDF5 dataset: demos, frames, keys with dtype and shape, attrs.
+    Inspect(inspect::InspectArgs),
+    /// Benchmarks, each next to its reference implementation in the same run.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // Ctrl-C asks running jobs to stop at their next check; they remove partial outputs.
+    // A second Ctrl-C exits at once.
+    let _ = ctrlc::set_handler(|| {
+        if seeker_data::atomic::interrupt_requested() {
+            std::process::exit(130);
+        }
+        eprintln!("\ninterrupting: finishing the current step and removing partial outputs…");
+        seeker_data::atomic::request_interrupt();
+    });
+    let result = match cli.command {
+        Command::Inspect(args) => inspect::run(args),
+        Command::Bench(cmd) => bench::run(cmd),
+    };
+    match result {
+        Ok(code) => code,
+        Err(err) => {
+            if seeker_data::atomic::interrupt_requested() {
+                eprintln!("error: interrupted; no partial output was kept");
+                return ExitCode::from(130);
+            }
+            // One line: the chain of contexts, outermost first.
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,410 @@
+//! Overlay augmentations of the Seeker paper. Random Overlay blends each training image with
+//! a random texture, `Ĩ = α·I + (1−α)·I_tex` with α = 0.6, applied per sample with
+//! probability p = 0.5, so the policy learns to ignore backgrounds. The mask-guided overlay
+//! generalises the constant α to a per-pixel mask `m`: `Ĩ = m·I + (1−m)·I_tex`, keeping the
+//! task-relevant region (m = 1) intact.
+
+use std::borrow::Cow;
+
+use rand::Rng;
+
+use super::texture::TextureBank;
+use super::{round_u8, Image, ImageError, Result};
+
+/// `round(alpha * img + (1 - alpha) * tex)` per value (half away from zero, clamped).
+/// Image and texture must have the same shape; `alpha` must be in [0, 1].
+pub fn blend_constant(img: &Image<u8>, tex: &Image<u8>, alpha: f32) -> Result<Image<u8>> {
+    check_unit("blend alpha", alpha)?;
+    check_same_shape(img, tex)?;
+    Ok(zip_map(img, tex, |i, t| {
+        round_u8(alpha * f32::from(i) + (1.0 - alpha) * f32::from(t))
+    }))
+}
+
+/// `alpha * img + (1 - alpha) * tex` per value for float images (no rounding or clamping).
+pub fn blend_constant_f32(img: &Image<f32>, tex: &Image<f32>, alpha: f32) -> Result<Image<f32>> {
+    check_unit("blend alpha", alpha)?;
+    check_same_shape(img, tex)?;
+    Ok(zip_map(img, tex, |i, t| alpha * i + (1.0 - alpha) * t))
+}
+
+/// Mask-guided overlay: `round(m * img + (1 - m) * tex)` where `m = mask[y * width + x]` is
+/// one weight per pixel in [0, 1], shared by all channels (1 keeps the image, 0 shows the
+/// texture). Errors on a shape mismatch, a mask of the wrong length or a value outside [0, 1].
+pub fn blend_mask(img: &Image<u8>, tex: &Image<u8>, mask: &[f32]) -> Result<Image<u8>> {
+    check_mask(img, tex, mask)?;
+    Ok(mask_map(img, tex, mask, |m, i, t| {
+        round_u8(m * f32::from(i) + (1.0 - m) * f32::from(t))
+    }))
+}
+
+/// [`blend_mask`] for float images (no rounding or clamping).
+pub fn blend_mask_f32(img: &Image<f32>, tex: &Image<f32>, mask: &[f32]) -> Result<Image<f32>> {
+    check_mask(img, tex, mask)?;
+    Ok(mask_map(img, tex, mask, |m, i, t| m * i + (1.0 - m) * t))
+}
+
+/// Random Overlay: with probability `prob`, blend the image with a uniformly chosen texture
+/// of a [`TextureBank`] (resized to the image) at constant weight `alpha` on the image.
+/// Parameters are validated at construction; the default is the paper's α = 0.6, p = 0.5.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RandomOverlay {
+    alpha: f32,
+    prob: f32,
+}
+
+impl Default for RandomOverlay {
+    fn default() -> Self {
+        Self {
+            alpha: 0.6,
+            prob: 0.5,
+        }
+    }
+}
+
+impl RandomOverlay {
+    /// Errors unless `alpha` (weight of the original image) and `prob` (chance to apply per
+    /// sample) are both in [0, 1].
+    pub fn new(alpha: f32, prob: f32) -> Result<Self> {
+        check_unit("Random Overlay alpha", alpha)?;
+        check_unit("Random Overlay probability", prob)?;
+        Ok(Self { alpha, prob })
+    }
+
+    /// Weight of the original image in the blend.
+    pub fn alpha(&self) -> f32 {
+        self.alpha
+    }
+
+    /// Probability that a sample is overlaid.
+    pub fn prob(&self) -> f32 {
+        self.prob
+    }
+
+    /// Draws the overlay decision for one sample: `Some(texture index)` with probability
+    /// `prob`, else `None`. One Bernoulli draw, then (if applied) one uniform index draw.
+    /// Use with [`RandomOverlay::apply_index`] to overlay several aligned views alike.
+    pub fn sample<R: Rng + ?Sized>(&self, bank: &TextureBank, rng: &mut R) -> Option<usize> {
+        if bank.is_empty() || !rng.random_bool(f64::from(self.prob)) {
+            return None;
+        }
+        Some(rng.random_range(0..bank.len()))
+    }
+
+    /// Blends `img` (RGB) with texture `index` of the bank, fitted to the image size; `None`
+    /// returns the image unchanged.
+    pub fn apply_index(
+        &self,
+        img: &Image<u8>,
+        bank: &TextureBank,
+        index: Option<usize>,
+    ) -> Result<Image<u8>> {
+        check_rgb(img)?;
+        let Some(index) = index else {
+            return Ok(img.clone());
+        };
+        let tex = fit(bank, index, img)?;
+        blend_constant(img, &tex, self.alpha)
+    }
+
+    /// Random Overlay of one RGB sample: returns the (possibly) blended image and the texture
+    /// index used, `None` when the overlay was not applied (the image is then unchanged).
+    /// Errors for a non-RGB image whether or not the overlay fires.
+    pub fn apply<R: Rng + ?Sized>(
+        &self,
+        img: &Image<u8>,
+        bank: &TextureBank,
+        rng: &mut R,
+    ) -> Result<(Image<u8>, Option<usize>)> {
+        check_rgb(img)?;
+        let index = self.sample(bank, rng);
+        Ok((self.apply_index(img, bank, index)?, index))
+    }
+}
+
+/// The bank's texture at the image's size, borrowed when it already fits.
+fn fit<'a>(bank: &'a TextureBank, index: usize, img: &Image<u8>) -> Result<Cow<'a, Image<u8>>> {
+    let tex = bank.get(index).ok_or(ImageError::TextureIndex {
+        index,
+        len: bank.len(),
+    })?;
+    if (tex.height(), tex.width()) == (img.height(), img.width()) {
+        Ok(Cow::Borrowed(tex))
+    } else {
+        bank.fitted(index, img.height(), img.width())
+            .map(Cow::Owned)
+    }
+}
+
+fn check_rgb(img: &Image<u8>) -> Result<()> {
+    if img.channels() != 3 {
+        return Err(ImageError::ChannelMismatch {
+            image: img.channels(),
+            texture: 3,
+        });
+    }
+    Ok(())
+}
+
+fn check_unit(name: &'static str, value: f32) -> Result<()> {
+    if !(0.0..=1.0).contains(&value) {
+        return Err(ImageError::InvalidParameter {
+            name,
+            expected: "in [0, 1]",
+            value,
+        });
+    }
+    Ok(())
+}
+
+fn check_same_shape<T>(img: &Image<T>, tex: &Image<T>) -> Result<()> {
+    if img.channels() != tex.channels() {
+        return Err(ImageError::ChannelMismatch {
+            image: img.channels(),
+            texture: tex.channels(),
+        });
+    }
+    if (img.height(), img.width()) != (tex.height(), tex.width()) {
+        return Err(ImageError::SizeMismatch {
+            image_height: img.height(),
+            image_width: img.width(),
+            texture_height: tex.height(),
+            texture_width: tex.width(),
+        });
+    }
+    Ok(())
+}
+
+fn check_mask<T>(img: &Image<T>, tex: &Image<T>, mask: &[f32]) -> Result<()> {
+    check_same_shape(img, tex)?;
+    let expected = img.height() * img.width();
+    if mask.len() != expected {
+        return Err(ImageError::MaskLength {
+            len: mask.len(),
+            expected,
+            height: img.height(),
+            width: img.width(),
+        });
+    }
+    match mask.iter().position(|m| !(0.0..=1.0).contains(m)) {
+        Some(index) => Err(ImageError::MaskValue {
+            index,
+            value: mask[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+fn zip_map<T: Copy, U>(img: &Image<T>, tex: &Image<T>, f: impl Fn(T, T) -> U) -> Image<U> {
+    Image {
+        height: img.height(),
+        width: img.width(),
+        channels: img.channels(),
+        data: img
+            .data()
+            .iter()
+            .zip(tex.data())
+            .map(|(&i, &t)| f(i, t))
+            .collect(),
+    }
+}
+
+fn mask_map<T: Copy, U>(
+    img: &Image<T>,
+    tex: &Image<T>,
+    mask: &[f32],
+    f: impl Fn(f32, T, T) -> U,
+) -> Image<U> {
+    let c = img.channels();
+    let data = img
+        .data()
+        .chunks_exact(c)
+        .zip(tex.data().chunks_exact(c))
+        .zip(mask)
+        .flat_map(|((ip, tp), &m)| ip.iter().zip(tp).map(move |(&i, &t)| (m, i, t)))
+        .map(|(m, i, t)| f(m, i, t))
+        .collect();
+    Image {
+        height: img.height(),
+        width: img.width(),
+        channels: c,
+        data,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn rgb(h: usize, w: usize, values: &[u8]) -> Image<u8> {
+        Image::new(h, w, 3, values.to_vec()).unwrap()
+    }
+
+    fn bank() -> TextureBank {
+        TextureBank::from_images(vec![
+            Image::filled(2, 2, 3, 100u8).unwrap(),
+            Image::filled(4, 4, 3, 0u8).unwrap(),
+        ])
+        .unwrap()
+    }
+
+    #[test]
+    fn blend_constant_rounds_the_paper_formula() {
+        // 0.6*200 + 0.4*100 = 160; 0.6*1 + 0.4*2 = 1.4 -> 1; 0.6*255 + 0.4*254 = 254.6 -> 255;
+        // 0.6*0 + 0.4*255 = 102; 0.6*3 + 0.4*0 = 1.8 -> 2; 0.6*17 + 0.4*17 = 17.
+        let img = rgb(1, 2, &[200, 1, 255, 0, 3, 17]);
+        let tex = rgb(1, 2, &[100, 2, 254, 255, 0, 17]);
+        let out = blend_constant(&img, &tex, 0.6).unwrap();
+        assert_eq!(out.data(), &[160, 1, 255, 102, 2, 17]);
+        assert_eq!(blend_constant(&img, &tex, 1.0).unwrap(), img);
+        assert_eq!(blend_constant(&img, &tex, 0.0).unwrap(), tex);
+
+        let f = blend_constant_f32(
+            &super::super::to_f32_unit(&img),
+            &super::super::to_f32_unit(&tex),
+            0.25,
+        )
+        .unwrap();
+        assert!((f.data()[0] - (0.25 * 200.0 + 0.75 * 100.0) / 255.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn blend_rejects_mismatches_and_bad_alpha() {
+        let img = rgb(1, 2, &[0; 6]);
+        let msg = blend_constant(&img, &rgb(2, 1, &[0; 6]), 0.6)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            msg,
+            "image is 1x2 but texture is 2x1; blending needs equal sizes"
+        );
+        let gray = Image::filled(1, 2, 1, 0u8).unwrap();
+        let msg = blend_constant(&img, &gray, 0.6).unwrap_err().to_string();
+        assert_eq!(
+            msg,
+            "image has 3 channels but texture has 1; blending needs equal channels"
+        );
+        for alpha in [-0.1, 1.5, f32::NAN] {
+            assert!(matches!(
+                blend_constant(&img, &img, alpha),
+                Err(ImageError::InvalidParameter { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn blend_mask_selects_per_pixel() {
+        let img = rgb(1, 3, &[200, 10, 0, 200, 10, 0, 200, 10, 0]);
+        let tex = rgb(1, 3, &[100, 20, 255, 100, 20, 255, 100, 20, 255]);
+        assert_eq!(blend_mask(&img, &tex, &[1.0; 3]).unwrap(), img);
+        assert_eq!(blend_mask(&img, &tex, &[0.0; 3]).unwrap(), tex);
+        // Pixel 0 keeps the image, pixel 1 the texture, pixel 2 is 0.6/0.4 (160, 14, 102).
+        let out = blend_mask(&img, &tex, &[1.0, 0.0, 0.6]).unwrap();
+        assert_eq!(out.data(), &[200, 10, 0, 100, 20, 255, 160, 14, 102]);
+
+        let msg = blend_mask(&img, &tex, &[1.0; 4]).unwrap_err().to_string();
+        assert_eq!(msg, "mask has 4 values, expected 3 for a 1x3 image");
+        let msg = blend_mask(&img, &tex, &[1.0, 1.2, 0.0])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(msg, "mask value 1.2 at pixel 1 is not in [0, 1]");
+        assert!(blend_mask(&img, &tex, &[1.0, f32::NAN, 0.0]).is_err());
+        assert!(blend_mask(&img, &rgb(3, 1, &[0; 9]), &[1.0; 3]).is_err());
+
+        let f = blend_mask_f32(
+            &img.map(|&v| f32::from(v)),
+            &tex.map(|&v| f32::from(v)),
+            &[0.5; 3],
+        )
+        .unwrap();
+        assert_eq!(&f.data()[..3], &[150.0, 15.0, 127.5]);
+    }
+
+    #[test]
+    fn random_overlay_validates_parameters() {
+        let d = RandomOverlay::default();
+        assert_eq!((d.alpha(), d.prob()), (0.6, 0.5));
+        assert_eq!(RandomOverlay::new(0.6, 0.5).unwrap(), d);
+        let msg = RandomOverlay::new(1.2, 0.5).unwrap_err().to_string();
+        assert!(
+            msg.starts_with("Random Overlay alpha must be in [0, 1], got 1.2"),
+            "{msg}"
+        );
+        assert!(RandomOverlay::new(0.6, -0.01).is_err());
+        assert!(RandomOverlay::new(f32::NAN, 0.5).is_err());
+    }
+
+    #[test]
+    fn random_overlay_probability_extremes_and_rate() {
+        let bank = bank();
+        let img = Image::filled(4, 4, 3, 200u8).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+
+        let never = RandomOverlay::new(0.6, 0.0).unwrap();
+        for _ in 0..200 {
+            assert_eq!(
+                never.apply(&img, &bank, &mut rng).unwrap(),
+                (img.clone(), None)
+            );
+        }
+
+        let always = RandomOverlay::new(0.6, 1.0).unwrap();
+        let mut used = [0usize; 2];
+        for _ in 0..200 {
+            let (out, index) = always.apply(&img, &bank, &mut rng).unwrap();
+            let index = index.expect("prob 1 always applies");
+            used[index] += 1;
+            // Texture 0 (100, upsampled from 2x2) gives 160; texture 1 (0) gives 120.
+            let expected = [160u8, 120][index];
+            assert!(out.data().iter().all(|&v| v == expected), "texture {index}");
+        }
+        assert!(used.iter().all(|&n| n > 60), "{used:?}");
+
+        let half = RandomOverlay::default();
+        let applied = (0..2000)
+            .filter(|_| half.apply(&img, &bank, &mut rng).unwrap().1.is_some())
+            .count();
+        assert!((900..=1100).contains(&applied), "{applied} of 2000");
+    }
+
+    #[test]
+    fn random_overlay_is_seeded_and_rejects_grey_images() {
+        let bank = bank();
+        let img = Image::filled(3, 5, 3, 50u8).unwrap();
+        let run = |seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            (0..20)
+                .map(|_| {
+                    RandomOverlay::default()
+                        .apply(&img, &bank, &mut rng)
+                        .unwrap()
+                        .1
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(run(9), run(9));
+        assert_ne!(run(9), run(10));
+
+        let gray = Image::filled(4, 4, 1, 0u8).unwrap();
+        let never = RandomOverlay::new(0.6, 0.0).unwrap();
+        let err = never
+            .apply(&gray, &bank, &mut ChaCha8Rng::seed_from_u64(0))
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            ImageError::ChannelMismatch {
+                image: 1,
+                texture: 3
+            }
+        ));
+        let err = RandomOverlay::default()
+            .apply_index(&img, &bank, Some(2))
+            .unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "texture index 2 is out of range for a bank of 2 textures"
+        );
+    }
+}

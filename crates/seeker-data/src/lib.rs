@@ -1,0 +1,25 @@
+//! Seeker's data layer: robomimic HDF5 datasets, training windows, normalizers and the
+//! image operations the paper uses (crops, resizes, ImageNet normalisation, Random Overlay).
+//!
+//! Data flows one way through the project (dataset → features → Seeker → ROI → policy →
+//! simulator); this crate is the first step and depends on no other Seeker crate.
+
+pub mod array;
+pub mod atomic;
+pub mod error;
+pub mod image;
+pub mod inspect;
+pub mod loader;
+pub mod normalize;
+pub mod robomimic;
+pub mod window;
+pub mod writer;
+
+pub use array::{Dtype, Element, ReadPath, StoredArray};
+pub use error::{DataError, Result};
+pub use inspect::{inspect, Inspection};
+pub use loader::{Window, WindowReader};
+pub use normalize::{MinMaxNormalizer, Normalizers};
+pub use robomimic::{Dataset, DemoInfo, KeyKind};
+pub use window::{WindowConfig, WindowIndex, WindowSampler};
+pub use writer::{Compression, DatasetWriter, KeyTarget, KeyWriter, WriteOptions};

@@ -1,0 +1,575 @@
+//! The robomimic HDF5 dataset layout (used by robomimic, MimicGen and Diffusion Policy):
+//!
+//! ```text
+//! data/                       attrs: total (int), env_args (JSON string)
+//!   demo_<i>/                 attrs: num_samples (int)
+//!     actions    [T, A]       float
+//!     states     [T, S]       float (simulator state, optional)
+//!     rewards    [T], dones [T]            (optional)
+//!     obs/<key>, next_obs/<key>  [T, ...]
+//! mask/<filter_key>           list of demo names (optional)
+//! ```
+//!
+//! Images are `uint8 [T, H, W, 3]` (keys ending in `_image`), depth `uint16 [T, H, W, 1]`
+//! in millimetres or `float32` (keys ending in `_depth`), anything else is low-dimensional.
+//! Opening a dataset checks this layout and scans the actions for NaN; frames are only
+//! read when asked for (see [`StoredArray`]).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use hdf5::types::{FixedAscii, VarLenAscii, VarLenUnicode};
+
+use crate::array::{Dtype, StoredArray};
+use crate::error::{DataError, Result};
+
+/// The 8-byte signature every HDF5 file starts with (at 0, 512, 1024, … with a user block).
+const HDF5_SIGNATURE: &[u8; 8] = b"\x89HDF\r\n\x1a\n";
+
+/// What a per-frame key holds, from robomimic's naming convention and its dtype.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KeyKind {
+    /// `uint8 [T, H, W, 3]` RGB image.
+    Image,
+    /// `uint16 [T, H, W, 1]` (mm) or `float32` depth map.
+    Depth,
+    /// Any other numeric `[T, ...]` array.
+    LowDim,
+}
+
+impl KeyKind {
+    /// The kind a key name announces (`*_image`, `*_depth`, otherwise low-dim).
+    pub fn of_name(key: &str) -> KeyKind {
+        let leaf = key.rsplit('/').next().unwrap_or(key);
+        if leaf.ends_with("_image") || leaf == "image" {
+            KeyKind::Image
+        } else if leaf.ends_with("_depth") || leaf == "depth" {
+            KeyKind::Depth
+        } else {
+            KeyKind::LowDim
+        }
+    }
+}
+
+/// One demonstration's name and length.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct DemoInfo {
+    /// Group name, e.g. `demo_10`.
+    pub name: String,
+    /// The number after `demo_`.
+    pub number: u64,
+    /// Frames (rows of `actions`).
+    pub len: usize,
+}
+
+/// An open robomimic dataset. Cheap to share across threads (`Arc` inside).
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    inner: Arc<DatasetInner>,
+}
+
+#[derive(Debug)]
+struct DatasetInner {
+    path: PathBuf,
+    file: hdf5::File,
+    raw: Arc<File>,
+    base: u64,
+    demos: Vec<DemoInfo>,
+    env_args: Option<serde_json::Value>,
+    total_attr: Option<u64>,
+    filter_keys: BTreeMap<String, Vec<String>>,
+}
+
+impl Dataset {
+    /// Opens and checks a robomimic file. Fails with one line naming the file and the key on
+    /// anything that is not the layout above, on `obs` lengths that differ from `actions`,
+    /// on image keys that are not `uint8 [T, H, W, 3]` and on NaN or infinite actions.
+    pub fn open(path: impl AsRef<Path>) -> Result<Dataset> {
+        let (ds, problems) = Self::open_lenient(path)?;
+        match problems.into_iter().next() {
+            Some(p) => Err(p),
+            None => Ok(ds),
+        }
+    }
+
+    /// Opens a file and returns every layout problem found instead of stopping at the first
+    /// (what `seeker inspect` shows). Fails only when the file is not readable HDF5 or has
+    /// no `data` group at all.
+    pub fn open_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
+        let path = path.as_ref();
+        let (raw, base) = check_signature(path)?;
+        let file = hdf5::File::open(path).map_err(|e| {
+            let reason = e.to_string();
+            let reason = if reason.to_lowercase().contains("truncated") {
+                "the file is truncated".to_string()
+            } else {
+                format!(
+                    "the HDF5 structure is damaged or truncated: {}",
+                    first_line(&reason)
+                )
+            };
+            DataError::NotHdf5 {
+                path: path.to_path_buf(),
+                reason,
+            }
+        })?;
+        let data = file.group("data").map_err(|_| {
+            DataError::layout(path, "data", "no `data` group: not a robomimic dataset")
+        })?;
+        let mut problems = Vec::new();
+
+        let mut demos = Vec::new();
+        let names = data
+            .member_names()
+            .map_err(|e| DataError::hdf5(path, "data", e))?;
+        let groups: Vec<String> = names
+            .iter()
+            .filter(|n| n.starts_with("demo_"))
+            .cloned()
+            .collect();
+        for name in names {
+            let Some(number) = name
+                .strip_prefix("demo_")
+                .and_then(|n| n.parse::<u64>().ok())
+            else {
+                continue;
+            };
+            let key = format!("data/{name}");
+            match data.group(&name) {
+                Ok(group) => match check_demo(path, &key, &group) {
+                    Ok(len) => demos.push(DemoInfo { name, number, len }),
+                    Err(mut errs) => problems.append(&mut errs),
+                },
+                Err(_) => problems.push(DataError::layout(path, &key, "expected a group")),
+            }
+        }
+        demos.sort_by_key(|d| d.number);
+        if demos.is_empty() && problems.is_empty() {
+            problems.push(DataError::layout(
+                path,
+                "data",
+                "no `demo_<i>` groups: the dataset holds no demonstrations",
+            ));
+        }
+
+        let total_attr = data
+            .attr("total")
+            .ok()
+            .and_then(|a| a.read_scalar::<i64>().ok())
+            .map(|t| t.max(0) as u64);
+        let env_args = match data.attr("env_args") {
+            Ok(attr) => match read_string_attr(&attr) {
+                Some(text) => match serde_json::from_str(&text) {
+                    Ok(v) => Some(v),
+                    Err(e) => {
+                        problems.push(DataError::layout(
+                            path,
+                            "data.attrs[env_args]",
+                            format!("expected a JSON string, found text that does not parse ({e})"),
+                        ));
+                        None
+                    }
+                },
+                None => {
+                    problems.push(DataError::layout(
+                        path,
+                        "data.attrs[env_args]",
+                        "expected a string attribute",
+                    ));
+                    None
+                }
+            },
+            Err(_) => None,
+        };
+        let filter_keys = read_filter_keys(path, &file, &groups, &mut problems);
+
+        Ok((
+            Dataset {
+                inner: Arc::new(DatasetInner {
+                    path: path.to_path_buf(),
+                    file,
+                    raw,
+                    base,
+                    demos,
+                    env_args,
+                    total_attr,
+                    filter_keys,
+                }),
+            },
+            problems,
+        ))
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.inner.path
+    }
+
+    /// Demonstrations in numeric order (`demo_2` before `demo_10`).
+    pub fn demos(&self) -> &[DemoInfo] {
+        &self.inner.demos
+    }
+
+    /// Total frames over all demos.
+    pub fn total_frames(&self) -> usize {
+        self.inner.demos.iter().map(|d| d.len).sum()
+    }
+
+    /// `data.attrs["total"]` as written (robomimic: total number of samples).
+    pub fn total_attr(&self) -> Option<u64> {
+        self.inner.total_attr
+    }
+
+    /// `data.attrs["env_args"]`, parsed.
+    pub fn env_args(&self) -> Option<&serde_json::Value> {
+        self.inner.env_args.as_ref()
+    }
+
+    /// The environment name from `env_args["env_name"]`.
+    pub fn env_name(&self) -> Option<&str> {
+        self.env_args()?.get("env_name")?.as_str()
+    }
+
+    /// `mask/<name>` lists of demo names.
+    pub fn filter_keys(&self) -> &BTreeMap<String, Vec<String>> {
+        &self.inner.filter_keys
+    }
+
+    /// Indices (into [`Dataset::demos`]) of the demos listed in a filter key.
+    pub fn filter(&self, name: &str) -> Result<Vec<usize>> {
+        let list = self.inner.filter_keys.get(name).ok_or_else(|| {
+            DataError::layout(
+                self.path(),
+                format!("mask/{name}"),
+                format!(
+                    "no such filter key (the file has: {})",
+                    self.inner
+                        .filter_keys
+                        .keys()
+                        .cloned()
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            )
+        })?;
+        Ok(self
+            .inner
+            .demos
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| list.contains(&d.name))
+            .map(|(i, _)| i)
+            .collect())
+    }
+
+    /// Opens a per-frame array of demo `demo` (an index into [`Dataset::demos`]) by its
+    /// path inside the demo group: `actions`, `obs/agentview_image`, `next_obs/…`.
+    pub fn array(&self, demo: usize, key: &str) -> Result<StoredArray> {
+        let info = self.inner.demos.get(demo).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "{}: demo index {demo} is out of range (the file has {} demos)",
+                self.path().display(),
+                self.inner.demos.len()
+            ))
+        })?;
+        let full = format!("data/{}/{key}", info.name);
+        let ds = self
+            .inner
+            .file
+            .dataset(&full)
+            .map_err(|_| DataError::layout(self.path(), &full, "no such dataset"))?;
+        StoredArray::open(
+            self.path(),
+            &full,
+            ds,
+            self.inner.raw.clone(),
+            self.inner.base,
+        )
+    }
+
+    /// Keys (`obs/…`, `actions`, …) present in a demo, sorted, with their arrays.
+    pub fn arrays(&self, demo: usize) -> Result<Vec<StoredArray>> {
+        let info = self
+            .inner
+            .demos
+            .get(demo)
+            .ok_or_else(|| DataError::Invalid(format!("demo index {demo} is out of range")))?;
+        let group_key = format!("data/{}", info.name);
+        let group = self
+            .inner
+            .file
+            .group(&group_key)
+            .map_err(|e| DataError::hdf5(self.path(), &group_key, e))?;
+        let mut keys = Vec::new();
+        collect_dataset_keys(&group, "", &mut keys);
+        keys.sort();
+        keys.iter().map(|k| self.array(demo, k)).collect()
+    }
+
+    /// The underlying HDF5 file (for writers that add keys next to it).
+    pub(crate) fn h5(&self) -> &hdf5::File {
+        &self.inner.file
+    }
+}
+
+/// Checks the HDF5 signature before handing the file to libhdf5, so that "not HDF5" and
+/// "HDF5 but damaged" get different messages. Returns a plain handle and the user-block size.
+fn check_signature(path: &Path) -> Result<(Arc<File>, u64)> {
+    let mut f = File::open(path).map_err(|e| DataError::io(path, e))?;
+    let len = f.metadata().map_err(|e| DataError::io(path, e))?.len();
+    let mut base = 0u64;
+    let mut found = false;
+    // The signature may sit at 0, 512, 1024, 2048, … (after a user block).
+    while base + 8 <= len {
+        let mut sig = [0u8; 8];
+        use std::io::Seek;
+        f.seek(std::io::SeekFrom::Start(base))
+            .map_err(|e| DataError::io(path, e))?;
+        f.read_exact(&mut sig).map_err(|e| DataError::io(path, e))?;
+        if &sig == HDF5_SIGNATURE {
+            found = true;
+            break;
+        }
+        base = if base == 0 { 512 } else { base * 2 };
+    }
+    if !found {
+        return Err(DataError::NotHdf5 {
+            path: path.to_path_buf(),
+            reason: "no HDF5 signature; expected a robomimic .hdf5 file".into(),
+        });
+    }
+    Ok((Arc::new(f), base))
+}
+
+fn first_line(s: &str) -> &str {
+    s.lines()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .unwrap_or("")
+}
+
+/// Checks one demo group; returns its length or every problem in it.
+fn check_demo(
+    path: &Path,
+    key: &str,
+    group: &hdf5::Group,
+) -> std::result::Result<usize, Vec<DataError>> {
+    let mut problems = Vec::new();
+    let actions_key = format!("{key}/actions");
+    let actions = match group.dataset("actions") {
+        Ok(a) => a,
+        Err(_) => {
+            return Err(vec![DataError::layout(
+                path,
+                &actions_key,
+                "missing: every demo needs `actions [T, action_dim]`",
+            )])
+        }
+    };
+    let shape = actions.shape();
+    if shape.len() != 2 || shape[0] == 0 {
+        return Err(vec![DataError::layout(
+            path,
+            &actions_key,
+            format!("expected shape [T, action_dim] with T > 0, found {shape:?}"),
+        )]);
+    }
+    let t = shape[0];
+    let dim = shape[1];
+    match actions.read_raw::<f64>() {
+        Ok(values) => {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                problems.push(DataError::value(
+                    path,
+                    &actions_key,
+                    format!(
+                        "{} at frame {} (dimension {}); actions must be finite",
+                        if values[i].is_nan() {
+                            "NaN"
+                        } else {
+                            "infinite value"
+                        },
+                        i / dim.max(1),
+                        i % dim.max(1)
+                    ),
+                ));
+            }
+        }
+        Err(_) => problems.push(DataError::layout(
+            path,
+            &actions_key,
+            "expected a numeric array",
+        )),
+    }
+    for sub in ["obs", "next_obs"] {
+        let Ok(obs) = group.group(sub) else {
+            if sub == "obs" {
+                problems.push(DataError::layout(
+                    path,
+                    format!("{key}/obs"),
+                    "missing `obs` group",
+                ));
+            }
+            continue;
+        };
+        let mut keys = Vec::new();
+        collect_dataset_keys(&obs, "", &mut keys);
+        for k in keys {
+            let full = format!("{key}/{sub}/{k}");
+            let Ok(ds) = obs.dataset(&k) else { continue };
+            if let Err(e) = check_frame_key(path, &full, &ds, t) {
+                problems.push(e);
+            }
+        }
+    }
+    for k in ["states", "rewards", "dones"] {
+        if let Ok(ds) = group.dataset(k) {
+            let full = format!("{key}/{k}");
+            if let Err(e) = check_frame_key(path, &full, &ds, t) {
+                problems.push(e);
+            }
+        }
+    }
+    if problems.is_empty() {
+        Ok(t)
+    } else {
+        Err(problems)
+    }
+}
+
+/// A per-frame key must have T rows; images and depth must have their documented type.
+fn check_frame_key(path: &Path, key: &str, ds: &hdf5::Dataset, t: usize) -> Result<()> {
+    let shape = ds.shape();
+    let dtype = ds
+        .dtype()
+        .ok()
+        .and_then(|d| d.to_descriptor().ok())
+        .map(|d| Dtype::from_descriptor(&d))
+        .unwrap_or(Dtype::Other);
+    if shape.first().copied() != Some(t) {
+        return Err(DataError::layout(
+            path,
+            key,
+            format!(
+                "has {} frames but `actions` has {t} (shape {shape:?})",
+                shape.first().copied().unwrap_or(0)
+            ),
+        ));
+    }
+    match KeyKind::of_name(key) {
+        KeyKind::Image => {
+            if dtype != Dtype::U8 || shape.len() != 4 || shape[3] != 3 {
+                return Err(DataError::layout(
+                    path,
+                    key,
+                    format!("expected an image uint8 [T, H, W, 3], found {dtype} {shape:?}"),
+                ));
+            }
+        }
+        KeyKind::Depth => {
+            let ok_shape = shape.len() == 4 && shape[3] == 1 || shape.len() == 3;
+            if !matches!(dtype, Dtype::U16 | Dtype::F32) || !ok_shape {
+                return Err(DataError::layout(
+                    path,
+                    key,
+                    format!(
+                        "expected depth uint16 (mm) or float32 [T, H, W, 1], found {dtype} {shape:?}"
+                    ),
+                ));
+            }
+        }
+        KeyKind::LowDim => {}
+    }
+    Ok(())
+}
+
+/// Every dataset below `group`, as paths relative to it (`agentview_image`, `a/b`).
+fn collect_dataset_keys(group: &hdf5::Group, prefix: &str, out: &mut Vec<String>) {
+    let Ok(names) = group.member_names() else {
+        return;
+    };
+    for name in names {
+        let rel = if prefix.is_empty() {
+            name.clone()
+        } else {
+            format!("{prefix}/{name}")
+        };
+        if group.dataset(&name).is_ok() {
+            out.push(rel);
+        } else if let Ok(sub) = group.group(&name) {
+            collect_dataset_keys(&sub, &rel, out);
+        }
+    }
+}
+
+/// Reads a string attribute however h5py stored it (variable-length UTF-8 or ASCII, or
+/// fixed-length bytes).
+pub(crate) fn read_string_attr(attr: &hdf5::Attribute) -> Option<String> {
+    if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
+        return Some(s.as_str().to_string());
+    }
+    if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
+        return Some(s.as_str().to_string());
+    }
+    attr.read_scalar::<FixedAscii<65536>>()
+        .ok()
+        .map(|s| s.as_str().trim_end_matches('\0').to_string())
+}
+
+/// Reads `mask/<name>` string lists; a list naming a demo the file lacks is a problem.
+fn read_filter_keys(
+    path: &Path,
+    file: &hdf5::File,
+    groups: &[String],
+    problems: &mut Vec<DataError>,
+) -> BTreeMap<String, Vec<String>> {
+    let mut out = BTreeMap::new();
+    let Ok(mask) = file.group("mask") else {
+        return out;
+    };
+    let Ok(names) = mask.member_names() else {
+        return out;
+    };
+    for name in names {
+        let key = format!("mask/{name}");
+        let Ok(ds) = mask.dataset(&name) else {
+            continue;
+        };
+        let list: Option<Vec<String>> = ds
+            .read_raw::<VarLenUnicode>()
+            .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+            .or_else(|_| {
+                ds.read_raw::<VarLenAscii>()
+                    .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+            })
+            .or_else(|_| {
+                ds.read_raw::<FixedAscii<256>>().map(|v| {
+                    v.iter()
+                        .map(|s| s.as_str().trim_end_matches('\0').to_string())
+                        .collect()
+                })
+            })
+            .ok();
+        match list {
+            Some(list) => {
+                if let Some(missing) = list.iter().find(|n| !groups.contains(n)) {
+                    problems.push(DataError::layout(
+                        path,
+                        &key,
+                        format!("lists `{missing}`, which is not a demo in data/"),
+                    ));
+                }
+                out.insert(name, list);
+            }
+            None => problems.push(DataError::layout(
+                path,
+                &key,
+                "expected a list of demo names",
+            )),
+        }
+    }
+    out
+}
