@@ -26,8 +26,7 @@ use hdf5::types::{FloatSize, IntSize, TypeDescriptor};
 use crate::error::{DataError, Result};
 
 /// Element type of a stored array.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Dtype {
     U8,
     U16,
@@ -92,6 +91,13 @@ impl Dtype {
             TypeDescriptor::Float(FloatSize::U8) => Dtype::F64,
             _ => Dtype::Other,
         }
+    }
+}
+
+/// Serialised by its NumPy name, as `inspect --json` shows it.
+impl serde::Serialize for Dtype {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
     }
 }
 

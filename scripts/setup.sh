@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Installs what Seeker needs on a fresh Debian machine; safe to run again (skips what is there).
+#   - Debian: libhdf5-dev and pkg-config (the hdf5 crate links Debian's libhdf5 1.10)
+#   - Python venv .venv with the pinned packages in scripts/requirements-dev.txt (h5py and numpy,
+#     for the fixtures the tests compare against and the h5py reference benchmark)
+#   - cargo-nextest is not needed: the tests run with plain `cargo test`
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+dpkg -s libhdf5-dev >/dev/null 2>&1 || need_apt+=(libhdf5-dev)
+dpkg -s pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "setup: apt-get install ${need_apt[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -q
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q --no-install-recommends "${need_apt[@]}"
+fi
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv with $($PY --version)"
+  "$PY" -m venv .venv
+fi
+if ! .venv/bin/python -c "import h5py, numpy" >/dev/null 2>&1 || [ scripts/requirements-dev.txt -nt .venv/.installed ]; then
+  echo "setup: pip install -r scripts/requirements-dev.txt"
+  .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements-dev.txt
+  touch .venv/.installed
+fi
+echo "setup: ok ($(.venv/bin/python -c 'import h5py; print("h5py", h5py.__version__, "HDF5", h5py.version.hdf5_version)'))"
