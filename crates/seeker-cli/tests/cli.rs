@@ -6,7 +6,10 @@ mod common;
 use std::process::Command;
 
 fn seeker(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_seeker")).args(args).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_seeker"))
+        .args(args)
+        .output()
+        .unwrap();
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -20,8 +23,14 @@ fn inspect_reports_demos_keys_and_attrs() {
     let (code, out, _) = seeker(&["inspect", f.to_str().unwrap()]);
     assert_eq!(code, 0, "{out}");
     assert!(out.contains("env: Lift"), "{out}");
-    assert!(out.contains("demos: 3   frames: 21 total, 5..9 per demo"), "{out}");
-    assert!(out.contains("obs/agentview_image") && out.contains("uint8") && out.contains("[24, 32, 3]"), "{out}");
+    assert!(
+        out.contains("demos: 3   frames: 21 total, 5..9 per demo"),
+        "{out}"
+    );
+    assert!(
+        out.contains("obs/agentview_image") && out.contains("uint8") && out.contains("[24, 32, 3]"),
+        "{out}"
+    );
     assert!(out.contains("train (2 demos)"), "{out}");
 
     let (code, json, _) = seeker(&["inspect", f.to_str().unwrap(), "--json"]);
@@ -31,7 +40,12 @@ fn inspect_reports_demos_keys_and_attrs() {
     assert_eq!(v["frames_total"], 21);
     assert_eq!(v["frames_per_demo"][2][0], "demo_10");
     assert_eq!(v["env_name"], "Lift");
-    let img = v["keys"].as_array().unwrap().iter().find(|k| k["key"] == "obs/agentview_image").unwrap();
+    let img = v["keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|k| k["key"] == "obs/agentview_image")
+        .unwrap();
     assert_eq!(img["dtype"], "uint8");
     assert_eq!(img["kind"], "image");
     assert_eq!(img["frame_shape"], serde_json::json!([24, 32, 3]));
@@ -43,8 +57,15 @@ fn inspect_lists_what_is_wrong_and_fails() {
     let f = common::fixture("bad_length_mismatch.hdf5");
     let (code, out, _) = seeker(&["inspect", f.to_str().unwrap()]);
     assert_eq!(code, 1);
-    assert!(out.contains("1 problem(s)") && out.contains("robot0_eef_pos: has 3 frames"), "{out}");
-    for bad in ["bad_not_hdf5.hdf5", "bad_no_data_group.hdf5", "missing.hdf5"] {
+    assert!(
+        out.contains("1 problem(s)") && out.contains("robot0_eef_pos: has 3 frames"),
+        "{out}"
+    );
+    for bad in [
+        "bad_not_hdf5.hdf5",
+        "bad_no_data_group.hdf5",
+        "missing.hdf5",
+    ] {
         let f = common::fixture(bad);
         let (code, _, err) = seeker(&["inspect", f.to_str().unwrap()]);
         assert_eq!(code, 1, "{bad}");
@@ -60,7 +81,10 @@ fn every_verb_has_help_with_defaults() {
     assert!(out.contains("inspect") && out.contains("bench"));
     let (code, out, _) = seeker(&["bench", "data", "--help"]);
     assert_eq!(code, 0);
-    assert!(out.contains("[default: 1000]") && out.contains("--json"), "{out}");
+    assert!(
+        out.contains("[default: 1000]") && out.contains("--json"),
+        "{out}"
+    );
 }
 
 #[test]
@@ -68,8 +92,16 @@ fn bench_data_agrees_with_h5py_on_what_it_read() {
     let f = common::fixture("valid_gzip_split.hdf5");
     let py = common::python();
     let (code, out, err) = seeker(&[
-        "bench", "data", f.to_str().unwrap(), "--windows", "30", "--threads", "1,2",
-        "--python", py.to_str().unwrap(), "--json",
+        "bench",
+        "data",
+        f.to_str().unwrap(),
+        "--windows",
+        "30",
+        "--threads",
+        "1,2",
+        "--python",
+        py.to_str().unwrap(),
+        "--json",
     ]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
@@ -77,5 +109,8 @@ fn bench_data_agrees_with_h5py_on_what_it_read() {
     assert_eq!(v["checksums_match"], true, "{out}");
     assert_eq!(v["windows"], 30);
     assert_eq!(v["rust"].as_array().unwrap().len(), 2);
-    assert_eq!(v["image_keys"], serde_json::json!(["agentview_image", "robot0_eye_in_hand_image"]));
+    assert_eq!(
+        v["image_keys"],
+        serde_json::json!(["agentview_image", "robot0_eye_in_hand_image"])
+    );
 }

@@ -42,7 +42,8 @@ pub struct TempPath {
 }
 
 impl TempPath {
-    /// `<dir>/.<name>.partial-<pid>`; any stale file of that name is removed first.
+    /// `<dir>/.<name>.partial-<pid>-<n>`, unique per process and call, in the target's folder so
+    /// the final rename stays on one file system.
     pub fn new(target: &Path) -> Result<Self> {
         let name = target
             .file_name()
@@ -57,14 +58,13 @@ impl TempPath {
                 std::io::Error::new(std::io::ErrorKind::NotFound, "its folder does not exist"),
             ));
         }
+        static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let temp = dir.join(format!(
-            ".{}.partial-{}",
+            ".{}.partial-{}-{n}",
             name.to_string_lossy(),
             std::process::id()
         ));
-        if temp.exists() {
-            std::fs::remove_file(&temp).map_err(|e| DataError::io(&temp, e))?;
-        }
         Ok(TempPath {
             temp,
             target: target.to_path_buf(),

@@ -126,27 +126,21 @@ pub enum ImageError {
     #[error("texture index {index} is out of range for a bank of {len} textures")]
     TextureIndex { index: usize, len: usize },
     /// An image file that could not be opened or decoded.
-    #[error("cannot read {what} {}: {source}", path.display())]
+    #[error("cannot read {what} {}: {err}", path.display())]
     Read {
         what: &'static str,
         path: PathBuf,
-        #[source]
-        source: ::image::ImageError,
+        err: ::image::ImageError,
     },
     /// A PNG that could not be encoded or written.
-    #[error("cannot write PNG {}: {source}", path.display())]
+    #[error("cannot write PNG {}: {err}", path.display())]
     Write {
         path: PathBuf,
-        #[source]
-        source: ::image::ImageError,
+        err: ::image::ImageError,
     },
     /// A texture folder that could not be listed.
-    #[error("cannot list texture folder {}: {source}", path.display())]
-    ReadDir {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error("cannot list texture folder {}: {err}", path.display())]
+    ReadDir { path: PathBuf, err: std::io::Error },
     /// A texture folder without any usable image.
     #[error("texture folder {} has no .png/.jpg/.jpeg images", path.display())]
     EmptyTextureFolder { path: PathBuf },
@@ -299,32 +293,26 @@ impl Image<u8> {
                 reason: "PNG sides must fit in 32 bits",
             });
         };
-        let write_err = |source| ImageError::Write {
+        let write_err = |err| ImageError::Write {
             path: path.to_path_buf(),
-            source,
+            err,
         };
         let io_err = |e| write_err(::image::ImageError::IoError(e));
 
-        let tmp = temp_sibling(path);
-        let result = (|| {
-            let mut out = BufWriter::new(fs::File::create(&tmp).map_err(io_err)?);
-            ::image::ImageEncoder::write_image(
-                ::image::codecs::png::PngEncoder::new(&mut out),
-                &self.data,
-                width,
-                height,
-                color,
-            )
-            .map_err(write_err)?;
-            let file = out.into_inner().map_err(|e| io_err(e.into_error()))?;
-            file.sync_all().map_err(io_err)?;
-            fs::rename(&tmp, path).map_err(io_err)
-        })();
-        if result.is_err() {
-            // Best effort: the temp file is ours and useless now; the real error wins.
-            let _ = fs::remove_file(&tmp);
-        }
-        result
+        let as_io = |e: crate::DataError| io_err(std::io::Error::other(e.to_string()));
+        let tmp = crate::atomic::TempPath::new(path).map_err(as_io)?;
+        let mut out = BufWriter::new(fs::File::create(tmp.path()).map_err(io_err)?);
+        ::image::ImageEncoder::write_image(
+            ::image::codecs::png::PngEncoder::new(&mut out),
+            &self.data,
+            width,
+            height,
+            color,
+        )
+        .map_err(write_err)?;
+        out.into_inner().map_err(|e| io_err(e.into_error()))?;
+        // Flushed, synced and renamed into place; dropped unrenamed on any error above.
+        tmp.commit().map_err(as_io)
     }
 }
 
@@ -347,10 +335,10 @@ pub(crate) fn round_u8(v: f32) -> u8 {
 
 /// Reads an image file as RGB8; `what` names it in errors ("image", "texture image").
 pub(crate) fn read_rgb(path: &Path, what: &'static str) -> Result<Image<u8>> {
-    let read_err = |source| ImageError::Read {
+    let read_err = |err| ImageError::Read {
         what,
         path: path.to_path_buf(),
-        source,
+        err,
     };
     let decoded = ::image::ImageReader::open(path)
         .and_then(|reader| reader.with_guessed_format())
@@ -376,19 +364,6 @@ fn checked_len(height: usize, width: usize, channels: usize) -> Result<usize> {
         .checked_mul(width)
         .and_then(|n| n.checked_mul(channels))
         .ok_or_else(|| bad("too many values to address"))
-}
-
-/// `dir/.name.<pid>.<n>.tmp`: unique per process and call, in the destination folder so the
-/// final rename stays on one file system.
-fn temp_sibling(path: &Path) -> PathBuf {
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let name = path
-        .file_name()
-        .map(|s| s.to_string_lossy())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.{}.{n}.tmp", std::process::id()))
 }
 
 #[cfg(test)]

@@ -101,9 +101,9 @@ impl TextureBank {
     /// (the error names the file).
     pub fn from_folder(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref();
-        let list_err = |source| ImageError::ReadDir {
+        let list_err = |err| ImageError::ReadDir {
             path: dir.to_path_buf(),
-            source,
+            err,
         };
         let mut files = Vec::new();
         for entry in fs::read_dir(dir).map_err(list_err)? {
