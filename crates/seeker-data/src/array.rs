@@ -579,8 +579,8 @@ impl StoredArray {
             match step {
                 Step::Deflate => {
                     scratch.resize(out.len(), 0);
-                    let n = libdeflater::Decompressor::new()
-                        .zlib_decompress(&current, scratch)
+                    let n = DECOMPRESSOR
+                        .with(|d| d.borrow_mut().zlib_decompress(&current, scratch))
                         .map_err(|e| corrupt(format!("gzip data is damaged ({e})")))?;
                     scratch.truncate(n);
                     std::mem::swap(&mut current, scratch);
@@ -609,6 +609,12 @@ impl StoredArray {
         *scratch = current;
         Ok(())
     }
+}
+
+thread_local! {
+    /// libdeflate's decompressor allocates its tables; keep one per thread.
+    static DECOMPRESSOR: std::cell::RefCell<libdeflater::Decompressor> =
+        std::cell::RefCell::new(libdeflater::Decompressor::new());
 }
 
 /// The filters we can undo ourselves, in pipeline order, or `None` when HDF5 must read.
@@ -694,32 +700,47 @@ fn copy_box(
     };
     let ss = strides(src_shape);
     let ds = strides(dst_shape);
-    let outer: Vec<usize> = extent[..inner_axis].to_vec();
-    let mut idx = vec![0usize; inner_axis];
+    // The axis just above the run is walked in a tight strided loop ("lanes"); the axes
+    // above it by the general index. h5py's image chunks split channels (`[6, 60, 60, 1]`),
+    // so runs can be a single byte and this loop is where the time goes.
+    let lane_axis = inner_axis.checked_sub(1);
+    let lanes = lane_axis.map_or(1, |a| extent[a]);
+    let (lane_src, lane_dst) = lane_axis.map_or((0, 0), |a| (ss[a] * esize, ds[a] * esize));
+    let outer_rank = lane_axis.unwrap_or(0);
+    let mut idx = vec![0usize; outer_rank];
     loop {
-        let mut so = src_start[inner_axis] * ss[inner_axis];
-        let mut dof = dst_start[inner_axis] * ds[inner_axis];
-        for d in 0..inner_axis {
-            so += (src_start[d] + idx[d]) * ss[d];
-            dof += (dst_start[d] + idx[d]) * ds[d];
+        let mut so = 0;
+        let mut dof = 0;
+        for d in 0..=inner_axis {
+            let i = if d < outer_rank { idx[d] } else { 0 };
+            so += (src_start[d] + i) * ss[d];
+            dof += (dst_start[d] + i) * ds[d];
         }
-        dst[dof * esize..dof * esize + run_bytes]
-            .copy_from_slice(&src[so * esize..so * esize + run_bytes]);
-        // Advance the outer index.
-        let mut d = inner_axis;
+        let (so, dof) = (so * esize, dof * esize);
+        if run_bytes == 1 {
+            let dst_lanes = dst[dof..].iter_mut().step_by(lane_dst.max(1));
+            let src_lanes = src[so..].iter().step_by(lane_src.max(1));
+            for (d, s) in dst_lanes.zip(src_lanes).take(lanes) {
+                *d = *s;
+            }
+        } else {
+            for i in 0..lanes {
+                let (s0, d0) = (so + i * lane_src, dof + i * lane_dst);
+                dst[d0..d0 + run_bytes].copy_from_slice(&src[s0..s0 + run_bytes]);
+            }
+        }
+        // Advance the outer index (last outer axis fastest).
+        let mut d = outer_rank;
         loop {
             if d == 0 {
                 return;
             }
             d -= 1;
             idx[d] += 1;
-            if idx[d] < outer[d] {
+            if idx[d] < extent[d] {
                 break;
             }
             idx[d] = 0;
-            if d == 0 {
-                return;
-            }
         }
     }
 }
@@ -753,6 +774,25 @@ mod tests {
             1,
         );
         assert_eq!(dst, vec![9, 9, 9, 9, 1, 2, 9, 9, 4, 5, 9, 9]);
+    }
+
+    #[test]
+    fn copy_box_interleaves_a_channel_chunk() {
+        // h5py-style chunk holding one channel of a 2x2x3 image: [2, 2, 1] values 10..14 go to
+        // channel 1 of the output.
+        let src: Vec<u8> = (10..14).collect();
+        let mut dst = vec![0u8; 12];
+        copy_box(
+            &src,
+            &[2, 2, 1],
+            &[0, 0, 0],
+            &mut dst,
+            &[2, 2, 3],
+            &[0, 0, 1],
+            &[2, 2, 1],
+            1,
+        );
+        assert_eq!(dst, vec![0, 10, 0, 0, 11, 0, 0, 12, 0, 0, 13, 0]);
     }
 
     #[test]

@@ -7,6 +7,7 @@
 pub mod array;
 pub mod atomic;
 pub mod error;
+mod h5;
 pub mod image;
 pub mod inspect;
 pub mod loader;

@@ -102,7 +102,7 @@ impl Dataset {
     pub fn open_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
         let path = path.as_ref();
         let (raw, base) = check_signature(path)?;
-        let file = hdf5::File::open(path).map_err(|e| {
+        let file = crate::h5::open(path, hdf5::OpenMode::Read).map_err(|e| {
             let reason = e.to_string();
             let reason = if reason.to_lowercase().contains("truncated") {
                 "the file is truncated".to_string()

@@ -155,7 +155,7 @@ fn write_int_attr(path: &Path, loc: &hdf5::Location, name: &str, value: i64) -> 
 }
 
 fn create_h5(path: &Path) -> Result<hdf5::File> {
-    hdf5::File::create(path).map_err(|e| DataError::hdf5(path, "/", e))
+    crate::h5::open(path, hdf5::OpenMode::Create).map_err(|e| DataError::hdf5(path, "/", e))
 }
 
 fn close_h5(path: &Path, file: hdf5::File) -> Result<()> {
@@ -392,7 +392,7 @@ impl KeyWriter {
                     .map_err(|e| DataError::hdf5(source.path(), "/", e))?;
                 std::fs::copy(source.path(), temp.path())
                     .map_err(|e| DataError::io(temp.path(), e))?;
-                let file = hdf5::File::open_rw(temp.path())
+                let file = crate::h5::open(temp.path(), hdf5::OpenMode::ReadWrite)
                     .map_err(|e| DataError::hdf5(temp.path(), "/", e))?;
                 Ok(KeyWriter {
                     temp,
