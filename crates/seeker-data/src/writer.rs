@@ -349,7 +349,7 @@ impl KeyWriter {
         opts: WriteOptions,
     ) -> Result<Self> {
         let demos = source.demos().to_vec();
-        match target {
+        let (temp, file) = match target {
             KeyTarget::Sidecar(out) => {
                 if out == source.path() {
                     return Err(DataError::Invalid(format!(
@@ -375,13 +375,8 @@ impl KeyWriter {
                         .map_err(|e| DataError::hdf5(temp.path(), format!("data/{}", d.name), e))?;
                     write_int_attr(temp.path(), &g, "num_samples", d.len as i64)?;
                 }
-                Ok(KeyWriter {
-                    temp,
-                    file,
-                    demos,
-                    opts,
-                    overwrite,
-                })
+                drop(data);
+                (temp, file)
             }
             KeyTarget::InPlace => {
                 let temp = TempPath::new(source.path())?;
@@ -394,15 +389,16 @@ impl KeyWriter {
                     .map_err(|e| DataError::io(temp.path(), e))?;
                 let file = crate::h5::open(temp.path(), hdf5::OpenMode::ReadWrite)
                     .map_err(|e| DataError::hdf5(temp.path(), "/", e))?;
-                Ok(KeyWriter {
-                    temp,
-                    file,
-                    demos,
-                    opts,
-                    overwrite,
-                })
+                (temp, file)
             }
-        }
+        };
+        Ok(KeyWriter {
+            temp,
+            file,
+            demos,
+            opts,
+            overwrite,
+        })
     }
 
     /// Writes `key` for demo `demo` (index into the source's demo list); `shape[0]` must

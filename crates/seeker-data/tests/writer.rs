@@ -4,29 +4,24 @@
 mod common;
 
 use common::*;
-use seeker_data::{Dataset, DatasetWriter, Dtype, KeyTarget, KeyWriter, Normalizers, WriteOptions};
+use seeker_data::{
+    Dataset, DatasetWriter, Dtype, Element, KeyTarget, KeyWriter, Normalizers, StoredArray,
+    WriteOptions,
+};
 
 fn copy_demo(ds: &Dataset, demo: usize, w: &mut seeker_data::writer::DemoWriter<'_>) {
+    fn copy<T: Element>(a: &StoredArray, key: &str, w: &mut seeker_data::writer::DemoWriter<'_>) {
+        w.write(key, a.shape(), &a.read_rows::<T>(0, a.len()).unwrap())
+            .unwrap();
+    }
     for a in ds.arrays(demo).unwrap() {
         let key = a.key().splitn(3, '/').nth(2).unwrap().to_string();
-        let shape = a.shape().to_vec();
-        let n = a.len();
         match a.dtype() {
-            Dtype::U8 => w
-                .write(&key, &shape, &a.read_rows::<u8>(0, n).unwrap())
-                .unwrap(),
-            Dtype::U16 => w
-                .write(&key, &shape, &a.read_rows::<u16>(0, n).unwrap())
-                .unwrap(),
-            Dtype::I64 => w
-                .write(&key, &shape, &a.read_rows::<i64>(0, n).unwrap())
-                .unwrap(),
-            Dtype::F32 => w
-                .write(&key, &shape, &a.read_rows::<f32>(0, n).unwrap())
-                .unwrap(),
-            Dtype::F64 => w
-                .write(&key, &shape, &a.read_rows::<f64>(0, n).unwrap())
-                .unwrap(),
+            Dtype::U8 => copy::<u8>(&a, &key, w),
+            Dtype::U16 => copy::<u16>(&a, &key, w),
+            Dtype::I64 => copy::<i64>(&a, &key, w),
+            Dtype::F32 => copy::<f32>(&a, &key, w),
+            Dtype::F64 => copy::<f64>(&a, &key, w),
             other => panic!("{other}"),
         }
     }
