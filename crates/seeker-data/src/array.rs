@@ -440,14 +440,14 @@ impl StoredArray {
 
         let mut coord = vec![0usize; rank];
         coord[0] = first;
-        let mut decoded = vec![0u8; chunk_bytes];
-        let mut scratch = Vec::new();
+        let mut decoded = Vec::with_capacity(chunk_bytes);
+        let mut scratch = Vec::with_capacity(chunk_bytes);
         loop {
             let loc = match self.chunk_loc(layout, &coord, &grid)? {
                 Some(loc) => loc,
                 None => return Ok(false),
             };
-            self.decode_chunk(layout, loc, &mut decoded, &mut scratch)?;
+            self.decode_chunk(layout, loc, chunk_bytes, &mut decoded, &mut scratch)?;
             // Intersection of the chunk with the request, in chunk-local and output coords.
             let mut src_start = vec![0usize; rank];
             let mut dst_start = vec![0usize; rank];
@@ -548,12 +548,14 @@ impl StoredArray {
         Ok(loc)
     }
 
-    /// Reads one chunk's stored bytes and undoes its filters into `out` (`chunk_bytes` long).
+    /// Reads one chunk's stored bytes and undoes its filters; on success `buf` holds the
+    /// decoded chunk (`chunk_bytes` long). Both buffers are reused from chunk to chunk.
     fn decode_chunk(
         &self,
         layout: &ChunkedLayout,
         loc: ChunkLoc,
-        out: &mut [u8],
+        chunk_bytes: usize,
+        buf: &mut Vec<u8>,
         scratch: &mut Vec<u8>,
     ) -> Result<()> {
         let inner = &*self.inner;
@@ -561,52 +563,42 @@ impl StoredArray {
             path: inner.path.clone(),
             reason: format!("{}: chunk at byte {}: {what}", inner.key, loc.addr),
         };
-        let mut stored = vec![0u8; loc.size as usize];
+        buf.resize(loc.size as usize, 0);
         inner
             .raw
-            .read_exact_at(&mut stored, loc.addr)
+            .read_exact_at(buf, loc.addr)
             .map_err(|e| self.truncated(e))?;
         // Undo the pipeline in reverse; a set bit in the mask means that filter was skipped.
-        let mut current = stored;
-        let active: Vec<Step> = layout
-            .steps
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| loc.filter_mask & (1u32 << i) == 0)
-            .map(|(_, s)| *s)
-            .collect();
-        for step in active.iter().rev() {
+        for (i, step) in layout.steps.iter().enumerate().rev() {
+            if loc.filter_mask & (1u32 << i) != 0 {
+                continue;
+            }
             match step {
                 Step::Deflate => {
-                    scratch.resize(out.len(), 0);
+                    scratch.resize(chunk_bytes, 0);
                     let n = DECOMPRESSOR
-                        .with(|d| d.borrow_mut().zlib_decompress(&current, scratch))
+                        .with(|d| d.borrow_mut().zlib_decompress(buf, scratch))
                         .map_err(|e| corrupt(format!("gzip data is damaged ({e})")))?;
                     scratch.truncate(n);
-                    std::mem::swap(&mut current, scratch);
                 }
                 Step::Lzf => {
-                    let decoded = lzf::decompress(&current, out.len())
+                    *scratch = lzf::decompress(buf, chunk_bytes)
                         .map_err(|e| corrupt(format!("lzf data is damaged ({e:?})")))?;
-                    current = decoded;
                 }
                 Step::Shuffle => {
-                    scratch.resize(current.len(), 0);
-                    unshuffle(&current, scratch, inner.dtype.size());
-                    std::mem::swap(&mut current, scratch);
+                    scratch.resize(buf.len(), 0);
+                    unshuffle(buf, scratch, inner.dtype.size());
                 }
             }
+            std::mem::swap(buf, scratch);
         }
-        if current.len() != out.len() {
+        if buf.len() != chunk_bytes {
             return Err(corrupt(format!(
-                "decodes to {} bytes, expected {} for chunk shape {:?}",
-                current.len(),
-                out.len(),
+                "decodes to {} bytes, expected {chunk_bytes} for chunk shape {:?}",
+                buf.len(),
                 layout.chunk
             )));
         }
-        out.copy_from_slice(&current);
-        *scratch = current;
         Ok(())
     }
 }
