@@ -2,6 +2,7 @@
 
 mod bench;
 mod inspect;
+mod sim;
 
 use std::process::ExitCode;
 
@@ -22,6 +23,9 @@ enum Command {
     /// Benchmarks, each next to its reference implementation in the same run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// The simulator: collect demonstrations (robosuite, scripted experts).
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +42,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(args),
         Command::Bench(cmd) => bench::run(cmd),
+        Command::Sim(cmd) => sim::run(cmd),
     };
     match result {
         Ok(code) => code,

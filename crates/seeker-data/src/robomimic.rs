@@ -309,6 +309,20 @@ impl Dataset {
         keys.iter().map(|k| self.array(demo, k)).collect()
     }
 
+    /// An integer attribute of a demo group (`num_samples`, `seed`).
+    pub fn demo_int_attr(&self, demo: usize, name: &str) -> Option<i64> {
+        let info = self.inner.demos.get(demo)?;
+        let group = self.inner.file.group(&format!("data/{}", info.name)).ok()?;
+        group.attr(name).ok()?.read_scalar::<i64>().ok()
+    }
+
+    /// A string attribute of a demo group.
+    pub fn demo_string_attr(&self, demo: usize, name: &str) -> Option<String> {
+        let info = self.inner.demos.get(demo)?;
+        let group = self.inner.file.group(&format!("data/{}", info.name)).ok()?;
+        read_string_attr(&group.attr(name).ok()?)
+    }
+
     /// The underlying HDF5 file (for writers that add keys next to it).
     pub(crate) fn h5(&self) -> &hdf5::File {
         &self.inner.file

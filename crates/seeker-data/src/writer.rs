@@ -302,6 +302,50 @@ impl DemoWriter<'_> {
         )
     }
 
+    /// Sets an integer attribute of the demo group (e.g. the `seed` it was collected with).
+    pub fn int_attr(&mut self, name: &str, value: i64) -> Result<()> {
+        write_int_attr(self.writer.temp.path(), &self.group, name, value)
+    }
+
+    /// Sets a string attribute of the demo group.
+    pub fn string_attr(&mut self, name: &str, value: &str) -> Result<()> {
+        write_string_attr(self.writer.temp.path(), &self.group, name, value)
+    }
+
+    /// Copies every per-frame key of demo `demo` of `source` (merging datasets).
+    pub fn copy_from(&mut self, source: &Dataset, demo: usize) -> Result<()> {
+        fn copy<T: Element>(
+            w: &mut DemoWriter<'_>,
+            a: &crate::StoredArray,
+            key: &str,
+        ) -> Result<()> {
+            w.write(key, a.shape(), &a.read_rows::<T>(0, a.len())?)
+        }
+        for a in source.arrays(demo)? {
+            let key = a.key().splitn(3, '/').nth(2).unwrap_or(a.key()).to_string();
+            match a.dtype() {
+                Dtype::U8 => copy::<u8>(self, &a, &key)?,
+                Dtype::U16 => copy::<u16>(self, &a, &key)?,
+                Dtype::U32 => copy::<u32>(self, &a, &key)?,
+                Dtype::U64 => copy::<u64>(self, &a, &key)?,
+                Dtype::I8 => copy::<i8>(self, &a, &key)?,
+                Dtype::I16 => copy::<i16>(self, &a, &key)?,
+                Dtype::I32 => copy::<i32>(self, &a, &key)?,
+                Dtype::I64 => copy::<i64>(self, &a, &key)?,
+                Dtype::F32 => copy::<f32>(self, &a, &key)?,
+                Dtype::F64 => copy::<f64>(self, &a, &key)?,
+                Dtype::Other => {
+                    return Err(DataError::layout(
+                        source.path(),
+                        a.key(),
+                        "cannot copy a non-numeric array",
+                    ))
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Sets `num_samples`; the demo must have `actions`.
     pub fn finish(self) -> Result<()> {
         let path = self.writer.temp.path().to_path_buf();

@@ -4,28 +4,7 @@
 mod common;
 
 use common::*;
-use seeker_data::{
-    Dataset, DatasetWriter, Dtype, Element, KeyTarget, KeyWriter, Normalizers, StoredArray,
-    WriteOptions,
-};
-
-fn copy_demo(ds: &Dataset, demo: usize, w: &mut seeker_data::writer::DemoWriter<'_>) {
-    fn copy<T: Element>(a: &StoredArray, key: &str, w: &mut seeker_data::writer::DemoWriter<'_>) {
-        w.write(key, a.shape(), &a.read_rows::<T>(0, a.len()).unwrap())
-            .unwrap();
-    }
-    for a in ds.arrays(demo).unwrap() {
-        let key = a.key().splitn(3, '/').nth(2).unwrap().to_string();
-        match a.dtype() {
-            Dtype::U8 => copy::<u8>(&a, &key, w),
-            Dtype::U16 => copy::<u16>(&a, &key, w),
-            Dtype::I64 => copy::<i64>(&a, &key, w),
-            Dtype::F32 => copy::<f32>(&a, &key, w),
-            Dtype::F64 => copy::<f64>(&a, &key, w),
-            other => panic!("{other}"),
-        }
-    }
-}
+use seeker_data::{Dataset, DatasetWriter, KeyTarget, KeyWriter, Normalizers, WriteOptions};
 
 #[test]
 fn written_files_read_back_identically_in_h5py() {
@@ -36,7 +15,7 @@ fn written_files_read_back_identically_in_h5py() {
         DatasetWriter::create(&out, src.env_args().unwrap(), WriteOptions::default()).unwrap();
     for demo in 0..src.demos().len() {
         let mut d = w.demo().unwrap();
-        copy_demo(&src, demo, &mut d);
+        d.copy_from(&src, demo).unwrap();
         d.finish().unwrap();
     }
     // The writer numbers demos 0, 1, 2; the fixture's are 0, 2, 10. Rename via the check:

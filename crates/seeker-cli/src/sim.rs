@@ -1,0 +1,123 @@
+//! `seeker sim …`: demonstrations from the simulator.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use seeker_sim::collect::{collect, CollectConfig, Progress};
+use seeker_sim::{ServerConfig, Task};
+
+#[derive(Subcommand, Debug)]
+pub enum SimCommand {
+    /// Collect successful scripted-expert demonstrations into a robomimic file, with the
+    /// ground-truth object boxes, stage labels and the stage-aware oracle ROI.
+    Collect(CollectArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ServerArgs {
+    /// Python with robosuite 1.4.1 + mujoco 2.3.2 (default: $SEEKER_PYTHON, else .venv/bin/python).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Seconds to wait for one step before the server is declared hung and restarted.
+    #[arg(long, default_value_t = 60)]
+    pub step_timeout: u64,
+}
+
+impl ServerArgs {
+    fn config(&self) -> ServerConfig {
+        let mut c = ServerConfig::default();
+        if let Some(p) = &self.python {
+            c.python = p.clone();
+        }
+        c.timeout = Duration::from_secs(self.step_timeout.max(1));
+        c
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct CollectArgs {
+    /// Lift, Stack, PickPlaceCan or NutAssemblySquare.
+    #[arg(long)]
+    pub task: String,
+    /// Successful episodes wanted.
+    #[arg(long)]
+    pub episodes: usize,
+    /// Output robomimic .hdf5 (a rerun adds the missing episodes).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Parallel simulator processes.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// First seed tried.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Camera image size (square).
+    #[arg(long, default_value_t = 240)]
+    pub image_size: u32,
+    /// Also store depth (uint16 millimetres).
+    #[arg(long)]
+    pub depth: bool,
+    /// Cameras to render.
+    #[arg(long, value_delimiter = ',', default_values_t = vec!["agentview".to_string(), "robot0_eye_in_hand".to_string()])]
+    pub cameras: Vec<String>,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+struct Bar(ProgressBar);
+
+impl Progress for Bar {
+    fn demo_done(&self, demos: usize, attempts: usize) {
+        self.0.set_position(demos as u64);
+        self.0.set_message(format!("{attempts} attempts"));
+    }
+}
+
+pub fn run(cmd: SimCommand) -> Result<ExitCode> {
+    match cmd {
+        SimCommand::Collect(args) => collect_cmd(args),
+    }
+}
+
+fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
+    let task = Task::parse(&args.task)?;
+    let mut config = CollectConfig::new(task, args.episodes, args.out.clone());
+    config.workers = args.workers;
+    config.seed = args.seed;
+    config.image_size = args.image_size;
+    config.depth = args.depth;
+    config.cameras = args.cameras.clone();
+    let bar = ProgressBar::new(args.episodes as u64).with_style(
+        ProgressStyle::with_template(
+            "  {prefix} {bar:30} {pos}/{len} demos, {msg} [{elapsed_precise}]",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(task.name());
+    bar.enable_steady_tick(Duration::from_millis(500));
+    let report = collect(&config, &args.server.config(), &Bar(bar.clone()))
+        .with_context(|| format!("collecting {} into {}", task.name(), args.out.display()))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: {} demos in {} ({} attempts, {} failed, {} retried after server faults, {} were already there)",
+            report.task, report.demos, report.out, report.attempts, report.failures, report.retries, report.already_there
+        );
+        println!(
+            "  {:.1} s, {:.0} demos/hour, {:.2} MB per demo",
+            report.seconds,
+            report.demos_per_hour,
+            report.bytes_per_demo / 1e6
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,279 @@
+//! The client side: starts `sim/server.py` as a child process and talks to it.
+//!
+//! Replies are read on a thread of their own, so every call has a timeout: a server that
+//! hangs is killed and reported ([`SimError::Timeout`]), one that crashes is reported with
+//! the end of its stderr ([`SimError::Died`]). Either way the caller may start a new one
+//! and retry (collection does, and counts the retries).
+
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crate::error::{Result, SimError};
+use crate::protocol::{decode_reply, read_frame, write_frame, EnvInfo, Observation, Request};
+
+/// How to start a server.
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    /// Python with robosuite 1.4.1 and mujoco 2.3.2 (see `sim/requirements.txt`).
+    pub python: PathBuf,
+    /// `sim/server.py`.
+    pub script: PathBuf,
+    /// Longest wait for a step or reset reply.
+    pub timeout: Duration,
+    /// Longest wait for `make` (loading models and the renderer takes seconds).
+    pub make_timeout: Duration,
+    /// `MUJOCO_GL` for the child: `egl` or `osmesa`.
+    pub mujoco_gl: String,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let python = std::env::var_os("SEEKER_PYTHON")
+            .map(PathBuf::from)
+            .or_else(|| {
+                [
+                    PathBuf::from(".venv/bin/python"),
+                    root.join(".venv/bin/python"),
+                ]
+                .into_iter()
+                .find(|p| p.exists())
+            })
+            .unwrap_or_else(|| PathBuf::from("python3"));
+        let script = [PathBuf::from("sim/server.py"), root.join("sim/server.py")]
+            .into_iter()
+            .find(|p| p.exists())
+            .unwrap_or_else(|| PathBuf::from("sim/server.py"));
+        ServerConfig {
+            python,
+            script,
+            timeout: Duration::from_secs(60),
+            make_timeout: Duration::from_secs(300),
+            mujoco_gl: std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
+        }
+    }
+}
+
+type Reply = Result<Option<Vec<u8>>>;
+
+/// A connection to one server.
+pub struct SimClient {
+    writer: Box<dyn Write + Send>,
+    replies: Receiver<Reply>,
+    child: Option<Child>,
+    stderr_tail: Arc<Mutex<VecDeque<String>>>,
+    timeout: Duration,
+    make_timeout: Duration,
+    broken: bool,
+}
+
+impl SimClient {
+    /// Starts `sim/server.py` with the configured Python.
+    pub fn spawn(config: &ServerConfig) -> Result<Self> {
+        let command = format!("{} {}", config.python.display(), config.script.display());
+        if !config.script.exists() {
+            return Err(SimError::Spawn {
+                command,
+                err: std::io::Error::new(std::io::ErrorKind::NotFound, "sim/server.py not found"),
+            });
+        }
+        let mut child = Command::new(&config.python)
+            .arg(&config.script)
+            .env("MUJOCO_GL", &config.mujoco_gl)
+            .env("PYOPENGL_PLATFORM", &config.mujoco_gl)
+            .env("PYTHONUNBUFFERED", "1")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|err| SimError::Spawn {
+                command: command.clone(),
+                err,
+            })?;
+        let (Some(stdin), Some(stdout), Some(stderr)) =
+            (child.stdin.take(), child.stdout.take(), child.stderr.take())
+        else {
+            return Err(SimError::Spawn {
+                command,
+                err: std::io::Error::other("no pipes to the child"),
+            });
+        };
+        let tail = Arc::new(Mutex::new(VecDeque::new()));
+        let tail_w = tail.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
+                if let Ok(mut t) = tail_w.lock() {
+                    if t.len() == 20 {
+                        t.pop_front();
+                    }
+                    t.push_back(line);
+                }
+            }
+        });
+        let mut client = Self::from_streams(Box::new(stdout), Box::new(stdin), config.timeout);
+        client.make_timeout = config.make_timeout;
+        client.child = Some(child);
+        client.stderr_tail = tail;
+        Ok(client)
+    }
+
+    /// A client over any pair of streams (tests use an in-process fake server).
+    pub fn from_streams(
+        reader: Box<dyn Read + Send>,
+        writer: Box<dyn Write + Send>,
+        timeout: Duration,
+    ) -> Self {
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            let mut reader = reader;
+            loop {
+                let frame = read_frame(&mut reader);
+                let stop = !matches!(frame, Ok(Some(_)));
+                if tx.send(frame).is_err() || stop {
+                    return;
+                }
+            }
+        });
+        SimClient {
+            writer,
+            replies: rx,
+            child: None,
+            stderr_tail: Arc::new(Mutex::new(VecDeque::new())),
+            timeout,
+            make_timeout: timeout,
+            broken: false,
+        }
+    }
+
+    /// Sends a request and waits for its reply.
+    pub fn call<T: for<'de> serde::Deserialize<'de>>(&mut self, req: &Request) -> Result<T> {
+        let cmd = req.name();
+        if self.broken {
+            return Err(SimError::Died {
+                cmd: cmd.into(),
+                stderr_tail: Some("(the connection broke earlier)".into()),
+            });
+        }
+        if let Err(e) = write_frame(&mut self.writer, req) {
+            self.broken = true;
+            return Err(self.died_or(cmd, e));
+        }
+        let wait = if matches!(req, Request::Make { .. }) {
+            self.make_timeout
+        } else {
+            self.timeout
+        };
+        match self.replies.recv_timeout(wait) {
+            Ok(Ok(Some(body))) => decode_reply(cmd, &body),
+            Ok(Ok(None)) | Err(RecvTimeoutError::Disconnected) => {
+                self.broken = true;
+                Err(self.died(cmd))
+            }
+            Ok(Err(e)) => {
+                self.broken = true;
+                Err(self.died_or(cmd, e))
+            }
+            Err(RecvTimeoutError::Timeout) => {
+                self.broken = true;
+                self.kill();
+                Err(SimError::Timeout {
+                    cmd: cmd.into(),
+                    seconds: wait.as_secs_f64(),
+                })
+            }
+        }
+    }
+
+    pub fn make(
+        &mut self,
+        task: &str,
+        seed: Option<u64>,
+        cameras: &[String],
+        image_size: u32,
+        depth: bool,
+        render: bool,
+    ) -> Result<EnvInfo> {
+        self.call(&Request::Make {
+            task: task.into(),
+            seed,
+            cameras: cameras.to_vec(),
+            image_size,
+            depth,
+            render,
+        })
+    }
+
+    pub fn reset(&mut self, seed: Option<u64>, render: bool) -> Result<Observation> {
+        self.call(&Request::Reset { seed, render })
+    }
+
+    pub fn step(&mut self, action: &[f64], render: bool) -> Result<Observation> {
+        self.call(&Request::Step {
+            action: action.to_vec(),
+            render,
+        })
+    }
+
+    pub fn set_state(&mut self, state: &[f64], render: bool) -> Result<Observation> {
+        self.call(&Request::SetState {
+            state: state.to_vec(),
+            render,
+        })
+    }
+
+    /// Asks the server to exit; kills it if it does not within a second.
+    pub fn close(mut self) {
+        if !self.broken {
+            let _ = write_frame(&mut self.writer, &Request::Close);
+            let _ = self.replies.recv_timeout(Duration::from_secs(1));
+        }
+        self.kill();
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut child) = self.child.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+
+    fn tail(&self) -> Option<String> {
+        let t = self.stderr_tail.lock().ok()?;
+        t.iter()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .map(|l| l.trim().to_string())
+    }
+
+    fn died(&mut self, cmd: &str) -> SimError {
+        // Give the stderr reader a moment to collect the child's last words.
+        std::thread::sleep(Duration::from_millis(100));
+        let stderr_tail = self.tail();
+        self.kill();
+        SimError::Died {
+            cmd: cmd.into(),
+            stderr_tail,
+        }
+    }
+
+    fn died_or(&mut self, cmd: &str, e: SimError) -> SimError {
+        match e {
+            SimError::Io(_) => self.died(cmd),
+            other => {
+                self.kill();
+                other
+            }
+        }
+    }
+}
+
+impl Drop for SimClient {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}

@@ -1,0 +1,68 @@
+//! One closed-loop episode: a policy against the simulator.
+
+use crate::client::SimClient;
+use crate::error::Result;
+use crate::expert::Policy;
+use crate::protocol::Observation;
+use crate::task::{Stage, Task};
+
+/// Consecutive successful steps after which an episode counts as done.
+pub const SUCCESS_HOLD: usize = 5;
+
+/// One control step: what was observed, what was done.
+#[derive(Clone, Debug)]
+pub struct StepRecord {
+    /// The observation the action was chosen from.
+    pub obs: Observation,
+    pub action: [f64; 7],
+    pub stage: Option<Stage>,
+    pub roi_box: Option<[f32; 4]>,
+}
+
+/// A finished episode.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    pub task: Task,
+    pub seed: u64,
+    pub steps: Vec<StepRecord>,
+    pub success: bool,
+}
+
+/// Runs `policy` from `reset(seed)` until it has succeeded for [`SUCCESS_HOLD`] steps in a
+/// row or the task's horizon is reached. With `render`, every observation carries images.
+pub fn rollout(
+    client: &mut SimClient,
+    policy: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+    render: bool,
+) -> Result<Episode> {
+    policy.reset(seed);
+    let mut obs = client.reset(Some(seed), render)?;
+    let mut steps = Vec::new();
+    let mut held = 0usize;
+    'episode: while steps.len() < task.horizon() {
+        seeker_data::atomic::check_interrupt()?;
+        let out = policy.act(&obs)?;
+        for action in out.actions {
+            let next = client.step(&action, render)?;
+            steps.push(StepRecord {
+                obs,
+                action,
+                stage: out.stage,
+                roi_box: out.roi_box,
+            });
+            obs = next;
+            held = if obs.success { held + 1 } else { 0 };
+            if held >= SUCCESS_HOLD || steps.len() >= task.horizon() {
+                break 'episode;
+            }
+        }
+    }
+    Ok(Episode {
+        task,
+        seed,
+        steps,
+        success: held >= SUCCESS_HOLD,
+    })
+}
