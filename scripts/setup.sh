@@ -1,15 +1,19 @@
 #!/usr/bin/env bash
 # Installs what Seeker needs on a fresh Debian machine; safe to run again (skips what is there).
 #   - Debian: libhdf5-dev and pkg-config (the hdf5 crate links Debian's libhdf5 1.10)
+#   - Debian: EGL/Mesa for offscreen MuJoCo rendering on the CPU (MUJOCO_GL=egl)
 #   - Python venv .venv with the pinned packages in scripts/requirements-dev.txt (h5py and numpy,
-#     for the fixtures the tests compare against and the h5py reference benchmark)
+#     for the fixtures the tests compare against and the h5py reference benchmark) and
+#     sim/requirements.txt (robosuite 1.4.1 + mujoco 2.3.2 for the sim server)
 #   - cargo-nextest is not needed: the tests run with plain `cargo test`
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
 dpkg -s libhdf5-dev >/dev/null 2>&1 || need_apt+=(libhdf5-dev)
-dpkg -s pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+for pkg in pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+done
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "setup: apt-get install ${need_apt[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
@@ -26,5 +30,10 @@ if ! .venv/bin/python -c "import h5py, numpy" >/dev/null 2>&1 || [ scripts/requi
   echo "setup: pip install -r scripts/requirements-dev.txt"
   .venv/bin/pip install -q --disable-pip-version-check -r scripts/requirements-dev.txt
   touch .venv/.installed
+fi
+if ! .venv/bin/python -c "import robosuite, mujoco, msgpack" >/dev/null 2>&1 || [ sim/requirements.txt -nt .venv/.installed-sim ]; then
+  echo "setup: pip install --no-deps -r sim/requirements.txt"
+  .venv/bin/pip install -q --disable-pip-version-check --no-deps -r sim/requirements.txt
+  touch .venv/.installed-sim
 fi
 echo "setup: ok ($(.venv/bin/python -c 'import h5py; print("h5py", h5py.__version__, "HDF5", h5py.version.hdf5_version)'))"

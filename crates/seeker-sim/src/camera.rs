@@ -144,7 +144,7 @@ mod tests {
             (b.x_min, b.y_min, b.x_max, b.y_max),
             (40.0, 30.0, 60.0, 50.0)
         );
-        let (b, vis) = c.box_of(&[[0.4, 0.0, 0.0], [0.7, 0.1, 0.0]]);
+        let (b, vis) = c.box_of(&[[0.6, 0.0, 0.0], [0.7, 0.1, 0.0]]);
         assert!(!vis, "entirely right of the image: {b:?}");
         let (b, vis) = c.box_of(&[[0.45, 0.0, 0.0], [0.6, 0.1, 0.0]]);
         assert!(vis && b.x_max == 100.0 && b.x_min == 95.0);

@@ -1,0 +1,148 @@
+//! With the real simulator (robosuite + MuJoCo, set up by scripts/setup.sh): collect a few
+//! small demonstrations and check the ground truth written with them.
+
+use seeker_data::Dataset;
+use seeker_sim::camera::Camera;
+use seeker_sim::collect::{collect, CollectConfig};
+use seeker_sim::{ServerConfig, Stage, Task};
+
+fn server() -> ServerConfig {
+    let c = ServerConfig::default();
+    assert!(
+        c.python.exists(),
+        "no Python with robosuite at {}: run scripts/setup.sh or set SEEKER_PYTHON",
+        c.python.display()
+    );
+    c
+}
+
+fn rows(ds: &Dataset, demo: usize, key: &str) -> Vec<f32> {
+    ds.array(demo, key).unwrap().read_all_f32().unwrap()
+}
+
+/// Collects and checks one task's demos.
+fn check_task(task: Task, episodes: usize, dir: &std::path::Path) {
+    let out = dir.join(format!("{}.hdf5", task.name()));
+    let mut config = CollectConfig::new(task, episodes, out.clone());
+    config.image_size = 64;
+    let report = collect(&config, &server(), &()).unwrap();
+    assert_eq!(report.demos, episodes);
+    assert!(
+        !dir.join(format!("{}.hdf5.parts", task.name())).exists(),
+        "parts merged and removed"
+    );
+
+    let ds = Dataset::open(&out).unwrap();
+    assert_eq!(ds.demos().len(), episodes);
+    assert_eq!(ds.env_name(), Some(task.name()));
+    for demo in 0..episodes {
+        let t = ds.demos()[demo].len;
+        let img = ds.array(demo, "obs/agentview_image").unwrap();
+        assert_eq!(img.shape(), &[t, 64, 64, 3]);
+        let pixels = img.read_rows::<u8>(0, 1).unwrap();
+        assert!(
+            pixels.iter().any(|&p| p != pixels[0]),
+            "a rendered picture, not a flat one"
+        );
+
+        // Stages start at reach and change as the expert goes.
+        let stage = rows(&ds, demo, "obs/stage");
+        assert_eq!(stage[0], Stage::Reach as i64 as f32);
+        assert!(
+            stage.windows(2).filter(|w| w[0] != w[1]).count() >= 2,
+            "{stage:?}"
+        );
+        assert!(stage.contains(&(Stage::Carry as i64 as f32)));
+
+        let name = task.picked();
+        let boxes = rows(&ds, demo, &format!("obs/agentview_bbox_{name}"));
+        let visible = rows(&ds, demo, &format!("obs/agentview_bbox_{name}_visible"));
+        let pos = rows(&ds, demo, &format!("obs/{name}_pos"));
+        let k = rows(&ds, demo, "obs/agentview_intrinsics");
+        let w = rows(&ds, demo, "obs/agentview_world_from_camera");
+        let oracle = rows(&ds, demo, "obs/oracle_bbox_agentview");
+        for i in 0..t {
+            let b = &boxes[i * 4..i * 4 + 4];
+            assert!(
+                b[0] >= 0.0 && b[1] >= 0.0 && b[2] <= 64.0 && b[3] <= 64.0,
+                "inside the image: {b:?}"
+            );
+            assert!(b[0] <= b[2] && b[1] <= b[3]);
+            assert_eq!(visible[i], 1.0, "the picked object is in view of agentview");
+            // The object's box holds its projected centre.
+            let cam = Camera {
+                k: std::array::from_fn(|j| k[i * 9 + j] as f64),
+                world_from_camera: std::array::from_fn(|j| w[i * 16 + j] as f64),
+                width: 64,
+                height: 64,
+            };
+            let [u, v] = cam
+                .project([
+                    pos[i * 3] as f64,
+                    pos[i * 3 + 1] as f64,
+                    pos[i * 3 + 2] as f64,
+                ])
+                .unwrap();
+            assert!(
+                u >= b[0] as f64 && u <= b[2] as f64 && v >= b[1] as f64 && v <= b[3] as f64,
+                "frame {i}: ({u}, {v}) outside {b:?}"
+            );
+            // The oracle holds the picked object's box at every stage.
+            let o = &oracle[i * 4..i * 4 + 4];
+            assert!(
+                o[0] <= b[0] + 1e-3
+                    && o[1] <= b[1] + 1e-3
+                    && o[2] >= b[2] - 1e-3
+                    && o[3] >= b[3] - 1e-3
+            );
+        }
+        // For a task with a target, the oracle grows to include the target once carrying.
+        if let Some(target) = task.target() {
+            let tb = rows(&ds, demo, &format!("obs/agentview_bbox_{target}"));
+            let i = stage
+                .iter()
+                .rposition(|&s| s == Stage::Carry as i64 as f32)
+                .unwrap();
+            let o = &oracle[i * 4..i * 4 + 4];
+            assert!(
+                o[0] <= tb[i * 4] + 1e-3 && o[2] >= tb[i * 4 + 2] - 1e-3,
+                "carry oracle holds the target"
+            );
+        }
+    }
+}
+
+#[test]
+fn collects_lift_and_stack_with_ground_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    check_task(Task::Lift, 2, dir.path());
+    check_task(Task::Stack, 1, dir.path());
+}
+
+#[test]
+fn a_rerun_only_adds_the_missing_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lift.hdf5");
+    let mut config = CollectConfig::new(Task::Lift, 1, out.clone());
+    config.image_size = 32;
+    config.cameras = vec!["agentview".into()];
+    let first = collect(&config, &server(), &()).unwrap();
+    assert_eq!((first.demos, first.already_there), (1, 0));
+    let before = Dataset::open(&out)
+        .unwrap()
+        .array(0, "actions")
+        .unwrap()
+        .read_all_f32()
+        .unwrap();
+    config.episodes = 2;
+    let second = collect(&config, &server(), &()).unwrap();
+    assert_eq!((second.demos, second.already_there), (2, 1));
+    let ds = Dataset::open(&out).unwrap();
+    assert_eq!(ds.demos().len(), 2);
+    assert_eq!(
+        ds.array(0, "actions").unwrap().read_all_f32().unwrap(),
+        before,
+        "the first demo is kept as it was"
+    );
+    assert_ne!(ds.demo_int_attr(0, "seed"), ds.demo_int_attr(1, "seed"));
+}
