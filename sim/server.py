@@ -115,9 +115,25 @@ def body_points(sim, body_id):
     return pts
 
 
+def fault_injection(steps):
+    """For the fault tests only: SEEKER_SIM_FAULT=crash|hang:<steps>:<flag file> makes the first
+    server that reaches <steps> steps crash (or hang) once; the flag file marks it done."""
+    spec = os.environ.get("SEEKER_SIM_FAULT")
+    if not spec:
+        return
+    kind, at, flag = spec.split(":", 2)
+    if steps == int(at) and not os.path.exists(flag):
+        open(flag, "w").close()
+        if kind == "crash":
+            os._exit(3)
+        import time
+        time.sleep(3600)
+
+
 class Server:
     def __init__(self):
         self.env = None
+        self.steps = 0
 
     def make(self, req):
         import robosuite as suite
@@ -229,6 +245,8 @@ class Server:
             action = np.asarray(req["action"], dtype=np.float64)
             if action.shape != (self.env.action_dim,) or not np.all(np.isfinite(action)):
                 raise ValueError(f"action must be {self.env.action_dim} finite numbers, got shape {action.shape}")
+            self.steps += 1
+            fault_injection(self.steps)
             _, reward, _, _ = self.env.step(action)
             out = self.observation(bool(req.get("render", False)))
             out["reward"] = float(reward)

@@ -8,13 +8,49 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_sim::collect::{collect, CollectConfig, Progress};
-use seeker_sim::{ServerConfig, Task};
+use seeker_sim::eval::{evaluate, EvalConfig};
+use seeker_sim::{Expert, Policy, ServerConfig, Task};
 
 #[derive(Subcommand, Debug)]
 pub enum SimCommand {
     /// Collect successful scripted-expert demonstrations into a robomimic file, with the
     /// ground-truth object boxes, stage labels and the stage-aware oracle ROI.
     Collect(CollectArgs),
+    /// Closed-loop rollouts of a policy; reports the success rate per seed group and mean ± std.
+    Eval(EvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Lift, Stack, PickPlaceCan or NutAssemblySquare.
+    #[arg(long)]
+    pub task: String,
+    /// The policy: `expert` (the scripted expert; learned policies plug in later).
+    #[arg(long, default_value = "expert")]
+    pub policy: String,
+    /// Episodes per seed group.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// First seed; group g uses seeds seed + 1000 g + i.
+    #[arg(long, default_value_t = 100_000)]
+    pub seed: u64,
+    /// Seed groups to report mean ± std over (the paper uses 3).
+    #[arg(long, default_value_t = 1)]
+    pub seeds: usize,
+    /// Parallel simulator processes.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Write one animated GIF of the agentview per episode into this folder.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// Image size for videos.
+    #[arg(long, default_value_t = 240)]
+    pub image_size: u32,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -83,6 +119,7 @@ impl Progress for Bar {
 pub fn run(cmd: SimCommand) -> Result<ExitCode> {
     match cmd {
         SimCommand::Collect(args) => collect_cmd(args),
+        SimCommand::Eval(args) => eval_cmd(args),
     }
 }
 
@@ -117,6 +154,57 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
             report.seconds,
             report.demos_per_hour,
             report.bytes_per_demo / 1e6
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
+    let task = Task::parse(&args.task)?;
+    if args.policy != "expert" {
+        anyhow::bail!("--policy {}: only `expert` exists so far", args.policy);
+    }
+    let mut config = EvalConfig::new(task, args.episodes);
+    config.seed = args.seed;
+    config.seed_groups = args.seeds;
+    config.workers = args.workers;
+    config.video_dir = args.video.clone();
+    config.image_size = args.image_size;
+    let total = (args.episodes * args.seeds) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "  {prefix} {bar:30} {pos}/{len} episodes [{elapsed_precise}]",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(task.name());
+    let make = move || -> Box<dyn Policy> { Box::new(Expert::new(task, 0)) };
+    let report = evaluate(&config, &args.server.config(), &args.policy, &make, &|n| {
+        bar.set_position(n as u64)
+    })
+    .with_context(|| format!("evaluating {} on {}", args.policy, task.name()))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for g in &report.groups {
+            println!(
+                "  group {}: {}/{} = {:.1} %",
+                g.group,
+                g.successes,
+                g.episodes,
+                100.0 * g.success_rate
+            );
+        }
+        println!(
+            "{} with {}: success {:.1} ± {:.1} % over {} seed group(s) of {} episodes ({} retried after server faults)",
+            report.task,
+            report.policy,
+            100.0 * report.mean,
+            100.0 * report.std,
+            report.groups.len(),
+            args.episodes,
+            report.retries
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -29,6 +29,8 @@ pub struct ServerConfig {
     pub make_timeout: Duration,
     /// `MUJOCO_GL` for the child: `egl` or `osmesa`.
     pub mujoco_gl: String,
+    /// More environment variables for the child (the fault tests use this).
+    pub extra_env: Vec<(String, String)>,
 }
 
 impl Default for ServerConfig {
@@ -55,6 +57,7 @@ impl Default for ServerConfig {
             timeout: Duration::from_secs(60),
             make_timeout: Duration::from_secs(300),
             mujoco_gl: std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
+            extra_env: Vec::new(),
         }
     }
 }
@@ -87,6 +90,7 @@ impl SimClient {
             .env("MUJOCO_GL", &config.mujoco_gl)
             .env("PYOPENGL_PLATFORM", &config.mujoco_gl)
             .env("PYTHONUNBUFFERED", "1")
+            .envs(config.extra_env.iter().map(|(k, v)| (k, v)))
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

@@ -6,6 +6,7 @@ pub mod camera;
 pub mod client;
 pub mod collect;
 pub mod error;
+pub mod eval;
 pub mod expert;
 pub mod protocol;
 pub mod rollout;

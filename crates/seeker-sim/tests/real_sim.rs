@@ -146,3 +146,48 @@ fn a_rerun_only_adds_the_missing_episodes() {
     );
     assert_ne!(ds.demo_int_attr(0, "seed"), ds.demo_int_attr(1, "seed"));
 }
+
+/// A server that crashes, and one that hangs, mid-episode: restarted, the episode retried and
+/// counted, and the dataset still complete.
+#[test]
+fn server_faults_are_survived_and_counted() {
+    for kind in ["crash", "hang"] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("lift.hdf5");
+        let flag = dir.path().join("fault-done");
+        let mut server = server();
+        server.extra_env = vec![(
+            "SEEKER_SIM_FAULT".into(),
+            format!("{kind}:10:{}", flag.display()),
+        )];
+        server.timeout = std::time::Duration::from_secs(3);
+        let mut config = CollectConfig::new(Task::Lift, 1, out.clone());
+        config.image_size = 32;
+        config.cameras = vec!["agentview".into()];
+        let report = collect(&config, &server, &()).unwrap();
+        assert!(flag.exists(), "{kind}: the fault happened");
+        assert_eq!(report.retries, 1, "{kind}");
+        assert_eq!(report.demos, 1, "{kind}");
+        assert_eq!(Dataset::open(&out).unwrap().demos().len(), 1);
+    }
+}
+
+#[test]
+fn evaluating_the_expert_reports_its_successes() {
+    use seeker_sim::eval::{evaluate, EvalConfig};
+    use seeker_sim::{Expert, Policy};
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = EvalConfig::new(Task::Lift, 2);
+    config.image_size = 32;
+    config.video_dir = Some(dir.path().to_path_buf());
+    let make = || -> Box<dyn Policy> { Box::new(Expert::new(Task::Lift, 0)) };
+    let report = evaluate(&config, &server(), "expert", &make, &|_| {}).unwrap();
+    assert_eq!(report.groups[0].successes, 2);
+    assert_eq!((report.mean, report.std), (1.0, 0.0));
+    assert_eq!(report.episodes.len(), 2);
+    // One GIF per episode, each a real GIF.
+    for e in &report.episodes {
+        let gif = std::fs::read(dir.path().join(format!("Lift_seed{}.gif", e.seed))).unwrap();
+        assert_eq!(&gif[..6], b"GIF89a");
+    }
+}

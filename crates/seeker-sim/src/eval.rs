@@ -1,0 +1,294 @@
+//! Closed-loop evaluation: a policy against the simulator, success counted per seed group.
+//!
+//! Episodes `seed_base + g * 1000 + i` for group `g` and episode `i`; the success rate of
+//! each group is reported, and their mean ± (population) standard deviation, as the
+//! paper reports "mean over 3 seeds". A server that crashes or hangs is restarted and the
+//! episode run again; such retries are counted.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use crate::client::{ServerConfig, SimClient};
+use crate::error::{Result, SimError};
+use crate::expert::Policy;
+use crate::rollout::{rollout, Episode};
+use crate::task::Task;
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub task: Task,
+    /// Episodes per seed group.
+    pub episodes: usize,
+    /// Seed groups (the paper: 3).
+    pub seed_groups: usize,
+    pub seed: u64,
+    pub workers: usize,
+    /// Write an animated GIF of the agentview per episode here.
+    pub video_dir: Option<PathBuf>,
+    pub image_size: u32,
+    pub max_retries: usize,
+}
+
+impl EvalConfig {
+    pub fn new(task: Task, episodes: usize) -> Self {
+        EvalConfig {
+            task,
+            episodes,
+            seed_groups: 1,
+            seed: 0,
+            workers: 1,
+            video_dir: None,
+            image_size: 240,
+            max_retries: 3,
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EpisodeSummary {
+    pub group: usize,
+    pub seed: u64,
+    pub success: bool,
+    pub steps: usize,
+    pub retries: usize,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct GroupResult {
+    pub group: usize,
+    pub successes: usize,
+    pub episodes: usize,
+    pub success_rate: f64,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EvalReport {
+    pub task: String,
+    pub policy: String,
+    pub groups: Vec<GroupResult>,
+    /// Mean success rate over the groups, in [0, 1].
+    pub mean: f64,
+    /// Population standard deviation over the groups.
+    pub std: f64,
+    pub retries: usize,
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+/// Runs every episode; `make_policy` builds one policy per worker.
+pub fn evaluate(
+    config: &EvalConfig,
+    server: &ServerConfig,
+    policy_name: &str,
+    make_policy: &(dyn Fn() -> Box<dyn Policy> + Sync),
+    on_episode: &(dyn Fn(usize) + Sync),
+) -> Result<EvalReport> {
+    if config.episodes == 0 || config.seed_groups == 0 || config.workers == 0 {
+        return Err(SimError::Invalid(
+            "episodes, seed groups and workers must be at least 1".into(),
+        ));
+    }
+    if let Some(dir) = &config.video_dir {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| SimError::Invalid(format!("{}: {e}", dir.display())))?;
+    }
+    let jobs: Vec<(usize, u64)> = (0..config.seed_groups)
+        .flat_map(|g| {
+            (0..config.episodes).map(move |i| (g, config.seed + g as u64 * 1000 + i as u64))
+        })
+        .collect();
+    let next = AtomicUsize::new(0);
+    let results = Mutex::new(Vec::new());
+    let render = config.video_dir.is_some();
+    let worker = || -> Result<()> {
+        let mut client: Option<SimClient> = None;
+        let mut policy = make_policy();
+        loop {
+            let j = next.fetch_add(1, Ordering::SeqCst);
+            let Some(&(group, seed)) = jobs.get(j) else {
+                break;
+            };
+            let mut retries = 0;
+            let episode = loop {
+                seeker_data::atomic::check_interrupt()?;
+                if client.is_none() {
+                    let mut c = SimClient::spawn(server)?;
+                    let cams = vec!["agentview".to_string()];
+                    c.make(
+                        config.task.name(),
+                        Some(seed),
+                        &cams,
+                        config.image_size,
+                        false,
+                        render,
+                    )?;
+                    client = Some(c);
+                }
+                let Some(c) = client.as_mut() else { continue };
+                match rollout(c, policy.as_mut(), config.task, seed, render) {
+                    Ok(ep) => break ep,
+                    Err(e) if e.is_server_fault() && retries < config.max_retries => {
+                        retries += 1;
+                        client = None;
+                    }
+                    Err(e) => return Err(e),
+                }
+            };
+            if let Some(dir) = &config.video_dir {
+                write_gif(
+                    &dir.join(format!("{}_seed{seed}.gif", config.task.name())),
+                    &episode,
+                )?;
+            }
+            let summary = EpisodeSummary {
+                group,
+                seed,
+                success: episode.success,
+                steps: episode.steps.len(),
+                retries,
+            };
+            let n = {
+                let mut r = results
+                    .lock()
+                    .map_err(|_| SimError::Invalid("lock poisoned".into()))?;
+                r.push(summary);
+                r.len()
+            };
+            on_episode(n);
+        }
+        if let Some(c) = client {
+            c.close();
+        }
+        Ok(())
+    };
+    let outcomes: Vec<Result<()>> = std::thread::scope(|s| {
+        let hs: Vec<_> = (0..config.workers).map(|_| s.spawn(&worker)).collect();
+        hs.into_iter()
+            .map(|h| {
+                h.join().unwrap_or_else(|_| {
+                    Err(SimError::Invalid("an evaluation worker panicked".into()))
+                })
+            })
+            .collect()
+    });
+    for o in outcomes {
+        o?;
+    }
+    let mut episodes = results
+        .into_inner()
+        .map_err(|_| SimError::Invalid("lock poisoned".into()))?;
+    episodes.sort_by_key(|e| (e.group, e.seed));
+    let groups: Vec<GroupResult> = (0..config.seed_groups)
+        .map(|g| {
+            let eps: Vec<_> = episodes.iter().filter(|e| e.group == g).collect();
+            let successes = eps.iter().filter(|e| e.success).count();
+            GroupResult {
+                group: g,
+                successes,
+                episodes: eps.len(),
+                success_rate: successes as f64 / eps.len().max(1) as f64,
+            }
+        })
+        .collect();
+    let (mean, std) = mean_std(&groups.iter().map(|g| g.success_rate).collect::<Vec<_>>());
+    Ok(EvalReport {
+        task: config.task.name().into(),
+        policy: policy_name.into(),
+        groups,
+        mean,
+        std,
+        retries: episodes.iter().map(|e| e.retries).sum(),
+        episodes,
+    })
+}
+
+/// Mean and population standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
+    (mean, var.sqrt())
+}
+
+/// An animated GIF of the agentview at 20 Hz with the policy's ROI box, if any, drawn in
+/// green. Written atomically.
+fn write_gif(path: &Path, episode: &Episode) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, Frame, RgbaImage};
+
+    let temp = seeker_data::atomic::TempPath::new(path)?;
+    let file = std::fs::File::create(temp.path()).map_err(SimError::Io)?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 20);
+    enc.set_repeat(Repeat::Infinite)
+        .map_err(|e| SimError::Invalid(format!("{}: {e}", path.display())))?;
+    for step in &episode.steps {
+        let Some(cam) = step.obs.cameras.get("agentview") else {
+            continue;
+        };
+        let (w, h) = (cam.width as u32, cam.height as u32);
+        let mut rgba = RgbaImage::new(w, h);
+        for (i, px) in rgba.pixels_mut().enumerate() {
+            let s = &cam.image[i * 3..i * 3 + 3];
+            *px = image::Rgba([s[0], s[1], s[2], 255]);
+        }
+        if let Some(b) = step.roi_box {
+            draw_box(&mut rgba, b, [0, 255, 0, 255]);
+        }
+        let frame = Frame::from_parts(rgba, 0, 0, Delay::from_numer_denom_ms(50, 1));
+        enc.encode_frame(frame)
+            .map_err(|e| SimError::Invalid(format!("{}: {e}", path.display())))?;
+    }
+    drop(enc);
+    temp.commit()?;
+    Ok(())
+}
+
+/// Draws a 1-pixel rectangle outline (box in pixel coordinates, clipped).
+pub fn draw_box(img: &mut image::RgbaImage, b: [f32; 4], color: [u8; 4]) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let clampx = |x: f32| (x.round() as i64).clamp(0, w - 1);
+    let clampy = |y: f32| (y.round() as i64).clamp(0, h - 1);
+    let (x0, y0, x1, y1) = (
+        clampx(b[0]),
+        clampy(b[1]),
+        clampx(b[2] - 1.0),
+        clampy(b[3] - 1.0),
+    );
+    for x in x0..=x1 {
+        img.put_pixel(x as u32, y0 as u32, image::Rgba(color));
+        img.put_pixel(x as u32, y1 as u32, image::Rgba(color));
+    }
+    for y in y0..=y1 {
+        img.put_pixel(x0 as u32, y as u32, image::Rgba(color));
+        img.put_pixel(x1 as u32, y as u32, image::Rgba(color));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_std_over_groups() {
+        let (m, s) = mean_std(&[0.5, 0.7, 0.6]);
+        assert!((m - 0.6).abs() < 1e-12);
+        assert!((s - (0.02f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!(mean_std(&[]), (0.0, 0.0));
+    }
+
+    #[test]
+    fn boxes_are_drawn_inside_the_image() {
+        let mut img = image::RgbaImage::new(10, 8);
+        draw_box(&mut img, [2.0, 1.0, 6.0, 5.0], [0, 255, 0, 255]);
+        assert_eq!(img.get_pixel(2, 1).0, [0, 255, 0, 255]);
+        assert_eq!(img.get_pixel(5, 4).0, [0, 255, 0, 255]);
+        assert_eq!(img.get_pixel(3, 2).0, [0, 0, 0, 0], "outline only");
+        // A box past the edges is clipped, not a panic.
+        draw_box(&mut img, [-5.0, -5.0, 50.0, 50.0], [255, 0, 0, 255]);
+        assert_eq!(img.get_pixel(9, 7).0, [255, 0, 0, 255]);
+    }
+}
