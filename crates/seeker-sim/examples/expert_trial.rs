@@ -1,15 +1,17 @@
 //! Runs the scripted expert for a few seeds without rendering and prints what happened:
-//! `cargo run --release -p seeker-sim --example expert_trial -- Stack 10`.
+//! `cargo run --release -p seeker-sim --example expert_trial -- Stack 10 [first_seed]`
+//! (set TRACE=1 to print every fifth step).
 use seeker_sim::{rollout::rollout, Expert, ServerConfig, SimClient, Task};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let task = Task::parse(args.get(1).map(String::as_str).unwrap_or("Lift"))?;
     let n: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
+    let first: u64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(0);
     let mut client = SimClient::spawn(&ServerConfig::default())?;
     client.make(task.name(), Some(0), &[], 84, false, false)?;
     let mut ok = 0;
-    for seed in 0..n {
+    for seed in first..first + n {
         let mut expert = Expert::new(task, seed);
         let ep = rollout(&mut client, &mut expert, task, seed, false)?;
         let stages: Vec<_> = ep.steps.iter().filter_map(|s| s.stage).collect();

@@ -252,7 +252,21 @@ impl Expert {
                 // Steer the object itself (not the remembered grasp offset): it may slip.
                 let (dest, _) = self.place(obs)?.unwrap_or((eef, 0.0));
                 let obj = obs.object(self.task.picked())?.pos;
-                let z = self.carry_z.max(eef[2] + (dest[2] - obj[2]) + 0.05);
+                // Clear the target's top (the peg is taller than the lift) with the object.
+                let top = match self.task.target() {
+                    Some(t) => obs
+                        .object(t)?
+                        .points
+                        .iter()
+                        .map(|p| p[2])
+                        .fold(f64::MIN, f64::max),
+                    None => dest[2],
+                };
+                let clear = eef[2] + (top + 0.04 - obj[2]);
+                let z = self
+                    .carry_z
+                    .max(eef[2] + (dest[2] - obj[2]) + 0.05)
+                    .max(clear);
                 let t = [eef[0] + dest[0] - obj[0], eef[1] + dest[1] - obj[1], z];
                 let xy = ((dest[0] - obj[0]).powi(2) + (dest[1] - obj[1]).powi(2)).sqrt();
                 let rot = self.carry_rotation(obs)?;
