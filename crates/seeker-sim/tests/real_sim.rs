@@ -21,10 +21,11 @@ fn rows(ds: &Dataset, demo: usize, key: &str) -> Vec<f32> {
 }
 
 /// Collects and checks one task's demos.
-fn check_task(task: Task, episodes: usize, dir: &std::path::Path) {
+fn check_task(task: Task, episodes: usize, depth: bool, dir: &std::path::Path) {
     let out = dir.join(format!("{}.hdf5", task.name()));
     let mut config = CollectConfig::new(task, episodes, out.clone());
     config.image_size = 64;
+    config.depth = depth;
     let report = collect(&config, &server(), &()).unwrap();
     assert_eq!(report.demos, episodes);
     assert!(
@@ -115,8 +116,8 @@ fn check_task(task: Task, episodes: usize, dir: &std::path::Path) {
 #[test]
 fn collects_lift_and_stack_with_ground_truth() {
     let dir = tempfile::tempdir().unwrap();
-    check_task(Task::Lift, 2, dir.path());
-    check_task(Task::Stack, 1, dir.path());
+    check_task(Task::Lift, 2, false, dir.path());
+    check_task(Task::Stack, 1, true, dir.path());
 }
 
 #[test]
