@@ -8,6 +8,14 @@ use seeker_data::image::BoxPx;
 
 use crate::protocol::CameraFrame;
 
+/// The box of something not in view: empty, at the origin.
+pub const NO_BOX: BoxPx = BoxPx {
+    x_min: 0.0,
+    y_min: 0.0,
+    x_max: 0.0,
+    y_max: 0.0,
+};
+
 /// Calibration of one camera at one frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Camera {
@@ -72,15 +80,7 @@ impl Camera {
         }
         let (w, h) = (self.width as f64, self.height as f64);
         if !x0.is_finite() {
-            return (
-                BoxPx {
-                    x_min: 0.0,
-                    y_min: 0.0,
-                    x_max: 0.0,
-                    y_max: 0.0,
-                },
-                false,
-            );
+            return (NO_BOX, false);
         }
         let cx = |x: f64| x.clamp(0.0, w) as f32;
         let cy = |y: f64| y.clamp(0.0, h) as f32;

@@ -30,7 +30,7 @@ use std::time::Instant;
 use seeker_data::image::BoxPx;
 use seeker_data::{Dataset, DatasetWriter, WriteOptions};
 
-use crate::camera::{union, Camera};
+use crate::camera::{union, Camera, NO_BOX};
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
 use crate::expert::Expert;
@@ -119,9 +119,7 @@ fn seeds_in(path: &Path) -> Result<Vec<u64>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
-    let ds = Dataset::open(path)?;
-    let h5 = hdf5_seeds(&ds);
-    Ok(h5)
+    Ok(hdf5_seeds(&Dataset::open(path)?))
 }
 
 fn hdf5_seeds(ds: &Dataset) -> Vec<u64> {
@@ -480,15 +478,7 @@ fn write_part(
                     .objects
                     .get(name)
                     .map(|o| camera.box_of(&o.points))
-                    .unwrap_or((
-                        BoxPx {
-                            x_min: 0.0,
-                            y_min: 0.0,
-                            x_max: 0.0,
-                            y_max: 0.0,
-                        },
-                        false,
-                    ));
+                    .unwrap_or((NO_BOX, false));
                 boxes[k].extend_from_slice(&[b.x_min, b.y_min, b.x_max, b.y_max]);
                 visible[k].push(vis as u8);
                 per_obj.push(b);
