@@ -109,7 +109,7 @@ impl RunningMinMax {
 
     pub fn update(&mut self, data: &[f32]) -> Result<()> {
         let dim = self.min.len();
-        if dim == 0 || data.len() % dim != 0 {
+        if dim == 0 || !data.len().is_multiple_of(dim) {
             return Err(DataError::Invalid(format!(
                 "normalizer: {} values do not split into rows of {dim}",
                 data.len()

@@ -246,7 +246,7 @@ pub fn collect(
         Ok(())
     };
     let results: Vec<Result<()>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..config.workers).map(|_| s.spawn(&worker)).collect();
+        let handles: Vec<_> = (0..config.workers).map(|_| s.spawn(worker)).collect();
         handles
             .into_iter()
             .map(|h| {

@@ -163,7 +163,7 @@ pub fn evaluate(
         Ok(())
     };
     let outcomes: Vec<Result<()>> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..config.workers).map(|_| s.spawn(&worker)).collect();
+        let hs: Vec<_> = (0..config.workers).map(|_| s.spawn(worker)).collect();
         hs.into_iter()
             .map(|h| {
                 h.join().unwrap_or_else(|_| {
