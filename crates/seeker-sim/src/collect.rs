@@ -37,6 +37,7 @@ use crate::expert::Expert;
 use crate::protocol::{EnvInfo, Observation};
 use crate::rollout::{rollout, Episode};
 use crate::task::{Stage, Task};
+use crate::workers::{run_workers, Restarting};
 
 /// What to collect.
 #[derive(Clone, Debug)]
@@ -183,7 +184,21 @@ pub fn collect(
             .unwrap_or(true)
     };
     let worker = || -> Result<()> {
-        let mut client: Option<SimClient> = None;
+        let mut sim = Restarting::new(config.max_retries, || {
+            let mut c = SimClient::spawn(server)?;
+            let info = c.make(
+                config.task.name(),
+                Some(config.seed),
+                &config.cameras,
+                config.image_size,
+                config.depth,
+                true,
+            )?;
+            if let Ok(mut e) = env_info.lock() {
+                e.get_or_insert(info);
+            }
+            Ok(c)
+        });
         while !enough(&have) {
             seeker_data::atomic::check_interrupt()?;
             if attempts.load(Ordering::SeqCst) >= max_attempts {
@@ -199,34 +214,8 @@ pub fn collect(
                 continue;
             }
             attempts.fetch_add(1, Ordering::SeqCst);
-            let mut tries = 0;
-            let written = loop {
-                if client.is_none() {
-                    let mut c = SimClient::spawn(server)?;
-                    let info = c.make(
-                        config.task.name(),
-                        Some(seed),
-                        &config.cameras,
-                        config.image_size,
-                        config.depth,
-                        true,
-                    )?;
-                    if let Ok(mut e) = env_info.lock() {
-                        e.get_or_insert(info);
-                    }
-                    client = Some(c);
-                }
-                let Some(c) = client.as_mut() else { continue };
-                match collect_one(c, config, seed, &parts, &env_info) {
-                    Ok(w) => break w,
-                    Err(e) if e.is_server_fault() && tries < config.max_retries => {
-                        tries += 1;
-                        retries.fetch_add(1, Ordering::SeqCst);
-                        client = None;
-                    }
-                    Err(e) => return Err(e),
-                }
-            };
+            let (written, tries) = sim.run(|c| collect_one(c, config, seed, &parts, &env_info))?;
+            retries.fetch_add(tries, Ordering::SeqCst);
             if written {
                 let n = {
                     let mut h = have
@@ -240,25 +229,10 @@ pub fn collect(
                 failures.fetch_add(1, Ordering::SeqCst);
             }
         }
-        if let Some(c) = client {
-            c.close();
-        }
+        sim.close();
         Ok(())
     };
-    let results: Vec<Result<()>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..config.workers).map(|_| s.spawn(worker)).collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err(SimError::Invalid("a collection worker panicked".into()))
-                })
-            })
-            .collect()
-    });
-    for r in results {
-        r?;
-    }
+    run_workers(config.workers, "collection", worker)?;
 
     // Merge: the first `episodes` seeds, existing file's demos first, then the parts.
     let mut seeds = have

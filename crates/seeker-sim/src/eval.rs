@@ -14,6 +14,7 @@ use crate::error::{Result, SimError};
 use crate::expert::Policy;
 use crate::rollout::{rollout, Episode};
 use crate::task::Task;
+use crate::workers::{run_workers, Restarting};
 
 /// What to evaluate.
 #[derive(Clone, Debug)]
@@ -102,39 +103,27 @@ pub fn evaluate(
     let results = Mutex::new(Vec::new());
     let render = config.video_dir.is_some();
     let worker = || -> Result<()> {
-        let mut client: Option<SimClient> = None;
+        let mut sim = Restarting::new(config.max_retries, || {
+            let mut c = SimClient::spawn(server)?;
+            let cams = vec!["agentview".to_string()];
+            c.make(
+                config.task.name(),
+                Some(config.seed),
+                &cams,
+                config.image_size,
+                false,
+                render,
+            )?;
+            Ok(c)
+        });
         let mut policy = make_policy();
         loop {
             let j = next.fetch_add(1, Ordering::SeqCst);
             let Some(&(group, seed)) = jobs.get(j) else {
                 break;
             };
-            let mut retries = 0;
-            let episode = loop {
-                seeker_data::atomic::check_interrupt()?;
-                if client.is_none() {
-                    let mut c = SimClient::spawn(server)?;
-                    let cams = vec!["agentview".to_string()];
-                    c.make(
-                        config.task.name(),
-                        Some(seed),
-                        &cams,
-                        config.image_size,
-                        false,
-                        render,
-                    )?;
-                    client = Some(c);
-                }
-                let Some(c) = client.as_mut() else { continue };
-                match rollout(c, policy.as_mut(), config.task, seed, render) {
-                    Ok(ep) => break ep,
-                    Err(e) if e.is_server_fault() && retries < config.max_retries => {
-                        retries += 1;
-                        client = None;
-                    }
-                    Err(e) => return Err(e),
-                }
-            };
+            let (episode, retries) =
+                sim.run(|c| rollout(c, policy.as_mut(), config.task, seed, render))?;
             if let Some(dir) = &config.video_dir {
                 write_gif(
                     &dir.join(format!("{}_seed{seed}.gif", config.task.name())),
@@ -157,24 +146,10 @@ pub fn evaluate(
             };
             on_episode(n);
         }
-        if let Some(c) = client {
-            c.close();
-        }
+        sim.close();
         Ok(())
     };
-    let outcomes: Vec<Result<()>> = std::thread::scope(|s| {
-        let hs: Vec<_> = (0..config.workers).map(|_| s.spawn(worker)).collect();
-        hs.into_iter()
-            .map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err(SimError::Invalid("an evaluation worker panicked".into()))
-                })
-            })
-            .collect()
-    });
-    for o in outcomes {
-        o?;
-    }
+    run_workers(config.workers, "evaluation", worker)?;
     let mut episodes = results
         .into_inner()
         .map_err(|_| SimError::Invalid("lock poisoned".into()))?;

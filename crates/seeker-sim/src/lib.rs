@@ -11,6 +11,7 @@ pub mod expert;
 pub mod protocol;
 pub mod rollout;
 pub mod task;
+mod workers;
 
 pub use client::{ServerConfig, SimClient};
 pub use error::{Result, SimError};
