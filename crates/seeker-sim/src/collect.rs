@@ -120,7 +120,17 @@ fn seeds_in(path: &Path) -> Result<Vec<u64>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
-    Ok(hdf5_seeds(&Dataset::open(path)?))
+    let ds = Dataset::open(path)?;
+    let seeds = hdf5_seeds(&ds);
+    if seeds.len() != ds.demos().len() {
+        // Not ours: merging would replace someone's dataset with our episodes.
+        return Err(SimError::Invalid(format!(
+            "{}: exists and was not written by `seeker sim collect` (its demos have no `seed` \
+             attribute); choose another --out",
+            path.display()
+        )));
+    }
+    Ok(seeds)
 }
 
 fn hdf5_seeds(ds: &Dataset) -> Vec<u64> {

@@ -192,3 +192,29 @@ fn evaluating_the_expert_reports_its_successes() {
         assert_eq!(&gif[..6], b"GIF89a");
     }
 }
+
+#[test]
+fn an_existing_dataset_that_is_not_ours_is_never_replaced() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("theirs.hdf5");
+    let mut w = seeker_data::DatasetWriter::create(
+        &out,
+        &serde_json::json!({"env_name": "Lift"}),
+        Default::default(),
+    )
+    .unwrap();
+    let mut d = w.demo().unwrap();
+    d.write("actions", &[2, 7], &[0.0f64; 14]).unwrap();
+    d.write("obs/robot0_eef_pos", &[2, 3], &[0.0f64; 6])
+        .unwrap();
+    d.finish().unwrap();
+    w.finish().unwrap();
+    let before = std::fs::read(&out).unwrap();
+    let config = CollectConfig::new(Task::Lift, 1, out.clone());
+    let err = collect(&config, &server(), &()).unwrap_err().to_string();
+    assert!(
+        err.contains("was not written by `seeker sim collect`"),
+        "{err}"
+    );
+    assert!(std::fs::read(&out).unwrap() == before, "untouched");
+}
