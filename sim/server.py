@@ -27,6 +27,12 @@ import traceback
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+# The protocol owns the process's original stdout; file descriptor 1 then points at stderr,
+# so that anything C code prints there (MuJoCo's "WARNING: ..." lines go to fd 1 directly)
+# can never land in the frame stream.
+PROTOCOL_OUT = os.fdopen(os.dup(1), "wb")
+os.dup2(2, 1)
+
 import msgpack  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -163,7 +169,7 @@ class Server:
             reward_shaping=False,
         )
         if req.get("seed") is not None:
-            np.random.seed(int(req["seed"]))
+            np.random.seed(int(req["seed"]) % 2**32)
         self.env = suite.make(TASKS[task], **kwargs)
         self.render_ok = render
         self.env.reset()
@@ -233,12 +239,15 @@ class Server:
         if cmd == "make":
             return self.make(req)
         if cmd in ("ping", "close"):
+            if os.environ.get("SEEKER_SIM_NOISE"):
+                # For the tests: write to fd 1 the way C code does.
+                os.write(1, b"WARNING: Nan, Inf or huge value in QACC\n")
             return {}
         if self.env is None:
             raise ValueError(f"'{cmd}' before 'make'")
         if cmd == "reset":
             if req.get("seed") is not None:
-                np.random.seed(int(req["seed"]))
+                np.random.seed(int(req["seed"]) % 2**32)
             self.env.reset()
             return self.observation(bool(req.get("render", False)))
         if cmd == "step":
@@ -282,8 +291,8 @@ def write_msg(stream, obj):
 
 
 def main():
-    inp, out = sys.stdin.buffer, sys.stdout.buffer
-    # Anything robosuite prints goes to stderr, never into the protocol stream.
+    inp, out = sys.stdin.buffer, PROTOCOL_OUT
+    # Python-level prints follow fd 1 to stderr as well.
     sys.stdout = sys.stderr
     server = Server()
     while True:

@@ -23,7 +23,7 @@
 //!   object's box alone for Lift, which has no target).
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -156,6 +156,23 @@ pub fn collect(
     std::fs::create_dir_all(&parts)
         .map_err(|e| SimError::Invalid(format!("{}: {e}", parts.display())))?;
     let existing = seeds_in(&config.out)?;
+    if !existing.is_empty() {
+        let ds = Dataset::open(&config.out)?;
+        let found = ds
+            .env_args()
+            .and_then(|e| e.get("seeker"))
+            .cloned()
+            .unwrap_or_default();
+        check_manifest(config, &config.out, &found)?;
+    }
+    let manifest_path = parts.join("manifest.json");
+    if manifest_path.exists() {
+        let text = std::fs::read_to_string(&manifest_path).map_err(SimError::Io)?;
+        let found: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        check_manifest(config, &parts, &found)?;
+    } else {
+        seeker_data::atomic::write_bytes(&manifest_path, manifest(config).to_string().as_bytes())?;
+    }
     let mut have: Vec<u64> = existing.clone();
     for entry in std::fs::read_dir(&parts)
         .map_err(|e| SimError::Invalid(format!("{}: {e}", parts.display())))?
@@ -193,7 +210,7 @@ pub fn collect(
             .map(|h| h.len() >= config.episodes)
             .unwrap_or(true)
     };
-    let worker = || -> Result<()> {
+    let worker = |abort: &AtomicBool| -> Result<()> {
         let mut sim = Restarting::new(config.max_retries, || {
             let mut c = SimClient::spawn(server)?;
             let info = c.make(
@@ -209,7 +226,7 @@ pub fn collect(
             }
             Ok(c)
         });
-        while !enough(&have) {
+        while !enough(&have) && !abort.load(Ordering::SeqCst) {
             seeker_data::atomic::check_interrupt()?;
             if attempts.load(Ordering::SeqCst) >= max_attempts {
                 return Err(SimError::Invalid(format!(
@@ -244,21 +261,39 @@ pub fn collect(
     };
     run_workers(config.workers, "collection", worker)?;
 
-    // Merge: the first `episodes` seeds, existing file's demos first, then the parts.
-    let mut seeds = have
+    // Existing demos stay where they are (sidecars and added keys refer to them by name);
+    // the missing ones are appended from the parts, in seed order.
+    let have = have
         .into_inner()
         .map_err(|_| SimError::Invalid("lock poisoned".into()))?;
-    seeds.sort_unstable();
-    seeds.truncate(config.episodes);
+    let mut new_seeds: Vec<u64> = have.into_iter().filter(|s| !existing.contains(s)).collect();
+    new_seeds.sort_unstable();
+    new_seeds.truncate(config.episodes.saturating_sub(existing.len()));
     let env_info = env_info.into_inner().ok().flatten();
-    merge(config, &parts, &existing, &seeds, env_info.as_ref())?;
+    if !new_seeds.is_empty() {
+        merge(config, &parts, &existing, &new_seeds, env_info.as_ref())?;
+    }
+    for seed in &new_seeds {
+        let _ = std::fs::remove_file(part_path(&parts, *seed));
+    }
+    // The folder goes once no unmerged episode is left in it.
+    let leftovers = std::fs::read_dir(&parts)
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .filter(|e| e.file_name() != "manifest.json")
+                .count()
+        })
+        .unwrap_or(0);
+    if leftovers == 0 {
+        let _ = std::fs::remove_dir_all(&parts);
+    }
+    let total = existing.len() + new_seeds.len();
     let bytes = std::fs::metadata(&config.out).map(|m| m.len()).unwrap_or(0);
-    let _ = std::fs::remove_dir_all(&parts);
     let seconds = start.elapsed().as_secs_f64();
-    let new = seeds.len().saturating_sub(already.min(seeds.len()));
+    let new = total.saturating_sub(already.min(total));
     Ok(CollectReport {
         task: config.task.name().into(),
-        demos: seeds.len(),
+        demos: total,
         attempts: attempts.into_inner(),
         failures: failures.into_inner(),
         retries: retries.into_inner(),
@@ -270,7 +305,7 @@ pub fn collect(
             0.0
         },
         bytes,
-        bytes_per_demo: bytes as f64 / seeds.len().max(1) as f64,
+        bytes_per_demo: bytes as f64 / total.max(1) as f64,
         out: config.out.display().to_string(),
     })
 }
@@ -304,16 +339,41 @@ fn collect_one(
     Ok(true)
 }
 
+/// What every episode of one output must share; stored in `env_args["seeker"]` and in the
+/// parts folder, and checked before a run resumes.
+fn manifest(config: &CollectConfig) -> serde_json::Value {
+    serde_json::json!({
+        "task": config.task.name(),
+        "description": config.task.description(),
+        "collector": "scripted expert",
+        "image_size": config.image_size,
+        "cameras": config.cameras,
+        "depth": config.depth,
+    })
+}
+
+/// Refuses to mix episodes collected with other settings.
+fn check_manifest(config: &CollectConfig, what: &Path, found: &serde_json::Value) -> Result<()> {
+    let want = manifest(config);
+    for key in ["task", "image_size", "cameras", "depth"] {
+        if found.get(key) != want.get(key) {
+            return Err(SimError::Invalid(format!(
+                "{}: was collected with {key} = {}, this run asks for {}; use another --out",
+                what.display(),
+                found.get(key).unwrap_or(&serde_json::Value::Null),
+                want[key]
+            )));
+        }
+    }
+    Ok(())
+}
+
 fn env_args(config: &CollectConfig, info: Option<&EnvInfo>) -> serde_json::Value {
     serde_json::json!({
         "env_name": info.map(|i| i.env_name.clone()).unwrap_or_else(|| config.task.name().into()),
         "type": 1,
         "env_kwargs": info.map(|i| i.env_kwargs.clone()).unwrap_or(serde_json::Value::Null),
-        "seeker": {
-            "task": config.task.name(),
-            "description": config.task.description(),
-            "collector": "scripted expert",
-        },
+        "seeker": manifest(config),
     })
 }
 
@@ -477,7 +537,9 @@ fn write_part(
                     }
                 } else {
                     let held = per_obj[picked as usize];
-                    if stages[i].looks_at_object_only() || target < 0 {
+                    // An out-of-view target adds nothing (its empty box sits at a border).
+                    let target_seen = target >= 0 && visible[target as usize][i] == 1;
+                    if stages[i].looks_at_object_only() || !target_seen {
                         held
                     } else {
                         union(&held, &per_obj[target as usize])
@@ -512,7 +574,7 @@ fn merge(
     config: &CollectConfig,
     parts: &Path,
     existing: &[u64],
-    seeds: &[u64],
+    new_seeds: &[u64],
     info: Option<&EnvInfo>,
 ) -> Result<()> {
     let old = if existing.is_empty() {
@@ -520,16 +582,21 @@ fn merge(
     } else {
         Some(Dataset::open(&config.out)?)
     };
-    let old_index: Vec<u64> = old.as_ref().map(hdf5_seeds).unwrap_or_default();
     let env = old
         .as_ref()
         .and_then(|d| d.env_args().cloned())
         .unwrap_or_else(|| env_args(config, info));
     let mut w = DatasetWriter::create(&config.out, &env, WriteOptions::default())?;
-    for &seed in seeds {
+    // (demo index in the existing file, or None for a part; seed): existing demos in their
+    // order, then the parts (each opened only while it is copied).
+    let sources = (0..existing.len())
+        .map(Some)
+        .zip(existing.iter().copied())
+        .chain(new_seeds.iter().map(|&s| (None, s)));
+    for (index, seed) in sources {
         seeker_data::atomic::check_interrupt()?;
-        let (src, demo) = match (old.as_ref(), old_index.iter().position(|&s| s == seed)) {
-            (Some(d), Some(i)) => (d.clone(), i),
+        let (src, demo) = match (index, &old) {
+            (Some(i), Some(old)) => (old.clone(), i),
             _ => (Dataset::open(part_path(parts, seed))?, 0),
         };
         let mut d = w.demo()?;
@@ -539,6 +606,12 @@ fn merge(
             d.string_attr("objects", &objects)?;
         }
         d.finish()?;
+    }
+    // Filter keys of the existing file name demos that keep their names.
+    if let Some(old) = &old {
+        for (name, demos) in old.filter_keys() {
+            w.filter_key(name, demos)?;
+        }
     }
     w.finish()?;
     Ok(())

@@ -6,7 +6,7 @@
 //! episode run again; such retries are counted.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 use crate::client::{ServerConfig, SimClient};
@@ -101,11 +101,16 @@ pub fn evaluate(
         .collect();
     let next = AtomicUsize::new(0);
     let results = Mutex::new(Vec::new());
-    let render = config.video_dir.is_some();
-    let worker = || -> Result<()> {
+    let worker = |abort: &AtomicBool| -> Result<()> {
+        let mut policy = make_policy();
+        // Render for the policy's cameras, and agentview for videos.
+        let mut cams = policy.cameras();
+        let render = config.video_dir.is_some() || !cams.is_empty();
+        if config.video_dir.is_some() && !cams.iter().any(|c| c == "agentview") {
+            cams.push("agentview".to_string());
+        }
         let mut sim = Restarting::new(config.max_retries, || {
             let mut c = SimClient::spawn(server)?;
-            let cams = vec!["agentview".to_string()];
             c.make(
                 config.task.name(),
                 Some(config.seed),
@@ -116,8 +121,7 @@ pub fn evaluate(
             )?;
             Ok(c)
         });
-        let mut policy = make_policy();
-        loop {
+        while !abort.load(Ordering::SeqCst) {
             let j = next.fetch_add(1, Ordering::SeqCst);
             let Some(&(group, seed)) = jobs.get(j) else {
                 break;
@@ -205,6 +209,15 @@ fn write_gif(path: &Path, episode: &Episode) -> Result<()> {
             continue;
         };
         let (w, h) = (cam.width as u32, cam.height as u32);
+        if cam.image.len() != cam.width * cam.height * 3 {
+            return Err(SimError::Protocol(format!(
+                "agentview frame has {} bytes, expected {} for {}x{}",
+                cam.image.len(),
+                cam.width * cam.height * 3,
+                cam.width,
+                cam.height
+            )));
+        }
         let mut rgba = RgbaImage::new(w, h);
         for (i, px) in rgba.pixels_mut().enumerate() {
             let s = &cam.image[i * 3..i * 3 + 3];

@@ -27,6 +27,10 @@ pub trait Policy {
     fn reset(&mut self, seed: u64);
     /// Actions to execute next (at least one), and the ROI box the policy looked at, if any.
     fn act(&mut self, obs: &Observation) -> Result<PolicyOutput>;
+    /// Cameras whose images the policy needs in its observations (none for the expert).
+    fn cameras(&self) -> Vec<String> {
+        Vec::new()
+    }
 }
 
 /// What a policy returns for one decision.
@@ -338,11 +342,13 @@ impl Policy for Expert {
     }
 
     fn act(&mut self, obs: &Observation) -> Result<PolicyOutput> {
+        // The stage this action belongs to: the phase it is chosen in, before a switch.
+        let stage = self.stage();
         let a = self.action(obs)?;
         Ok(PolicyOutput {
             actions: vec![a],
             roi_box: None,
-            stage: Some(self.stage()),
+            stage: Some(stage),
         })
     }
 }

@@ -1,7 +1,7 @@
 //! One closed-loop episode: a policy against the simulator.
 
 use crate::client::SimClient;
-use crate::error::Result;
+use crate::error::{Result, SimError};
 use crate::expert::Policy;
 use crate::protocol::Observation;
 use crate::task::{Stage, Task};
@@ -44,6 +44,12 @@ pub fn rollout(
     'episode: while steps.len() < task.horizon() {
         seeker_data::atomic::check_interrupt()?;
         let out = policy.act(&obs)?;
+        if out.actions.is_empty() {
+            return Err(SimError::Invalid(format!(
+                "the policy returned no action at step {} of seed {seed}",
+                steps.len()
+            )));
+        }
         for action in out.actions {
             let next = client.step(&action, render)?;
             steps.push(StepRecord {

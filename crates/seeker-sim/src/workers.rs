@@ -1,17 +1,28 @@
 //! What collection and evaluation share: worker threads, each owning one sim server that is
 //! restarted when it crashes or hangs.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use crate::client::SimClient;
 use crate::error::{Result, SimError};
 
-/// Runs `worker` on `n` threads and returns the first error, if any.
+/// Runs `worker` on `n` threads and returns the first error, if any. Each worker gets a flag
+/// that turns true as soon as any worker has failed; it should stop early when it does.
 pub(crate) fn run_workers(
     n: usize,
     what: &str,
-    worker: impl Fn() -> Result<()> + Sync,
+    worker: impl Fn(&AtomicBool) -> Result<()> + Sync,
 ) -> Result<()> {
+    let abort = AtomicBool::new(false);
+    let run = || {
+        let r = worker(&abort);
+        if r.is_err() {
+            abort.store(true, Ordering::SeqCst);
+        }
+        r
+    };
     let outcomes: Vec<Result<()>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..n).map(|_| s.spawn(&worker)).collect();
+        let handles: Vec<_> = (0..n).map(|_| s.spawn(&run)).collect();
         handles
             .into_iter()
             .map(|h| {
@@ -49,9 +60,19 @@ impl<'a> Restarting<'a> {
         let mut retries = 0;
         loop {
             seeker_data::atomic::check_interrupt()?;
-            let client = match self.client.as_mut() {
-                Some(c) => c,
-                None => self.client.insert((self.start)()?),
+            if self.client.is_none() {
+                match (self.start)() {
+                    Ok(c) => self.client = Some(c),
+                    // A server that dies or hangs while starting is retried like any fault.
+                    Err(e) if e.is_server_fault() && retries < self.max_retries => {
+                        retries += 1;
+                        continue;
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+            let Some(client) = self.client.as_mut() else {
+                continue;
             };
             match job(client) {
                 Ok(v) => return Ok((v, retries)),

@@ -121,12 +121,13 @@ fn collects_lift_and_stack_with_ground_truth() {
 }
 
 #[test]
-fn a_rerun_only_adds_the_missing_episodes() {
+fn a_rerun_only_adds_the_missing_episodes_and_never_reorders() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("lift.hdf5");
     let mut config = CollectConfig::new(Task::Lift, 1, out.clone());
     config.image_size = 32;
     config.cameras = vec!["agentview".into()];
+    config.seed = 1000;
     let first = collect(&config, &server(), &()).unwrap();
     assert_eq!((first.demos, first.already_there), (1, 0));
     let before = Dataset::open(&out)
@@ -135,17 +136,50 @@ fn a_rerun_only_adds_the_missing_episodes() {
         .unwrap()
         .read_all_f32()
         .unwrap();
+    // A second run from a lower seed appends; demo_0 stays the seed-1000 episode.
     config.episodes = 2;
+    config.seed = 0;
     let second = collect(&config, &server(), &()).unwrap();
     assert_eq!((second.demos, second.already_there), (2, 1));
     let ds = Dataset::open(&out).unwrap();
     assert_eq!(ds.demos().len(), 2);
+    assert_eq!(ds.demo_int_attr(0, "seed"), Some(1000));
+    assert_eq!(ds.demo_int_attr(1, "seed"), Some(0));
     assert_eq!(
         ds.array(0, "actions").unwrap().read_all_f32().unwrap(),
         before,
         "the first demo is kept as it was"
     );
-    assert_ne!(ds.demo_int_attr(0, "seed"), ds.demo_int_attr(1, "seed"));
+    drop(ds);
+    // Asking for fewer than there are changes nothing.
+    let bytes = std::fs::read(&out).unwrap();
+    config.episodes = 1;
+    let third = collect(&config, &server(), &()).unwrap();
+    assert_eq!(third.demos, 2);
+    assert!(
+        std::fs::read(&out).unwrap() == bytes,
+        "a complete file is not rewritten"
+    );
+    // Other settings are refused rather than mixed in.
+    config.episodes = 3;
+    config.image_size = 48;
+    let err = collect(&config, &server(), &()).unwrap_err().to_string();
+    assert!(
+        err.contains("image_size = 32") && err.contains("48"),
+        "{err}"
+    );
+}
+
+/// MuJoCo's C code prints warnings on file descriptor 1; they must not reach the protocol.
+#[test]
+fn text_on_the_servers_stdout_does_not_break_the_protocol() {
+    let mut config = server();
+    config.extra_env = vec![("SEEKER_SIM_NOISE".into(), "1".into())];
+    let mut client = seeker_sim::SimClient::spawn(&config).unwrap();
+    for _ in 0..3 {
+        let _: serde_json::Value = client.call(&seeker_sim::Request::Ping).unwrap();
+    }
+    client.close();
 }
 
 /// A server that crashes, and one that hangs, mid-episode: restarted, the episode retried and
