@@ -236,7 +236,7 @@ impl StoredArray {
                         chunked = Some(ChunkedLayout {
                             chunk,
                             steps,
-                            base,
+                            base: chunk_address_base(base),
                             index: RwLock::new(HashMap::new()),
                         });
                     }
@@ -244,7 +244,8 @@ impl StoredArray {
             } else if filters.is_empty() {
                 if let Some(off) = ds.offset() {
                     path_kind = ReadPath::DirectContiguous;
-                    contiguous_offset = Some(off + base);
+                    // H5Dget_offset already counts the user block.
+                    contiguous_offset = Some(off);
                 }
             }
         }
@@ -607,6 +608,17 @@ thread_local! {
     /// libdeflate's decompressor allocates its tables; keep one per thread.
     static DECOMPRESSOR: std::cell::RefCell<libdeflater::Decompressor> =
         std::cell::RefCell::new(libdeflater::Decompressor::new());
+}
+
+/// What to add to a chunk address from `H5Dget_chunk_info*` to get a file offset: the user
+/// block before HDF5 1.14.4, nothing from 1.14.4 on (it adds the user block itself there).
+fn chunk_address_base(userblock: u64) -> u64 {
+    let (major, minor, release) = hdf5::library_version();
+    if (major, minor, release) >= (1, 14, 4) {
+        0
+    } else {
+        userblock
+    }
 }
 
 /// The filters we can undo ourselves, in pipeline order, or `None` when HDF5 must read.

@@ -82,6 +82,8 @@ fn layouts_take_the_expected_read_path() {
     assert_eq!(path_of("chunked_odd"), ReadPath::DirectChunks);
     assert_eq!(path_of("contiguous"), ReadPath::DirectContiguous);
     assert_eq!(path_of("fletcher32"), ReadPath::Hdf5);
+    assert_eq!(path_of("userblock_gzip"), ReadPath::DirectChunks);
+    assert_eq!(path_of("userblock_contiguous"), ReadPath::DirectContiguous);
 }
 
 #[test]

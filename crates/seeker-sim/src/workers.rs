@@ -22,7 +22,7 @@ pub(crate) fn run_workers(
         r
     };
     let outcomes: Vec<Result<()>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..n).map(|_| s.spawn(&run)).collect();
+        let handles: Vec<_> = (0..n).map(|_| s.spawn(run)).collect();
         handles
             .into_iter()
             .map(|h| {

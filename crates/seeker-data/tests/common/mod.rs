@@ -64,6 +64,8 @@ pub const LAYOUTS: &[&str] = &[
     "contiguous",
     "chunked_odd",
     "fletcher32",
+    "userblock_gzip",
+    "userblock_contiguous",
 ];
 
 pub const DEMOS: &[(&str, usize)] = &[("demo_0", 7), ("demo_2", 5), ("demo_10", 9)];
