@@ -153,17 +153,19 @@ impl Expert {
         }
     }
 
-    /// The grasp point and the yaw the gripper should have there.
-    fn grasp(&self, obs: &Observation) -> Result<([f64; 3], Option<f64>)> {
+    /// The grasp point, and the yaw the gripper should have there with the period of the
+    /// object's symmetry (a cube looks the same every 90°, the nut's handle every 180°).
+    fn grasp(&self, obs: &Observation) -> Result<([f64; 3], Option<(f64, f64)>)> {
+        use std::f64::consts::{FRAC_PI_2, PI};
         let obj = obs.object(self.task.picked())?;
         Ok(match self.task {
-            Task::Lift | Task::Stack => (obj.pos, Some(yaw_of(obj.quat))),
+            Task::Lift | Task::Stack => (obj.pos, Some((yaw_of(obj.quat), FRAC_PI_2))),
             Task::PickPlaceCan => (obj.pos, None),
             Task::NutAssemblySquare => {
                 let handle = obj.sites.get("handle").copied().unwrap_or(obj.pos);
                 // Close across the handle: the handle runs from the nut's centre outwards.
                 let along = (handle[1] - obj.pos[1]).atan2(handle[0] - obj.pos[0]);
-                (handle, Some(along))
+                (handle, Some((along, PI)))
             }
         })
     }
@@ -209,7 +211,7 @@ impl Expert {
         let grip_yaw = yaw_of(obs.eef_quat);
         let (grasp, yaw) = self.grasp(obs)?;
         let yaw_err = yaw
-            .map(|y| wrap(y - grip_yaw, std::f64::consts::FRAC_PI_2))
+            .map(|(y, period)| wrap(y - grip_yaw, period))
             .unwrap_or(0.0);
         let g = [
             grasp[0] + self.var.grasp_offset[0],
