@@ -74,6 +74,14 @@ impl Variation {
     }
 }
 
+/// The gripper yaw a grasp wants, with the period of the object's symmetry (a cube looks
+/// the same every 90°, the nut's handle every 180°).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct GraspYaw {
+    yaw: f64,
+    period: f64,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Phase {
     Approach,
@@ -153,19 +161,30 @@ impl Expert {
         }
     }
 
-    /// The grasp point, and the yaw the gripper should have there with the period of the
-    /// object's symmetry (a cube looks the same every 90°, the nut's handle every 180°).
-    fn grasp(&self, obs: &Observation) -> Result<([f64; 3], Option<(f64, f64)>)> {
+    /// The grasp point, and the yaw the gripper should have there.
+    fn grasp(&self, obs: &Observation) -> Result<([f64; 3], Option<GraspYaw>)> {
         use std::f64::consts::{FRAC_PI_2, PI};
         let obj = obs.object(self.task.picked())?;
         Ok(match self.task {
-            Task::Lift | Task::Stack => (obj.pos, Some((yaw_of(obj.quat), FRAC_PI_2))),
+            Task::Lift | Task::Stack => (
+                obj.pos,
+                Some(GraspYaw {
+                    yaw: yaw_of(obj.quat),
+                    period: FRAC_PI_2,
+                }),
+            ),
             Task::PickPlaceCan => (obj.pos, None),
             Task::NutAssemblySquare => {
                 let handle = obj.sites.get("handle").copied().unwrap_or(obj.pos);
                 // Close across the handle: the handle runs from the nut's centre outwards.
                 let along = (handle[1] - obj.pos[1]).atan2(handle[0] - obj.pos[0]);
-                (handle, Some((along, PI)))
+                (
+                    handle,
+                    Some(GraspYaw {
+                        yaw: along,
+                        period: PI,
+                    }),
+                )
             }
         })
     }
@@ -210,9 +229,7 @@ impl Expert {
         self.recent.push_back(eef);
         let grip_yaw = yaw_of(obs.eef_quat);
         let (grasp, yaw) = self.grasp(obs)?;
-        let yaw_err = yaw
-            .map(|(y, period)| wrap(y - grip_yaw, period))
-            .unwrap_or(0.0);
+        let yaw_err = yaw.map(|g| wrap(g.yaw - grip_yaw, g.period)).unwrap_or(0.0);
         let g = [
             grasp[0] + self.var.grasp_offset[0],
             grasp[1] + self.var.grasp_offset[1],
