@@ -564,6 +564,14 @@ impl StoredArray {
             path: inner.path.clone(),
             reason: format!("{}: chunk at byte {}: {what}", inner.key, loc.addr),
         };
+        // A damaged index must not make us allocate gigabytes: filters never grow a chunk
+        // much beyond its raw size.
+        if loc.size as usize > chunk_bytes + chunk_bytes / 2 + 4096 {
+            return Err(corrupt(format!(
+                "the index says {} stored bytes for a {chunk_bytes}-byte chunk",
+                loc.size
+            )));
+        }
         buf.resize(loc.size as usize, 0);
         inner
             .raw

@@ -1,8 +1,8 @@
 //! Closed-loop evaluation: a policy against the simulator, success counted per seed group.
 //!
-//! Episodes `seed_base + g * 1000 + i` for group `g` and episode `i`; the success rate of
-//! each group is reported, and their mean ± (population) standard deviation, as the
-//! paper reports "mean over 3 seeds". A server that crashes or hangs is restarted and the
+//! Episodes `seed_base + g * max(1000, episodes) + i` for group `g` and episode `i`; the
+//! success rate of each group is reported, and their mean ± (population) standard
+//! deviation, as the paper reports "mean over 3 seeds". A server that crashes or hangs is restarted and the
 //! episode run again; such retries are counted.
 
 use std::path::{Path, PathBuf};
@@ -94,9 +94,11 @@ pub fn evaluate(
         std::fs::create_dir_all(dir)
             .map_err(|e| SimError::Invalid(format!("{}: {e}", dir.display())))?;
     }
+    // Groups never share a seed, however many episodes each has.
+    let stride = (config.episodes as u64).max(1000);
     let jobs: Vec<(usize, u64)> = (0..config.seed_groups)
         .flat_map(|g| {
-            (0..config.episodes).map(move |i| (g, config.seed + g as u64 * 1000 + i as u64))
+            (0..config.episodes).map(move |i| (g, config.seed + g as u64 * stride + i as u64))
         })
         .collect();
     let next = AtomicUsize::new(0);
