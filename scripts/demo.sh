@@ -1,18 +1,78 @@
 #!/usr/bin/env bash
-# The main job, end to end, on an embedded default. Until Seeker itself lands, that job is:
-# collect a few Stack demonstrations in the simulator (240x240, two cameras, ground-truth boxes),
-# inspect the dataset, cache EfficientNet-Lite0 tokens of every frame (with augmented views),
-# evaluate the scripted expert closed-loop, and benchmark window reads.
+# The main job, end to end, on an embedded default:
+#   set up -> collect a small multi-task dataset in the simulator (Stack and NutAssemblySquare,
+#   scripted experts, 240x240, ground-truth boxes) -> cache EfficientNet-Lite0 tokens with
+#   Random Overlay views -> train one multi-task Seeker through the action loss alone ->
+#   extract the ROI of every frame of held-out demos -> evaluate them against the oracle boxes
+#   -> write an HTML report with the pictures (runs/demo/report/index.html; nothing is opened).
+#
+#   scripts/demo.sh          small run (about 25 minutes on 2 cores)
+#   scripts/demo.sh --full   the README's quality run: 100 training + 20 held-out demos per task,
+#                            5 000 steps (several hours on 2 cores; resumable: rerun to continue)
 set -euo pipefail
 cd "$(dirname "$0")/.."
+FULL=0
+[ "${1:-}" = "--full" ] && FULL=1
 scripts/setup.sh
 cargo build --release --locked -p seeker-cli
 export SEEKER_PYTHON="$PWD/.venv/bin/python"
-mkdir -p data
-target/release/seeker sim collect --task Stack --episodes 3 --out data/demo_stack.hdf5
-target/release/seeker inspect data/demo_stack.hdf5
-target/release/seeker features --dataset data/demo_stack.hdf5 --camera agentview \
-  --backbone efficientnet-lite0 --weights weights/efficientnet-lite0.safetensors \
-  --out data/demo_stack.features --augment 4
-target/release/seeker sim eval --task Stack --episodes 5 --video data/demo_videos --image-size 120
-target/release/seeker bench data data/demo_stack.hdf5 --windows 300
+S=target/release/seeker
+W=weights/efficientnet-lite0.safetensors
+if [ $FULL = 1 ]; then
+  D=data/full; RUN=runs/full; TRAIN_EP=100; TEST_EP=20; STEPS=5000; AUG=3
+else
+  D=data/demo; RUN=runs/demo; TRAIN_EP=8; TEST_EP=2; STEPS=800; AUG=2
+fi
+mkdir -p "$D" "$RUN"
+for task in Stack NutAssemblySquare; do
+  $S sim collect --task $task --episodes $TRAIN_EP --out "$D/${task}_train.hdf5" --workers 2 --seed 0
+  $S sim collect --task $task --episodes $TEST_EP --out "$D/${task}_test.hdf5" --workers 2 --seed 900000
+  $S features --dataset "$D/${task}_train.hdf5" --camera agentview --backbone efficientnet-lite0 \
+    --weights $W --out "$D/${task}_train.features" --augment $AUG
+  $S features --dataset "$D/${task}_test.hdf5" --camera agentview --backbone efficientnet-lite0 \
+    --weights $W --out "$D/${task}_test.features" --augment 0
+done
+$S inspect "$D/Stack_train.hdf5"
+# The experiment: the paper's readout; a small U-Net head and a higher learning rate so that
+# attention emerges within the step budget of a CPU (see README, "ROI quality").
+cat > "$RUN/experiment.toml" <<EOF
+run_dir = "$RUN"
+[[datasets]]
+path = "$D/Stack_train.hdf5"
+features = "$D/Stack_train.features"
+task = "stack the red cube on the green cube"
+[[datasets]]
+path = "$D/NutAssemblySquare_train.hdf5"
+features = "$D/NutAssemblySquare_train.features"
+task = "put the square nut on the square peg"
+[model]
+down_dims = [64, 128]
+[optim]
+lr = 3e-4
+warmup_steps = 200
+[schedule]
+steps = $STEPS
+checkpoint_every = 200
+[trim]
+tau_steps = $((STEPS * 3 / 10))
+EOF
+RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
+$S train --config "$RUN/experiment.toml" $RESUME
+mkdir -p "$RUN/report"
+for task in Stack NutAssemblySquare; do
+  $S extract --checkpoint "$RUN" --dataset "$D/${task}_test.hdf5" --features "$D/${task}_test.features" \
+    --out "$RUN/${task}_test.rois.hdf5" --overwrite
+  $S eval-roi --dataset "$D/${task}_test.hdf5" --rois "$RUN/${task}_test.rois.hdf5" | tee "$RUN/report/${task}_eval.txt"
+  $S eval-roi --dataset "$D/${task}_test.hdf5" --rois "$RUN/${task}_test.rois.hdf5" --json > "$RUN/report/${task}_eval.json"
+  $S viz --dataset "$D/${task}_test.hdf5" --rois "$RUN/${task}_test.rois.hdf5" --demo 0 \
+    --out "$RUN/report/$task" --eval-json "$RUN/report/${task}_eval.json" --title "Seeker ROIs: $task (held out)"
+done
+{
+  echo '<!doctype html><html><head><meta charset="utf-8"><title>Seeker report</title></head><body style="font-family:sans-serif;margin:2em">'
+  echo "<h1>Seeker report</h1><p>Run <code>$RUN</code>, $(cat "$RUN/latest"), trained on $TRAIN_EP demos per task; ROIs of held-out demos.</p>"
+  for task in Stack NutAssemblySquare; do
+    echo "<h2><a href=\"$task/index.html\">$task</a></h2><pre>$(cat "$RUN/report/${task}_eval.txt")</pre><img src=\"$task/strip.png\" style=\"max-width:100%\">"
+  done
+  echo '</body></html>'
+} > "$RUN/report/index.html.tmp" && mv "$RUN/report/index.html.tmp" "$RUN/report/index.html"
+echo "report: $RUN/report/index.html"

@@ -4,9 +4,13 @@ mod bench;
 mod bench_backbone;
 mod bench_readout;
 mod embed;
+mod eval_roi;
+mod extract;
 mod features;
 mod inspect;
 mod sim;
+mod train;
+mod viz;
 
 use std::process::ExitCode;
 
@@ -28,6 +32,14 @@ enum Command {
     Embed(embed::EmbedArgs),
     /// Cache frozen-backbone tokens for every frame of a dataset (resumable).
     Features(features::FeaturesArgs),
+    /// Train Seeker through the action loss alone, on cached tokens of several tasks.
+    Train(train::TrainArgs),
+    /// The ROI of every frame of a dataset with a trained Seeker (new keys or a sidecar file).
+    Extract(extract::ExtractArgs),
+    /// ROI quality against the simulator's oracle boxes, beside no-learning reference boxes.
+    EvalRoi(eval_roi::EvalRoiArgs),
+    /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
+    Viz(viz::VizArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -36,7 +48,22 @@ enum Command {
     Sim(sim::SimCommand),
 }
 
+/// Keep freed tensor buffers in the process instead of unmapping them: burn allocates and
+/// frees the same large buffers every training step, and glibc's defaults return them to the
+/// OS and fault them back in (about 20 % of a step; docs/decisions.md). The same settings as
+/// `MALLOC_MMAP_THRESHOLD_=32 MiB MALLOC_TRIM_THRESHOLD_=4 GiB MALLOC_TOP_PAD_=256 MiB`.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    tune_allocator();
     let cli = Cli::parse();
     // Ctrl-C asks running jobs to stop at their next check; they remove partial outputs.
     // A second Ctrl-C exits at once.
@@ -51,6 +78,10 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(args),
         Command::Embed(args) => embed::run(args),
         Command::Features(args) => features::run(args),
+        Command::Train(args) => train::run(args),
+        Command::Extract(args) => extract::run(args),
+        Command::EvalRoi(args) => eval_roi::run(args),
+        Command::Viz(args) => viz::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),
     };

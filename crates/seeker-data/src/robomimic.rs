@@ -100,7 +100,21 @@ impl Dataset {
     /// (what `seeker inspect` shows). Fails only when the file is not readable HDF5 or has
     /// no `data` group at all.
     pub fn open_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
-        let path = path.as_ref();
+        Self::open_inner(path.as_ref(), false)
+    }
+
+    /// Opens a sidecar file (what `KeyWriter` makes with `KeyTarget::Sidecar`): the same
+    /// `data/demo_<i>` groups holding only added keys, each demo's length in its
+    /// `num_samples` attribute instead of an `actions` array.
+    pub fn open_sidecar(path: impl AsRef<Path>) -> Result<Dataset> {
+        let (ds, problems) = Self::open_inner(path.as_ref(), true)?;
+        match problems.into_iter().next() {
+            Some(p) => Err(p),
+            None => Ok(ds),
+        }
+    }
+
+    fn open_inner(path: &Path, sidecar: bool) -> Result<(Dataset, Vec<DataError>)> {
         let (raw, base) = check_signature(path)?;
         let file = crate::h5::open(path, hdf5::OpenMode::Read).map_err(|e| {
             let reason = e.to_string();
@@ -140,6 +154,22 @@ impl Dataset {
             };
             let key = format!("data/{name}");
             match data.group(&name) {
+                Ok(group) if sidecar => match group
+                    .attr("num_samples")
+                    .ok()
+                    .and_then(|a| a.read_scalar::<i64>().ok())
+                {
+                    Some(len) if len > 0 => demos.push(DemoInfo {
+                        name,
+                        number,
+                        len: len as usize,
+                    }),
+                    _ => problems.push(DataError::layout(
+                        path,
+                        format!("{key}.attrs[num_samples]"),
+                        "missing or not a positive integer: a sidecar demo needs its length",
+                    )),
+                },
                 Ok(group) => match check_demo(path, &key, &group) {
                     Ok(len) => demos.push(DemoInfo { name, number, len }),
                     Err(mut errs) => problems.append(&mut errs),

@@ -492,6 +492,28 @@ impl KeyWriter {
         write_array(&path, &group, &group_key, key, shape, data, &self.opts)
     }
 
+    /// Sets a string attribute on demo `demo`'s group (replacing an existing one).
+    pub fn string_attr(&mut self, demo: usize, name: &str, value: &str) -> Result<()> {
+        let path = self.temp.path().to_path_buf();
+        let info = self.demos.get(demo).ok_or_else(|| {
+            DataError::Invalid(format!(
+                "demo index {demo} is out of range ({} demos)",
+                self.demos.len()
+            ))
+        })?;
+        let group_key = format!("data/{}", info.name);
+        let group = self
+            .file
+            .group(&group_key)
+            .map_err(|e| DataError::hdf5(&path, &group_key, e))?;
+        if group.attr(name).is_ok() {
+            group
+                .delete_attr(name)
+                .map_err(|e| DataError::hdf5(&path, format!("{group_key}.attrs[{name}]"), e))?;
+        }
+        write_string_attr(&path, &group, name, value)
+    }
+
     /// Closes and renames into place; returns the final path.
     pub fn commit(self) -> Result<PathBuf> {
         let path = self.temp.path().to_path_buf();

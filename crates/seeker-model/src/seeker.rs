@@ -174,6 +174,73 @@ impl Seeker {
         ((pred - batch.actions.clone()).powi_scalar(2).mean(), out)
     }
 
+    /// Rectified-flow matching (paper §6 ablation): `x_t = (1 − t)·z + t·a` with `t ~ U(0, 1)`,
+    /// the U-Net (timestep input `100·t`) predicts the velocity `a − z`; mean squared error.
+    pub fn flow_matching_loss<R: Rng>(
+        &self,
+        batch: &Batch,
+        key_mask: Option<Tensor<2>>,
+        rng: &mut R,
+    ) -> (Tensor<1>, ReadoutOutput) {
+        let (out, cond) = self.observe_batch(batch, key_mask);
+        let [b, t, a] = batch.actions.dims();
+        let device = batch.actions.device();
+        let ts: Vec<f32> = (0..b).map(|_| rng.random_range(0.0f32..1.0)).collect();
+        let tt = Tensor::<1>::from_floats(ts.as_slice(), &device).reshape([b, 1, 1]);
+        let z = Tensor::<3>::random([b, t, a], Distribution::Normal(0.0, 1.0), &device);
+        let x = z.clone() * (tt.clone().neg() + 1.0) + batch.actions.clone() * tt;
+        let steps: Vec<f32> = ts.iter().map(|v| v * 100.0).collect();
+        let pred = self.head.forward(x, &steps, cond);
+        let loss = (pred - (batch.actions.clone() - z)).powi_scalar(2).mean();
+        (loss, out)
+    }
+
+    /// IMLE (paper §6 ablation): `m` one-step samples per example from noise; the loss is the
+    /// mean squared error of the nearest one to the data.
+    pub fn imle_loss(
+        &self,
+        batch: &Batch,
+        key_mask: Option<Tensor<2>>,
+        m: usize,
+    ) -> (Tensor<1>, ReadoutOutput) {
+        let (out, cond) = self.observe_batch(batch, key_mask);
+        let [b, t, a] = batch.actions.dims();
+        let c = cond.dims()[1];
+        let device = batch.actions.device();
+        let z = Tensor::<3>::random([b * m, t, a], Distribution::Normal(0.0, 1.0), &device);
+        let cond_m = cond.reshape([b, 1, c]).repeat_dim(1, m).reshape([b * m, c]);
+        let pred = self.head.forward(z, &vec![0.0; b * m], cond_m);
+        let target = batch
+            .actions
+            .clone()
+            .reshape([b, 1, t * a])
+            .repeat_dim(1, m);
+        let dist = (pred.reshape([b, m, t * a]) - target)
+            .powi_scalar(2)
+            .mean_dim(2)
+            .reshape([b, m]);
+        (dist.min_dim(1).mean(), out)
+    }
+
+    /// The configured objective's loss.
+    pub fn loss<R: Rng>(
+        &self,
+        objective: crate::config::Objective,
+        batch: &Batch,
+        key_mask: Option<Tensor<2>>,
+        schedule: &DdpmSchedule,
+        imle_samples: usize,
+        rng: &mut R,
+    ) -> (Tensor<1>, ReadoutOutput) {
+        use crate::config::Objective;
+        match objective {
+            Objective::Diffusion => self.diffusion_loss(batch, key_mask, schedule, rng),
+            Objective::Regression => self.regression_loss(batch, key_mask),
+            Objective::FlowMatching => self.flow_matching_loss(batch, key_mask, rng),
+            Objective::Imle => self.imle_loss(batch, key_mask, imle_samples),
+        }
+    }
+
     /// Sample an action chunk by DDPM (all `train_steps` reverse steps). → `[B, horizon, A]`.
     pub fn sample_actions<R: Rng>(
         &self,
@@ -282,5 +349,48 @@ mod tests {
             model = opt.step(1e-3, model, g);
         }
         assert!(last < 0.01, "regression loss {last} (action variance 0.56)");
+    }
+    #[test]
+    fn flow_matching_and_imle_learn_a_fixed_chunk() {
+        // The action chunk is the same for every sample (a ramp); both ablation objectives
+        // must fit it from noise. IMLE's loss is the distance of its nearest sample, so it
+        // falls towards 0; flow matching's towards the variance of the velocity given x_t.
+        use crate::config::Objective;
+        let device = Device::flex().autodiff();
+        device.seed(9);
+        let readout = ReadoutConfig::new(4, 2, 2, 3, 4)
+            .with_film_hidden(8)
+            .with_dim(16)
+            .with_heads(4);
+        let cfg = SeekerConfig::new(readout, 2)
+            .with_horizon(4)
+            .with_down_dims(vec![16, 32])
+            .with_task_proj_dim(4);
+        let schedule = DdpmSchedule::diffusion_policy();
+        for objective in [Objective::FlowMatching, Objective::Imle] {
+            let mut model = cfg.init(&device);
+            let mut opt = AdamWConfig::new().init();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+            let ramp: Vec<f32> = (0..16 * 8).map(|i| ((i % 8) as f32 / 4.0) - 0.9).collect();
+            let batch = Batch {
+                tokens: Tensor::<4>::zeros([16, 2, 4, 4], &device),
+                task: Tensor::<2>::ones([16, 4], &device),
+                state: Tensor::<3>::zeros([16, 2, 3], &device),
+                actions: Tensor::<1>::from_floats(ramp.as_slice(), &device).reshape([16, 4, 2]),
+            };
+            let mut losses = Vec::new();
+            for _ in 0..250 {
+                let (loss, _) = model.loss(objective, &batch, None, &schedule, 4, &mut rng);
+                losses.push(loss.clone().into_scalar::<f32>());
+                let g = GradientsParams::from_grads(loss.backward(), &model);
+                model = opt.step(3e-3, model, g);
+            }
+            let first: f32 = losses[..20].iter().sum::<f32>() / 20.0;
+            let last: f32 = losses[losses.len() - 20..].iter().sum::<f32>() / 20.0;
+            assert!(
+                last.is_finite() && last < 0.5 * first,
+                "{objective:?}: loss {first} -> {last}"
+            );
+        }
     }
 }

@@ -1,0 +1,213 @@
+//! `seeker extract --checkpoint RUN --dataset F.hdf5 [--features DIR | --weights W] [--out R.hdf5]`:
+//! the ROI of every frame, written next to the data (new `roi/*` keys per demo) or to a
+//! sidecar file with the same demo structure.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use seeker_data::image::{Image, TextureBank};
+use seeker_data::{Dataset, KeyTarget, KeyWriter, WriteOptions};
+use seeker_model::checkpoint::Checkpoint;
+use seeker_model::error::SeekerError;
+use seeker_model::extract::{DemoRois, Extractor};
+use seeker_model::roi::ViewCrop;
+use seeker_model::samples::proprioception;
+use seeker_vision::cache::{FeatureCache, ViewSpec};
+use seeker_vision::{Backbone, BackboneKind};
+
+#[derive(Args, Debug)]
+pub struct ExtractArgs {
+    /// A run folder (its latest checkpoint) or one checkpoint folder.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Feature cache of the dataset, made by the checkpoint's backbone (the fast path).
+    #[arg(long)]
+    pub features: Option<PathBuf>,
+    /// Without --features: the backbone weights, to embed the frames here (centre crop).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Sidecar file to write; default: add the keys to the dataset itself.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Task string (default: the checkpoint's task for the dataset's env_name).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Replace `roi/*` keys that already exist.
+    #[arg(long)]
+    pub overwrite: bool,
+}
+
+enum Source {
+    Cache(FeatureCache),
+    Pixels(Backbone),
+}
+
+pub fn run(args: ExtractArgs) -> Result<ExitCode> {
+    let ckpt = Checkpoint::open(&args.checkpoint)?;
+    let ds = Dataset::open(&args.dataset)?;
+    if ds.demos().is_empty() {
+        bail!("{}: holds no demos", args.dataset.display());
+    }
+    let t = &ckpt.meta.tokens;
+    let source = match (&args.features, &args.weights) {
+        (Some(dir), _) => {
+            let cache = FeatureCache::open(dir)?;
+            cache
+                .check_backbone(&t.backbone, Some(&t.weights_sha256))
+                .with_context(|| {
+                    format!(
+                        "the checkpoint {} reads {} tokens",
+                        ckpt.dir.display(),
+                        t.backbone
+                    )
+                })?;
+            cache.check_dataset(&ds)?;
+            if cache.meta().camera != t.camera {
+                bail!(
+                    "{}: features of camera {}, the checkpoint was trained on {}",
+                    dir.display(),
+                    cache.meta().camera,
+                    t.camera
+                );
+            }
+            Source::Cache(cache)
+        }
+        (None, Some(w)) => {
+            let kind: BackboneKind = t.backbone.parse()?;
+            let b = Backbone::load(kind, w)?;
+            if b.weights_sha256() != t.weights_sha256 {
+                bail!(
+                    "{}: not the weights the checkpoint was trained on (SHA-256 differs)",
+                    w.display()
+                );
+            }
+            Source::Pixels(b)
+        }
+        (None, None) => {
+            bail!("give --features DIR (cached tokens) or --weights W (embed the frames here)")
+        }
+    };
+    let entry = ckpt.task(args.task.as_deref(), ds.env_name())?;
+    let extractor = Extractor::new(&ckpt, entry.embedding.clone())?;
+    let target = match &args.out {
+        Some(p) => KeyTarget::Sidecar(p.clone()),
+        None => KeyTarget::InPlace,
+    };
+    let mut writer = KeyWriter::new(&ds, target, args.overwrite, WriteOptions::default())?;
+    let total: usize = ds.total_frames();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("extract");
+    let start = Instant::now();
+    let no_textures = TextureBank::procedural(1, 8, 0)?;
+    let attr = serde_json::json!({
+        "checkpoint": ckpt.dir.display().to_string(),
+        "step": ckpt.meta.step,
+        "backbone": t.backbone,
+        "grid": extractor.geometry.grid,
+        "stride_px": extractor.geometry.stride_px,
+        "offset_px": extractor.geometry.offset_px,
+        "input_px": extractor.geometry.input_px,
+        "top_p": ckpt.config.roi.top_p,
+        "drop_heads": ckpt.config.roi.drop_heads,
+        "task": entry.task,
+    })
+    .to_string();
+    for (i, demo) in ds.demos().iter().enumerate() {
+        seeker_data::atomic::check_interrupt()?;
+        let state = proprioception(&ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
+        let rois: DemoRois = match &source {
+            Source::Cache(cache) => {
+                let tokens = cache.demo(&demo.name)?;
+                let views: Vec<ViewCrop> = tokens.views.iter().map(|v| crop(&v[0])).collect();
+                extractor.demo(
+                    demo.len,
+                    &mut |f| {
+                        tokens.tokens(f, 0).ok_or_else(|| {
+                            SeekerError::Invalid(format!("{}: no frame {f}", demo.name))
+                        })
+                    },
+                    &state,
+                    &views,
+                )?
+            }
+            Source::Pixels(backbone) => {
+                let key = format!("obs/{}_image", t.camera);
+                let images = ds.array(i, &key)?;
+                let shape = images.shape().to_vec();
+                let [_, h, w, c] = shape[..] else {
+                    bail!(
+                        "{}: {key} has shape {shape:?}, expected [T, H, W, 3]",
+                        ds.path().display()
+                    );
+                };
+                // The cache's centre view: a 14/15 crop (224 of 240), resized to 224.
+                let side = (h.min(w) * 14 / 15).max(1);
+                let view = ViewSpec {
+                    top: (h - side) / 2,
+                    left: (w - side) / 2,
+                    side,
+                    overlay: None,
+                };
+                let views = vec![crop(&view); demo.len];
+                extractor.demo(
+                    demo.len,
+                    &mut |f| {
+                        let px: Vec<u8> = images.read_rows(f, f + 1)?;
+                        let frame = Image::new(h, w, c, px)?;
+                        let input =
+                            seeker_vision::cache::render_view(&frame, &view, 0.0, &no_textures)?;
+                        let tok = backbone.embed(&[input])?;
+                        Ok(tok.patches)
+                    },
+                    &state,
+                    &views,
+                )?
+            }
+        };
+        write_demo(&mut writer, i, &rois)?;
+        writer.string_attr(i, "seeker_roi", &attr)?;
+        bar.inc(demo.len as u64);
+    }
+    bar.finish_and_clear();
+    let out = writer.commit()?;
+    eprintln!(
+        "extract: {} frames of {} demos in {:.1} s ({:.2} ms/frame) -> {}",
+        total,
+        ds.demos().len(),
+        start.elapsed().as_secs_f64(),
+        1e3 * start.elapsed().as_secs_f64() / total.max(1) as f64,
+        out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn crop(v: &ViewSpec) -> ViewCrop {
+    ViewCrop {
+        top: v.top as f32,
+        left: v.left as f32,
+        side: v.side as f32,
+    }
+}
+
+fn write_demo(w: &mut KeyWriter, demo: usize, r: &DemoRois) -> Result<()> {
+    let (t, np, h, d) = (r.frames, r.patches, r.heads, r.dim);
+    w.write(demo, "roi/mask", &[t, np], &r.mask)?;
+    w.write(demo, "roi/box", &[t, 4], &r.box_px)?;
+    w.write(demo, "roi/view", &[t, 3], &r.view)?;
+    w.write(demo, "roi/fused", &[t, np], &r.fused)?;
+    w.write(demo, "roi/head_maps", &[t, h, np], &r.head_maps)?;
+    w.write(demo, "roi/head_weights", &[t, h], &r.head_weights)?;
+    w.write(demo, "roi/context", &[t, d], &r.context)?;
+    w.write(demo, "roi/keyframe", &[t], &r.keyframe)?;
+    Ok(())
+}

@@ -1,0 +1,380 @@
+//! `seeker train`, `extract`, `eval-roi` and `viz` end to end on a small dataset made here
+//! (real EfficientNet-Lite0 tokens and MiniLM task embeddings, from `scripts/setup.sh`).
+
+mod support;
+
+use std::path::{Path, PathBuf};
+
+use seeker_data::{DatasetWriter, WriteOptions};
+use support::seeker;
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn weights(rel: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../weights")
+        .join(rel);
+    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
+    p
+}
+
+/// Demos of `lens` frames with everything `eval-roi` reads: a red square that moves (the
+/// picked object), a green one (the target), boxes, stages and a camera looking down.
+fn make_dataset(path: &Path, lens: &[usize]) {
+    let mut w = DatasetWriter::create(
+        path,
+        &serde_json::json!({"env_name": "Stack"}),
+        WriteOptions::default(),
+    )
+    .unwrap();
+    for &n in lens {
+        let mut d = w.demo().unwrap();
+        let mut px = vec![90u8; n * 240 * 240 * 3];
+        let (mut a_box, mut b_box, mut oracle) = (vec![], vec![], vec![]);
+        let (mut stage, mut picked, mut target) = (vec![], vec![], vec![]);
+        let (mut eef, mut actions, mut grip) = (vec![], vec![], vec![]);
+        let (mut k, mut wfc) = (vec![], vec![]);
+        for t in 0..n {
+            let x = 40 + (t * 120 / n.max(1));
+            for y in 100..124 {
+                for xx in x..x + 24 {
+                    let i = ((t * 240 + y) * 240 + xx) * 3;
+                    px[i..i + 3].copy_from_slice(&[220, 20, 20]);
+                }
+            }
+            for y in 150..174 {
+                for xx in 170..194 {
+                    let i = ((t * 240 + y) * 240 + xx) * 3;
+                    px[i..i + 3].copy_from_slice(&[20, 200, 20]);
+                }
+            }
+            let a = [x as f32, 100.0, x as f32 + 24.0, 124.0];
+            let b = [170.0f32, 150.0, 194.0, 174.0];
+            a_box.extend(a);
+            b_box.extend(b);
+            let st = (t * 5 / n) as i64;
+            stage.push(st);
+            picked.push(0i64);
+            target.push(1i64);
+            oracle.extend(if st <= 1 { a } else { [a[0], a[1], b[2], b[3]] });
+            // eef above the red square; camera 1 m above the origin looking down (OpenCV axes).
+            eef.extend([(x as f64 - 120.0) / 200.0, 0.0, 0.0]);
+            actions.extend([
+                (t as f64) / n as f64,
+                0.1,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                -1.0 + t as f64 / n as f64,
+            ]);
+            grip.extend([0.04 - 0.001 * t as f64, -0.04 + 0.001 * t as f64]);
+            k.extend([200.0, 0.0, 120.0, 0.0, 200.0, 120.0, 0.0, 0.0, 1.0]);
+            wfc.extend([
+                1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 1.0,
+            ]);
+        }
+        d.write("actions", &[n, 7], &actions).unwrap();
+        d.write("obs/agentview_image", &[n, 240, 240, 3], &px)
+            .unwrap();
+        d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
+        d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
+        d.write("obs/agentview_bbox_cubeA", &[n, 4], &a_box)
+            .unwrap();
+        d.write("obs/agentview_bbox_cubeB", &[n, 4], &b_box)
+            .unwrap();
+        d.write("obs/oracle_bbox_agentview", &[n, 4], &oracle)
+            .unwrap();
+        d.write("obs/stage", &[n], &stage).unwrap();
+        d.write("obs/stage_object", &[n], &picked).unwrap();
+        d.write("obs/stage_target", &[n], &target).unwrap();
+        d.write("obs/agentview_intrinsics", &[n, 9], &k).unwrap();
+        d.write("obs/agentview_world_from_camera", &[n, 16], &wfc)
+            .unwrap();
+        d.string_attr("objects", "cubeA,cubeB").unwrap();
+        d.finish().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn features(data: &Path, out: &Path) {
+    let w = weights("efficientnet-lite0.safetensors");
+    let (code, _, err) = seeker(&[
+        "features",
+        "--dataset",
+        s(data),
+        "--weights",
+        s(&w),
+        "--out",
+        s(out),
+        "--augment",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+}
+
+fn config(dir: &Path, data: &Path, feats: &Path, run: &Path) -> PathBuf {
+    let text = format!(
+        r#"run_dir = "{run}"
+text_encoder = "{te}"
+[[datasets]]
+path = "{data}"
+features = "{feats}"
+task = "stack the red cube on the green cube"
+[model]
+dim = 32
+heads = 4
+film_hidden = 16
+task_proj_dim = 8
+down_dims = [16, 32]
+[optim]
+batch_size = 4
+warmup_steps = 2
+[schedule]
+steps = 6
+log_every = 1
+checkpoint_every = 2
+[trim]
+tau_steps = 2
+"#,
+        run = s(run),
+        te = s(&weights("all-MiniLM-L6-v2")),
+        data = s(data),
+        feats = s(feats),
+    );
+    let p = dir.join("seeker.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn train_resume_extract_evaluate_and_draw() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("stack.hdf5");
+    make_dataset(&data, &[20, 18]);
+    let feats = dir.path().join("stack.features");
+    features(&data, &feats);
+    let run = dir.path().join("run");
+    let cfg = config(dir.path(), &data, &feats, &run);
+
+    // Straight run: every stage (coarse, + fine from τ = 2, trimming from 2τ = 4).
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let stages: Vec<String> = log
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["stage"]
+                .as_str()
+                .unwrap()
+                .to_string()
+        })
+        .collect();
+    assert_eq!(
+        stages,
+        [
+            "coarse",
+            "coarse",
+            "coarse+fine",
+            "coarse+fine",
+            "trimming",
+            "trimming"
+        ]
+    );
+    let ckpt = run.join("checkpoint-000006");
+    for f in [
+        "readout.safetensors",
+        "meta.json",
+        "normalizers.json",
+        "config.toml",
+        "state/optim.bpk",
+    ] {
+        assert!(ckpt.join(f).exists(), "{f} missing");
+    }
+    assert!(
+        !run.join("checkpoint-000002").exists(),
+        "only the two newest checkpoints are kept"
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("latest")).unwrap(),
+        "checkpoint-000006"
+    );
+
+    // An existing run is not overwritten; --until then --resume continues the same run.
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
+    assert_eq!(code, 1);
+    assert!(err.contains("--resume"), "{err}");
+    let run2 = dir.path().join("run2");
+    let (code, _, err) = seeker(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--run-dir",
+        s(&run2),
+        "--until",
+        "3",
+        "--quiet",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = seeker(&[
+        "train",
+        "--config",
+        s(&cfg),
+        "--run-dir",
+        s(&run2),
+        "--resume",
+        "--quiet",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (a, b) = (losses(&run), losses(&run2));
+    assert_eq!(
+        a.iter().map(|x| x.0).collect::<Vec<_>>(),
+        b.iter().map(|x| x.0).collect::<Vec<_>>()
+    );
+    for ((step, x), (_, y)) in a.iter().zip(&b) {
+        assert!(
+            (x - y).abs() <= 1e-3 * x.abs().max(1.0),
+            "step {step}: loss {x} straight, {y} resumed"
+        );
+    }
+
+    // ROIs to a sidecar; the dataset itself is untouched.
+    let rois = dir.path().join("rois.hdf5");
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run),
+        "--dataset",
+        s(&data),
+        "--features",
+        s(&feats),
+        "--out",
+        s(&rois),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("38 frames of 2 demos"), "{err}");
+
+    let (code, out, err) = seeker(&[
+        "eval-roi",
+        "--dataset",
+        s(&data),
+        "--rois",
+        s(&rois),
+        "--compare",
+        s(&rois),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let r: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(r["frames"], 38);
+    assert_eq!(r["compare_iou"], 1.0, "a file compared with itself");
+    let all = &r["rows"][0];
+    assert_eq!(
+        (all["task"].as_str(), all["stage"].as_str()),
+        (Some("all"), Some("all"))
+    );
+    assert_eq!(all["whole_frame"]["hit_rate"], 1.0);
+    assert_eq!(all["whole_frame"]["mean_area"], 1.0);
+    let ceiling = all["grid_ceiling"].as_f64().unwrap();
+    assert!(ceiling > 0.3 && ceiling <= 1.0, "grid ceiling {ceiling}");
+    let area = all["seeker"]["mean_area"].as_f64().unwrap();
+    assert!(area > 0.0 && area <= 1.0, "{area}");
+    assert!(all["seeker"]["peak_rate"].as_f64().is_some());
+    let stages: Vec<&str> = r["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|x| x["stage"].as_str())
+        .collect();
+    assert!(
+        stages.contains(&"reach") && stages.contains(&"release"),
+        "{stages:?}"
+    );
+
+    let viz = dir.path().join("viz");
+    let eval_json = dir.path().join("eval.json");
+    std::fs::write(&eval_json, &out).unwrap();
+    let (code, _, err) = seeker(&[
+        "viz",
+        "--dataset",
+        s(&data),
+        "--rois",
+        s(&rois),
+        "--demo",
+        "demo_1",
+        "--out",
+        s(&viz),
+        "--frames",
+        "4",
+        "--eval-json",
+        s(&eval_json),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let strip = image::open(viz.join("strip.png")).unwrap();
+    assert_eq!(strip.width(), 4 * 244);
+    let html = std::fs::read_to_string(viz.join("index.html")).unwrap();
+    assert!(
+        html.contains("strip.png") && html.contains("<svg") && html.contains("<table>"),
+        "{html}"
+    );
+    let gif = std::fs::read(viz.join("rois.gif")).unwrap();
+    assert_eq!(&gif[..3], b"GIF");
+
+    // Bad input: features of another dataset, a checkpoint from another backbone.
+    let other = dir.path().join("other.hdf5");
+    make_dataset(&other, &[5]);
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run),
+        "--dataset",
+        s(&other),
+        "--features",
+        s(&feats),
+        "--out",
+        s(&dir.path().join("x.hdf5")),
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("another dataset"), "{err}");
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    for f in ["readout.safetensors", "normalizers.json", "config.toml"] {
+        std::fs::copy(ckpt.join(f), foreign.join(f)).unwrap();
+    }
+    let meta = std::fs::read_to_string(ckpt.join("meta.json")).unwrap();
+    std::fs::write(
+        foreign.join("meta.json"),
+        meta.replace("efficientnet-lite0", "dinov2-vits14"),
+    )
+    .unwrap();
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&foreign),
+        "--dataset",
+        s(&data),
+        "--features",
+        s(&feats),
+        "--out",
+        s(&dir.path().join("y.hdf5")),
+    ]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("expected dinov2-vits14") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!dir.path().join("y.hdf5").exists());
+}

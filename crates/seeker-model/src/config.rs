@@ -1,0 +1,341 @@
+//! The experiment file of `seeker train` (TOML). Every default is the paper's or Diffusion
+//! Policy's; `configs/seeker.toml` spells them out. Unknown keys are refused, so a typo never
+//! silently falls back to a default.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::readout::ReadoutConfig;
+use crate::roi::RoiConfig;
+use crate::seeker::SeekerConfig;
+use crate::train::OptimConfig;
+
+/// One task's demonstrations: the robomimic file, its feature cache and the task string the
+/// text encoder embeds (it only identifies the task).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetSpec {
+    pub path: PathBuf,
+    pub features: PathBuf,
+    pub task: String,
+}
+
+/// What the action head is trained with (paper §6 compares the ROIs of all four).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Objective {
+    /// DDPM ε-prediction (the paper's choice).
+    #[default]
+    Diffusion,
+    /// Direct regression of the action chunk (BC).
+    Regression,
+    /// Rectified-flow velocity matching.
+    FlowMatching,
+    /// Implicit maximum likelihood: the nearest of several one-step samples is pulled to the data.
+    Imle,
+}
+
+/// The readout and its head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelSection {
+    pub dim: usize,
+    pub heads: usize,
+    pub steps: usize,
+    pub film_hidden: usize,
+    pub position_embedding: bool,
+    pub horizon: usize,
+    pub n_obs: usize,
+    pub task_proj_dim: usize,
+    /// The U-Net's channel widths; DP's are [256, 512, 1024].
+    pub down_dims: Vec<usize>,
+    /// Add the end-effector rotation (quaternion) to Seeker's query (off in the paper).
+    pub rotation: bool,
+    pub objective: Objective,
+    /// Candidates per example for IMLE.
+    pub imle_samples: usize,
+}
+
+impl Default for ModelSection {
+    fn default() -> Self {
+        ModelSection {
+            dim: 384,
+            heads: 6,
+            steps: 2,
+            film_hidden: 256,
+            position_embedding: true,
+            horizon: 16,
+            n_obs: 2,
+            task_proj_dim: 64,
+            down_dims: vec![256, 512, 1024],
+            rotation: false,
+            objective: Objective::Diffusion,
+            imle_samples: 8,
+        }
+    }
+}
+
+/// Length of the run and its bookkeeping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScheduleSection {
+    /// Optimizer steps in all.
+    pub steps: usize,
+    pub seed: u64,
+    /// Train on the cache's augmented views (random crop + Random Overlay); view 0 only if false.
+    pub augmented_views: bool,
+    pub log_every: usize,
+    pub checkpoint_every: usize,
+}
+
+impl Default for ScheduleSection {
+    fn default() -> Self {
+        ScheduleSection {
+            steps: 20_000,
+            seed: 0,
+            augmented_views: true,
+            log_every: 50,
+            checkpoint_every: 1_000,
+        }
+    }
+}
+
+/// Coarse-to-fine attention trimming (App. A.2) with stage stride τ in optimizer steps
+/// (the paper counts epochs; steps make runs of any dataset size comparable). 0 turns it off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrimSection {
+    pub tau_steps: usize,
+    /// Weight of `L_trim` in the total loss.
+    pub weight: f64,
+}
+
+impl Default for TrimSection {
+    fn default() -> Self {
+        TrimSection {
+            tau_steps: 0,
+            weight: 1.0,
+        }
+    }
+}
+
+/// ROI extraction (§5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RoiSection {
+    pub top_p: f32,
+    pub drop_heads: usize,
+}
+
+impl Default for RoiSection {
+    fn default() -> Self {
+        let d = RoiConfig::default();
+        RoiSection {
+            top_p: d.top_p,
+            drop_heads: d.drop_heads,
+        }
+    }
+}
+
+impl RoiSection {
+    pub fn config(&self) -> RoiConfig {
+        RoiConfig {
+            top_p: self.top_p,
+            drop_heads: self.drop_heads,
+        }
+    }
+}
+
+/// A whole `seeker train` experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Where checkpoints, `metrics.jsonl` and the resolved config go.
+    pub run_dir: PathBuf,
+    /// all-MiniLM-L6-v2 folder (model.safetensors, tokenizer.json, config.json).
+    pub text_encoder: PathBuf,
+    pub datasets: Vec<DatasetSpec>,
+    pub model: ModelSection,
+    pub optim: OptimConfig,
+    pub schedule: ScheduleSection,
+    pub trim: TrimSection,
+    pub roi: RoiSection,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            run_dir: PathBuf::from("runs/seeker"),
+            text_encoder: PathBuf::from("weights/all-MiniLM-L6-v2"),
+            datasets: Vec::new(),
+            model: ModelSection::default(),
+            optim: OptimConfig::default(),
+            schedule: ScheduleSection::default(),
+            trim: TrimSection::default(),
+            roi: RoiSection::default(),
+        }
+    }
+}
+
+/// A config that cannot be used, with the file it came from.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {message}")]
+pub struct ConfigError {
+    pub path: String,
+    pub message: String,
+}
+
+impl TrainConfig {
+    /// Reads a TOML file; relative paths inside it are taken relative to the working directory.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let err = |message: String| ConfigError {
+            path: path.display().to_string(),
+            message,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        let cfg: TrainConfig = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+        cfg.validate().map_err(err)?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Checks what serde cannot: ranges and the relations between fields.
+    pub fn validate(&self) -> Result<(), String> {
+        let m = &self.model;
+        if self.datasets.is_empty() {
+            return Err("no [[datasets]]: give at least one (path, features, task)".into());
+        }
+        if m.heads == 0 || !m.dim.is_multiple_of(m.heads) {
+            return Err(format!(
+                "model.dim {} must be a multiple of model.heads {}",
+                m.dim, m.heads
+            ));
+        }
+        if m.heads <= self.roi.drop_heads {
+            return Err(format!(
+                "model.heads {} must exceed roi.drop_heads {}",
+                m.heads, self.roi.drop_heads
+            ));
+        }
+        if m.n_obs == 0 || m.horizon < m.n_obs || m.down_dims.is_empty() {
+            return Err("model: need n_obs >= 1, horizon >= n_obs and down_dims non-empty".into());
+        }
+        // The U-Net halves the horizon at every level but the last.
+        let halvings = m.down_dims.len() - 1;
+        if !m.horizon.is_multiple_of(1 << halvings) {
+            return Err(format!(
+                "model.horizon {} must be divisible by 2^{halvings} for {} U-Net levels",
+                m.horizon,
+                m.down_dims.len()
+            ));
+        }
+        if !(self.roi.top_p > 0.0 && self.roi.top_p <= 1.0) {
+            return Err(format!(
+                "roi.top_p must be in (0, 1], found {}",
+                self.roi.top_p
+            ));
+        }
+        if self.optim.batch_size == 0 || self.schedule.steps == 0 {
+            return Err("optim.batch_size and schedule.steps must be at least 1".into());
+        }
+        if m.objective == Objective::Imle && m.imle_samples == 0 {
+            return Err("model.imle_samples must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// Width of Seeker's proprioception: eef translation (3) + gripper (2) [+ rotation (4)].
+    pub fn state_dim(&self) -> usize {
+        if self.model.rotation {
+            9
+        } else {
+            5
+        }
+    }
+
+    /// The model for tokens of width `token_dim` on a `grid`, task embeddings of `task_dim`.
+    pub fn seeker_config(
+        &self,
+        token_dim: usize,
+        grid: (usize, usize),
+        task_dim: usize,
+        action_dim: usize,
+    ) -> SeekerConfig {
+        let m = &self.model;
+        let readout = ReadoutConfig::new(token_dim, grid.0, grid.1, self.state_dim(), task_dim)
+            .with_dim(m.dim)
+            .with_heads(m.heads)
+            .with_steps(m.steps)
+            .with_film_hidden(m.film_hidden)
+            .with_position_embedding(m.position_embedding);
+        SeekerConfig::new(readout, action_dim)
+            .with_horizon(m.horizon)
+            .with_n_obs(m.n_obs)
+            .with_task_proj_dim(m.task_proj_dim)
+            .with_down_dims(m.down_dims.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_and_unknown_keys_are_refused() {
+        let text = "[[datasets]]\npath = \"a.hdf5\"\nfeatures = \"a.features\"\ntask = \"stack\"\n";
+        let cfg: TrainConfig = toml::from_str(text).unwrap();
+        assert_eq!(
+            (cfg.model.dim, cfg.model.heads, cfg.model.steps),
+            (384, 6, 2)
+        );
+        assert_eq!((cfg.model.horizon, cfg.model.n_obs), (16, 2));
+        assert_eq!(cfg.model.objective, Objective::Diffusion);
+        assert_eq!((cfg.roi.top_p, cfg.roi.drop_heads), (0.8, 2));
+        assert_eq!(cfg.optim, OptimConfig::default());
+        cfg.validate().unwrap();
+        let back: TrainConfig = toml::from_str(&cfg.to_toml()).unwrap();
+        assert_eq!(back, cfg);
+        assert!(toml::from_str::<TrainConfig>("[model]\nwidth = 3\n").is_err());
+        let flow: TrainConfig =
+            toml::from_str(&format!("{text}[model]\nobjective = \"flow_matching\"\n")).unwrap();
+        assert_eq!(flow.model.objective, Objective::FlowMatching);
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut cfg = TrainConfig {
+            datasets: vec![DatasetSpec {
+                path: "a".into(),
+                features: "b".into(),
+                task: "t".into(),
+            }],
+            ..TrainConfig::default()
+        };
+        cfg.model.heads = 5;
+        assert!(cfg.validate().unwrap_err().contains("model.dim"));
+        cfg.model.heads = 6;
+        cfg.model.horizon = 10;
+        assert!(cfg.validate().unwrap_err().contains("model.horizon"));
+        cfg.model.horizon = 16;
+        cfg.datasets.clear();
+        assert!(cfg.validate().unwrap_err().contains("datasets"));
+    }
+    #[test]
+    fn the_shipped_config_loads_with_the_papers_values() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/seeker.toml");
+        let cfg = TrainConfig::load(&p).unwrap();
+        let defaults = TrainConfig {
+            datasets: cfg.datasets.clone(),
+            ..TrainConfig::default()
+        };
+        assert_eq!(
+            cfg, defaults,
+            "configs/seeker.toml must spell out the defaults"
+        );
+        assert_eq!(cfg.datasets.len(), 2);
+    }
+}

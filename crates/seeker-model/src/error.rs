@@ -1,0 +1,32 @@
+use seeker_data::DataError;
+use seeker_vision::VisionError;
+
+/// Errors of training, checkpoints and extraction. Each names the file and what was expected.
+#[derive(Debug, thiserror::Error)]
+pub enum SeekerError {
+    #[error(transparent)]
+    Data(#[from] DataError),
+    #[error(transparent)]
+    Vision(#[from] VisionError),
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    #[error(transparent)]
+    Image(#[from] seeker_data::image::ImageError),
+    #[error(transparent)]
+    Roi(#[from] crate::roi::RoiError),
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl SeekerError {
+    pub fn file(path: impl AsRef<std::path::Path>, message: impl Into<String>) -> Self {
+        SeekerError::File {
+            path: path.as_ref().display().to_string(),
+            message: message.into(),
+        }
+    }
+}
+
+pub type Result<T> = std::result::Result<T, SeekerError>;

@@ -1,0 +1,195 @@
+//! ROIs for every frame of a demo with a trained readout (paper §5: "ROIs are precomputed
+//! offline for every frame of a dataset"). Per frame: the top-p patch mask, the tight box
+//! in stored-image pixels, the fused map after head dropping, the per-head maps and weights,
+//! the context vector and the keyframe score.
+
+use burn::prelude::*;
+use seeker_data::image::BoxPx;
+
+use crate::checkpoint::Checkpoint;
+use crate::error::{Result, SeekerError};
+use crate::keyframes;
+use crate::readout::Readout;
+use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
+
+/// Frames per readout call.
+const CHUNK: usize = 64;
+
+/// Keys written per demo (under `roi/`), with their per-frame shapes.
+pub const KEYS: [&str; 8] = [
+    "roi/mask",
+    "roi/view",
+    "roi/box",
+    "roi/fused",
+    "roi/head_maps",
+    "roi/head_weights",
+    "roi/context",
+    "roi/keyframe",
+];
+
+/// A demo's ROIs, frame-major.
+#[derive(Debug, Clone, Default)]
+pub struct DemoRois {
+    pub frames: usize,
+    pub patches: usize,
+    pub heads: usize,
+    pub dim: usize,
+    /// `[T, Np]`, 1 = kept by top-p.
+    pub mask: Vec<u8>,
+    /// `[T, 4]` (x_min, y_min, x_max, y_max) in stored-frame pixels.
+    pub box_px: Vec<f32>,
+    /// `[T, 3]` (top, left, side): the crop of the stored frame the tokens came from.
+    pub view: Vec<f32>,
+    /// `[T, Np]`, after dropping the lowest heads.
+    pub fused: Vec<f32>,
+    /// `[T, H, Np]`, the last step's head maps.
+    pub head_maps: Vec<f32>,
+    /// `[T, H]`
+    pub head_weights: Vec<f32>,
+    /// `[T, D]`
+    pub context: Vec<f32>,
+    /// `[T]`: 1 − cos(C̃_{t−1}, C̃_t).
+    pub keyframe: Vec<f32>,
+}
+
+impl DemoRois {
+    pub fn box_at(&self, t: usize) -> BoxPx {
+        let b = &self.box_px[4 * t..4 * t + 4];
+        BoxPx::new(b[0], b[1], b[2], b[3])
+    }
+}
+
+/// Where token cells sit in the 224 input for a backbone of the given name.
+pub fn geometry(backbone: &str, grid: [usize; 2], stride_px: usize) -> CellGeometry {
+    if backbone.starts_with("efficientnet") {
+        CellGeometry::efficientnet_lite0()
+    } else {
+        CellGeometry::vit((grid[0], grid[1]), stride_px)
+    }
+}
+
+/// A trained readout ready to run on one task's frames.
+pub struct Extractor {
+    readout: Readout,
+    pub geometry: CellGeometry,
+    roi: RoiConfig,
+    task: Vec<f32>,
+    state_dim: usize,
+    token_dim: usize,
+    device: Device,
+}
+
+impl Extractor {
+    pub fn new(ckpt: &Checkpoint, task_embedding: Vec<f32>) -> Result<Self> {
+        let device = Device::flex();
+        let t = &ckpt.meta.tokens;
+        if task_embedding.len() != ckpt.meta.task_dim {
+            return Err(SeekerError::Invalid(format!(
+                "task embedding has {} values, the checkpoint expects {}",
+                task_embedding.len(),
+                ckpt.meta.task_dim
+            )));
+        }
+        Ok(Extractor {
+            readout: ckpt.readout(&device)?,
+            geometry: geometry(&t.backbone, t.grid, t.stride_px),
+            roi: ckpt.config.roi.config(),
+            task: task_embedding,
+            state_dim: ckpt.meta.state_dim,
+            token_dim: t.dim,
+            device,
+        })
+    }
+
+    /// One demo: `tokens(t)` gives frame t's tokens `[Np·D]`, `state` is `[T, S]` normalised,
+    /// `views[t]` the crop the tokens were taken from.
+    pub fn demo(
+        &self,
+        frames: usize,
+        tokens: &mut dyn FnMut(usize) -> Result<Vec<f32>>,
+        state: &[f32],
+        views: &[ViewCrop],
+    ) -> Result<DemoRois> {
+        let np = self.geometry.grid.0 * self.geometry.grid.1;
+        let (s, d_in) = (self.state_dim, self.token_dim);
+        if state.len() != frames * s || views.len() != frames {
+            return Err(SeekerError::Invalid(format!(
+                "extract: {frames} frames but {} state values (x{s}) and {} views",
+                state.len(),
+                views.len()
+            )));
+        }
+        let mut out = DemoRois {
+            frames,
+            patches: np,
+            ..DemoRois::default()
+        };
+        let mut contexts = Vec::with_capacity(frames);
+        for t0 in (0..frames).step_by(CHUNK) {
+            let n = CHUNK.min(frames - t0);
+            let mut tok = Vec::with_capacity(n * np * d_in);
+            for t in t0..t0 + n {
+                let v = tokens(t)?;
+                if v.len() != np * d_in {
+                    return Err(SeekerError::Invalid(format!(
+                        "frame {t}: {} token values, expected {np} x {d_in}",
+                        v.len()
+                    )));
+                }
+                tok.extend_from_slice(&v);
+            }
+            let task: Vec<f32> = self
+                .task
+                .iter()
+                .copied()
+                .cycle()
+                .take(n * self.task.len())
+                .collect();
+            let o = self.readout.forward(
+                Tensor::<1>::from_floats(tok.as_slice(), &self.device).reshape([n, np, d_in]),
+                Tensor::<1>::from_floats(task.as_slice(), &self.device)
+                    .reshape([n, self.task.len()]),
+                Tensor::<1>::from_floats(&state[t0 * s..(t0 + n) * s], &self.device)
+                    .reshape([n, s]),
+                None,
+            );
+            let h = o.head_weights.dims()[1];
+            let d = o.context.dims()[1];
+            out.heads = h;
+            out.dim = d;
+            let read = |t: Tensor<2>| -> Result<Vec<f32>> {
+                t.into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| SeekerError::Invalid(format!("{e:?}")))
+            };
+            let maps = read(o.head_maps.reshape([n, h * np]))?;
+            let weights = read(o.head_weights)?;
+            let ctx = read(o.context)?;
+            for i in 0..n {
+                let r = roi::extract(
+                    &maps[i * h * np..(i + 1) * h * np],
+                    &weights[i * h..(i + 1) * h],
+                    &self.geometry,
+                    &views[t0 + i],
+                    &self.roi,
+                )?;
+                out.mask.extend(r.mask.iter().map(|&m| u8::from(m)));
+                out.box_px.extend([
+                    r.box_px.x_min,
+                    r.box_px.y_min,
+                    r.box_px.x_max,
+                    r.box_px.y_max,
+                ]);
+                out.fused.extend_from_slice(&r.fused);
+                let v = &views[t0 + i];
+                out.view.extend([v.top, v.left, v.side]);
+                contexts.push(ctx[i * d..(i + 1) * d].to_vec());
+            }
+            out.head_maps.extend_from_slice(&maps);
+            out.head_weights.extend_from_slice(&weights);
+            out.context.extend_from_slice(&ctx);
+        }
+        out.keyframe = keyframes::scores(&contexts);
+        Ok(out)
+    }
+}
