@@ -225,10 +225,9 @@ fn overlay(d: &DemoView, t: usize) -> Image<u8> {
                 None => (0.0, 0.45),
             };
             let hc = heat(fused_cell(fused, peak, &d.geometry, &d.views[t], x, y));
-            for ch in 0..3 {
+            for (ch, h) in hc.iter().enumerate() {
                 let v = img.data()[i + ch] as f32 * dim;
-                img.data_mut()[i + ch] =
-                    (v * (1.0 - a) + hc[ch] * a).round().clamp(0.0, 255.0) as u8;
+                img.data_mut()[i + ch] = (v * (1.0 - a) + h * a).round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -257,8 +256,8 @@ fn head_tile(d: &DemoView, t: usize, k: usize, side: usize) -> Image<u8> {
             let c = (y * gh / side) * gw + x * gw / side;
             let hc = heat(map[c] / peak);
             let i = (y * side + x) * 3;
-            for ch in 0..3 {
-                img.data_mut()[i + ch] = hc[ch] as u8;
+            for (ch, h) in hc.iter().enumerate() {
+                img.data_mut()[i + ch] = *h as u8;
             }
         }
     }

@@ -18,7 +18,9 @@
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{mish, softmax};
+use burn::tensor::activation::softmax;
+
+use crate::unet::mish;
 
 /// Readout shape; the defaults are the paper's (D = 384, H = 6, T = 2).
 #[derive(Config, Debug)]
