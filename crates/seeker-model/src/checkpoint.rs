@@ -365,23 +365,25 @@ mod tests {
             let rec = burn::optim::OptimizerRecord::load(&op).unwrap();
             (fresh, adamw(&OptimConfig::default()).load_record(rec))
         };
-        // Without the AdamW moments the first resumed step would move the loss by ~1e-2 at
-        // this rate; loaded tensors are laid out afresh, so sums may round differently (≤ 1e-5).
+        // Without the AdamW moments the second resumed step's loss differs by ~0.15 at this
+        // rate; with them by ~2e-6 (release) to 2e-5 (debug) relative: loaded tensors are laid
+        // out afresh, so sums round differently.
         let mut fresh_opt = adamw(&OptimConfig::default());
         let (probe, _) = step(resumed.0.clone(), &mut fresh_opt, &b);
         let (_, without_state) = step(probe, &mut fresh_opt, &b);
         let mut with_state = (straight.0.clone(), straight.1.clone());
         let (a1, _) = step(with_state.0, &mut with_state.1, &b);
         let (_, la1) = step(a1, &mut with_state.1, &b);
+        assert_eq!(straight.1.to_record().len(), resumed.1.to_record().len());
         assert!(
-            (without_state - la1).abs() > 1e-4,
+            (without_state - la1).abs() > 1e-2,
             "the test cannot tell state from no state"
         );
         for k in 0..3 {
             let (a, la) = step(straight.0, &mut straight.1, &b);
             let (c, lc) = step(resumed.0, &mut resumed.1, &b);
             assert!(
-                (la - lc).abs() <= 1e-5 * la.abs().max(1.0),
+                (la - lc).abs() <= 1e-4 * la.abs().max(1.0),
                 "loss after {k} resumed steps: {la} vs {lc}"
             );
             straight.0 = a;
