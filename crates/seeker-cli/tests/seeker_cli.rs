@@ -135,7 +135,7 @@ warmup_steps = 2
 [schedule]
 steps = 6
 log_every = 1
-checkpoint_every = 2
+checkpoint_every = 1
 [trim]
 tau_steps = 2
 "#,
@@ -204,10 +204,11 @@ fn train_resume_extract_evaluate_and_draw() {
     ] {
         assert!(ckpt.join(f).exists(), "{f} missing");
     }
-    assert!(
-        !run.join("checkpoint-000002").exists(),
-        "only the two newest checkpoints are kept"
-    );
+    // The two newest are kept, and the last ones before each trimming stage (τ = 2, 2τ = 4).
+    for (step, kept) in [(1, false), (2, true), (3, false), (4, true), (5, true)] {
+        let p = run.join(format!("checkpoint-{step:06}"));
+        assert_eq!(p.exists(), kept, "{}", p.display());
+    }
     assert_eq!(
         std::fs::read_to_string(run.join("latest")).unwrap(),
         "checkpoint-000006"

@@ -90,7 +90,9 @@ pub fn latest(run_dir: &Path) -> Result<Option<PathBuf>> {
     }
 }
 
-/// Writes checkpoint `step` of the run atomically and points `latest` at it.
+/// Writes checkpoint `step` of the run atomically and points `latest` at it. Older checkpoints
+/// are removed except the two newest and the last one before each trimming stage begins
+/// (steps τ and 2τ), so the model before trimming can always be compared with the one after.
 pub fn write(
     run_dir: &Path,
     meta: &CheckpointMeta,
@@ -140,12 +142,15 @@ pub fn write(
     }
     std::fs::rename(&tmp, &target).map_err(|e| io(&target, e))?;
     atomic::write_bytes(&run_dir.join("latest"), name.as_bytes())?;
-    prune(run_dir, 2)?;
+    let tau = config.trim.tau_steps;
+    let stages: Vec<usize> = if tau > 0 { vec![tau, 2 * tau] } else { vec![] };
+    prune(run_dir, 2, &stages)?;
     Ok(target)
 }
 
-/// Removes all but the `keep` newest checkpoints.
-fn prune(run_dir: &Path, keep: usize) -> Result<()> {
+/// Removes all but the `keep` newest checkpoints and, for each step in `stages`, the newest
+/// checkpoint at or before it.
+fn prune(run_dir: &Path, keep: usize, stages: &[usize]) -> Result<()> {
     let mut names: Vec<String> = std::fs::read_dir(run_dir)
         .map_err(|e| SeekerError::file(run_dir, e.to_string()))?
         .filter_map(|e| e.ok())
@@ -153,8 +158,23 @@ fn prune(run_dir: &Path, keep: usize) -> Result<()> {
         .filter(|n| n.starts_with("checkpoint-"))
         .collect();
     names.sort();
+    let step_of = |n: &str| n.trim_start_matches("checkpoint-").parse::<usize>().ok();
+    let kept_for_stage: Vec<String> = stages
+        .iter()
+        .filter_map(|&s| {
+            names
+                .iter()
+                .filter(|n| step_of(n).is_some_and(|k| k <= s))
+                .next_back()
+                .cloned()
+        })
+        .collect();
     let n = names.len();
-    for old in names.into_iter().take(n.saturating_sub(keep)) {
+    for old in names
+        .into_iter()
+        .take(n.saturating_sub(keep))
+        .filter(|n| !kept_for_stage.contains(n))
+    {
         let p = run_dir.join(old);
         std::fs::remove_dir_all(&p).map_err(|e| SeekerError::file(&p, e.to_string()))?;
     }
