@@ -455,12 +455,7 @@ impl KeyWriter {
         data: &[T],
     ) -> Result<()> {
         let path = self.temp.path().to_path_buf();
-        let info = self.demos.get(demo).ok_or_else(|| {
-            DataError::Invalid(format!(
-                "demo index {demo} is out of range ({} demos)",
-                self.demos.len()
-            ))
-        })?;
+        let info = self.demo_info(demo)?.clone();
         let group_key = format!("data/{}", info.name);
         let full = format!("{group_key}/{key}");
         if shape.first().copied() != Some(info.len) {
@@ -492,15 +487,19 @@ impl KeyWriter {
         write_array(&path, &group, &group_key, key, shape, data, &self.opts)
     }
 
-    /// Sets a string attribute on demo `demo`'s group (replacing an existing one).
-    pub fn string_attr(&mut self, demo: usize, name: &str, value: &str) -> Result<()> {
-        let path = self.temp.path().to_path_buf();
-        let info = self.demos.get(demo).ok_or_else(|| {
+    fn demo_info(&self, demo: usize) -> Result<&DemoInfo> {
+        self.demos.get(demo).ok_or_else(|| {
             DataError::Invalid(format!(
                 "demo index {demo} is out of range ({} demos)",
                 self.demos.len()
             ))
-        })?;
+        })
+    }
+
+    /// Sets a string attribute on demo `demo`'s group (replacing an existing one).
+    pub fn string_attr(&mut self, demo: usize, name: &str, value: &str) -> Result<()> {
+        let path = self.temp.path().to_path_buf();
+        let info = self.demo_info(demo)?.clone();
         let group_key = format!("data/{}", info.name);
         let group = self
             .file

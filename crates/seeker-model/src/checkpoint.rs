@@ -164,8 +164,7 @@ fn prune(run_dir: &Path, keep: usize, stages: &[usize]) -> Result<()> {
         .filter_map(|&s| {
             names
                 .iter()
-                .filter(|n| step_of(n).is_some_and(|k| k <= s))
-                .next_back()
+                .rfind(|n| step_of(n).is_some_and(|k| k <= s))
                 .cloned()
         })
         .collect();
