@@ -6,9 +6,9 @@
 #   extract the ROI of every frame of held-out demos -> evaluate them against the oracle boxes
 #   -> write an HTML report with the pictures (runs/demo/report/index.html; nothing is opened).
 #
-#   scripts/demo.sh          small run (about 25 minutes on 2 cores)
+#   scripts/demo.sh          small run (9.5 minutes on 2 cores once set up and built; 800 steps)
 #   scripts/demo.sh --full   the README's quality run: 100 training + 20 held-out demos per task,
-#                            5 000 steps (several hours on 2 cores; resumable: rerun to continue)
+#                            5 000 steps (about 2.5 hours on 2 cores; resumable: rerun to continue)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FULL=0
@@ -53,8 +53,10 @@ warmup_steps = 200
 [schedule]
 steps = $STEPS
 checkpoint_every = 200
+# Trimming stays off here: at weight 1 it collapsed the quality run's maps onto one patch
+# (docs/decisions.md); set tau_steps to try it.
 [trim]
-tau_steps = $((STEPS * 3 / 10))
+tau_steps = 0
 EOF
 RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
 $S train --config "$RUN/experiment.toml" $RESUME
