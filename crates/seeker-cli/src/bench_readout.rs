@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 
 use crate::bench::{run_reference, script_path, torch_python};
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use clap::Args;
 use rand::SeedableRng;
@@ -66,11 +66,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
     let readout = ReadoutConfig::new(args.token_dim, 14, 14, 5, 384);
     let cfg = SeekerConfig::new(readout, 7).with_down_dims(args.down_dims.clone());
     let mut model = cfg.init(&device);
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(0.95)
-        .with_beta_2(0.999)
-        .with_weight_decay(1e-6)
-        .init();
+    let mut optim = seeker_model::train::adamw(&seeker_model::train::OptimConfig::default());
     let schedule = DdpmSchedule::diffusion_policy();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let normal = burn::tensor::Distribution::Normal(0.0, 1.0);

@@ -89,7 +89,8 @@ fn boxes(v: &[f32]) -> Vec<BoxPx> {
         .collect()
 }
 
-fn geometry_of(attr: &str, path: &Path) -> Result<CellGeometry> {
+/// The token-cell geometry `seeker extract` records in each demo's `seeker_roi` attribute.
+pub fn geometry_of(attr: &str, path: &Path) -> Result<CellGeometry> {
     let v: serde_json::Value = serde_json::from_str(attr)
         .with_context(|| format!("{}: attribute seeker_roi is not JSON", path.display()))?;
     let grid = v["grid"]

@@ -21,7 +21,7 @@ use seeker_model::keyframes;
 use seeker_model::roi::{CellGeometry, ViewCrop};
 use seeker_sim::Stage;
 
-use crate::eval_roi::open_rois;
+use crate::eval_roi::{geometry_of, open_rois};
 
 #[derive(Args, Debug)]
 pub struct VizArgs {
@@ -93,17 +93,8 @@ fn load(args: &VizArgs) -> Result<DemoView> {
             args.rois.display()
         )
     })?;
+    let geometry = geometry_of(&attr, &args.rois)?;
     let meta: serde_json::Value = serde_json::from_str(&attr)?;
-    let grid = (
-        meta["grid"][0].as_u64().unwrap_or(14) as usize,
-        meta["grid"][1].as_u64().unwrap_or(14) as usize,
-    );
-    let geometry = CellGeometry {
-        grid,
-        stride_px: meta["stride_px"].as_f64().unwrap_or(16.0) as f32,
-        offset_px: meta["offset_px"].as_f64().unwrap_or(0.0) as f32,
-        input_px: meta["input_px"].as_f64().unwrap_or(224.0) as f32,
-    };
     let key = format!("obs/{}_image", args.camera);
     let images = ds.array(i, &key)?;
     let [_, h, w, 3] = images.shape()[..] else {
@@ -217,14 +208,12 @@ fn overlay(d: &DemoView, t: usize) -> Image<u8> {
     for y in 0..h {
         for x in 0..w {
             let i = (y * w + x) * 3;
-            let (a, dim) = match cell_at(&d.geometry, &d.views[t], x as f32 + 0.5, y as f32 + 0.5) {
-                Some(c) => (
-                    0.6 * (fused[c] / peak).powi(2),
-                    if mask[c] > 0 { 1.0 } else { 0.45 },
-                ),
+            let (v, dim) = match cell_at(&d.geometry, &d.views[t], x as f32 + 0.5, y as f32 + 0.5) {
+                Some(c) => (fused[c] / peak, if mask[c] > 0 { 1.0 } else { 0.45 }),
                 None => (0.0, 0.45),
             };
-            let hc = heat(fused_cell(fused, peak, &d.geometry, &d.views[t], x, y));
+            let a = 0.6 * v.powi(2);
+            let hc = heat(v);
             for (ch, h) in hc.iter().enumerate() {
                 let v = img.data()[i + ch] as f32 * dim;
                 img.data_mut()[i + ch] = (v * (1.0 - a) + h * a).round().clamp(0.0, 255.0) as u8;
@@ -236,12 +225,6 @@ fn overlay(d: &DemoView, t: usize) -> Image<u8> {
     }
     draw_box(&mut img, &d.boxes[t], [255, 230, 0], 2);
     img
-}
-
-fn fused_cell(fused: &[f32], peak: f32, g: &CellGeometry, v: &ViewCrop, x: usize, y: usize) -> f32 {
-    cell_at(g, v, x as f32 + 0.5, y as f32 + 0.5)
-        .map(|c| fused[c] / peak)
-        .unwrap_or(0.0)
 }
 
 /// Head `k`'s map at frame t as a `side × side` tile (nearest cell), white frame if kept.
@@ -290,12 +273,13 @@ fn blit(dst: &mut Image<u8>, src: &Image<u8>, x0: usize, y0: usize) {
     }
 }
 
+/// `count` frames evenly spaced from the first to the last.
 fn strip_frames(d: &DemoView, count: usize) -> Vec<usize> {
-    let n = d.frames.len();
-    let mut t: Vec<usize> = (0..count.max(1))
-        .map(|k| k * (n - 1) / count.max(2).saturating_sub(1).max(1))
-        .collect();
-    t.retain(|&x| x < n);
+    let last = d.frames.len().saturating_sub(1);
+    let mut t: Vec<usize> = match count {
+        0 | 1 => vec![0],
+        _ => (0..count).map(|k| k * last / (count - 1)).collect(),
+    };
     t.dedup();
     t
 }
@@ -485,7 +469,7 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let mut ts = strip_frames(&d, args.frames);
+    let ts = strip_frames(&d, args.frames);
     let peaks = keyframes::peaks(&d.keyframe, 0.0, (d.frames.len() / 8).max(3));
     let mut key: Vec<usize> = peaks.into_iter().take(args.frames).collect();
     key.sort();
@@ -496,7 +480,6 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
     write_gif(&d, &args.out.join("rois.gif"))?;
     let svg = chart(&d);
     seeker_data::atomic::write_bytes(&args.out.join("heads.svg"), svg.as_bytes())?;
-    ts.dedup();
     let table = match &args.eval_json {
         Some(p) => eval_table(p)?,
         None => String::new(),

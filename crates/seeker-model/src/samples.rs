@@ -137,6 +137,8 @@ struct TaskData {
 /// Every training task's demos, in memory except the memory-mapped tokens.
 pub struct TrainingSet {
     tasks: Vec<TaskData>,
+    /// Each dataset's `env_name`, in config order.
+    pub env_names: Vec<Option<String>>,
     pub normalizers: Normalizers,
     pub tokens: TokenInfo,
     pub views: usize,
@@ -172,11 +174,7 @@ impl TrainingSet {
         let normalizers = match normalizers {
             Some(n) => n,
             None => {
-                let all: Vec<Dataset> = cfg
-                    .datasets
-                    .iter()
-                    .map(|s| Dataset::open(&s.path))
-                    .collect::<std::result::Result<_, _>>()?;
+                let all: Vec<Dataset> = opened.iter().map(|(_, ds, _)| ds.clone()).collect();
                 Normalizers::fit(&all, &keys)?
             }
         };
@@ -212,6 +210,10 @@ impl TrainingSet {
             }
             tasks.push(TaskData { embedding, demos });
         }
+        let env_names = opened
+            .iter()
+            .map(|(_, ds, _)| ds.env_name().map(str::to_string))
+            .collect();
         let window = WindowConfig {
             n_obs_steps: cfg.model.n_obs,
             horizon: cfg.model.horizon,
@@ -225,6 +227,7 @@ impl TrainingSet {
         let sampler = WindowSampler::new(&window, &episodes, cfg.schedule.seed)?;
         Ok(TrainingSet {
             tasks,
+            env_names,
             normalizers,
             tokens,
             views,
@@ -235,6 +238,11 @@ impl TrainingSet {
             sampler,
             seed: cfg.schedule.seed,
         })
+    }
+
+    /// The text embedding of dataset `i`'s task string.
+    pub fn task_embedding(&self, i: usize) -> Option<&[f32]> {
+        self.tasks.get(i).map(|t| t.embedding.as_slice())
     }
 
     /// Windows in one pass over the data.

@@ -233,14 +233,11 @@ impl Trainer {
             None => (adamw(&cfg.optim), 0),
         };
         let mut tasks = Vec::new();
-        for spec in &cfg.datasets {
-            let env_name = seeker_data::Dataset::open(&spec.path)?
-                .env_name()
-                .map(str::to_string);
+        for (i, (spec, env_name)) in cfg.datasets.iter().zip(&data.env_names).enumerate() {
             tasks.push(checkpoint::TaskEntry {
                 task: spec.task.clone(),
-                env_name,
-                embedding: embed(&spec.task)?,
+                env_name: env_name.clone(),
+                embedding: data.task_embedding(i).unwrap_or_default().to_vec(),
             });
         }
         let meta = CheckpointMeta {
