@@ -87,14 +87,18 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         .with_context(|| format!("opening {}", metrics_path.display()))?;
     let (readout_params, all_params) = trainer.parameters();
     eprintln!(
-        "seeker train: {} task(s), {} windows, tokens {} {}x{}x{} ({} views); readout {:.2} M params, with head {:.2} M; steps {}..{}",
+        "seeker train: {} task(s), {} windows, tokens {} {}x{}x{} ({}); readout {:.2} M params, with head {:.2} M; steps {}..{}",
         cfg.datasets.len(),
         trainer.data.windows(),
         trainer.meta.tokens.backbone,
         trainer.meta.tokens.grid[0],
         trainer.meta.tokens.grid[1],
         trainer.meta.tokens.dim,
-        trainer.data.views,
+        if trainer.data.from_pixels() {
+            "from pixels every step".to_string()
+        } else {
+            format!("{} cached views", trainer.data.views)
+        },
         readout_params as f64 / 1e6,
         all_params as f64 / 1e6,
         trainer.step,

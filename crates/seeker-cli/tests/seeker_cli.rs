@@ -268,6 +268,87 @@ fn train_resume_extract_evaluate_and_draw() {
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("38 frames of 2 demos"), "{err}");
 
+    // The same ROIs with the frames embedded here (--weights) instead of cached tokens: the
+    // cache stores half precision, so the fused maps agree to that rounding.
+    let rois_px = dir.path().join("rois_px.hdf5");
+    let w = weights("efficientnet-lite0.safetensors");
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run),
+        "--dataset",
+        s(&data),
+        "--weights",
+        s(&w),
+        "--out",
+        s(&rois_px),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let (a, b) = (
+        seeker_data::Dataset::open_sidecar(&rois).unwrap(),
+        seeker_data::Dataset::open_sidecar(&rois_px).unwrap(),
+    );
+    for demo in 0..2 {
+        let fa = a.array(demo, "roi/fused").unwrap().read_all_f32().unwrap();
+        let fb = b.array(demo, "roi/fused").unwrap().read_all_f32().unwrap();
+        assert_eq!(fa.len(), fb.len());
+        let worst = fa
+            .iter()
+            .zip(&fb)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "demo {demo}: fused maps differ by {worst}");
+    }
+    // Checkpoint of other weights: refused in one line.
+    let bad_w = dir.path().join("bad.safetensors");
+    let mut bytes = std::fs::read(&w).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&bad_w, bytes).unwrap();
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run),
+        "--dataset",
+        s(&data),
+        "--weights",
+        s(&bad_w),
+        "--out",
+        s(&dir.path().join("z.hdf5")),
+    ]);
+    assert_eq!(code, 1);
+    assert!(err.contains("SHA-256") && err.lines().count() == 1, "{err}");
+
+    // Training from pixels (no `features`): the checkpoint records the same tokens, so the
+    // cached features of the dataset serve its extraction.
+    let run_px = dir.path().join("run_px");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let text = text
+        .replace(&format!("features = \"{}\"\n", s(&feats)), "")
+        .replace(
+            &format!("run_dir = \"{}\"", s(&run)),
+            &format!("run_dir = \"{}\"", s(&run_px)),
+        )
+        .replace("steps = 6", "steps = 2")
+        + &format!("[pixels]\nweights = \"{}\"\n", s(&w));
+    let cfg_px = dir.path().join("pixels.toml");
+    std::fs::write(&cfg_px, text).unwrap();
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg_px), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("from pixels every step"), "{err}");
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run_px),
+        "--dataset",
+        s(&data),
+        "--features",
+        s(&feats),
+        "--out",
+        s(&dir.path().join("rois_from_px.hdf5")),
+    ]);
+    assert_eq!(code, 0, "{err}");
+
     let (code, out, err) = seeker(&[
         "eval-roi",
         "--dataset",

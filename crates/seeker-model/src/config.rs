@@ -12,13 +12,47 @@ use crate::seeker::SeekerConfig;
 use crate::train::OptimConfig;
 
 /// One task's demonstrations: the robomimic file, its feature cache and the task string the
-/// text encoder embeds (it only identifies the task).
+/// text encoder embeds (it only identifies the task). Without `features`, the tokens are
+/// computed every step from the stored frames with the `[pixels]` backbone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DatasetSpec {
     pub path: PathBuf,
-    pub features: PathBuf,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<PathBuf>,
     pub task: String,
+}
+
+/// Training from pixels (datasets without `features`): every step embeds its frames with the
+/// frozen backbone, after a fresh random 224 crop (of 240) and Random Overlay (α 0.6, p 0.5,
+/// §4), the augmentations the cache stores a fixed K of.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PixelSection {
+    /// dinov3-vits16 (the paper's) | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg |
+    /// efficientnet-lite0 (the one whose weights this machine has).
+    pub backbone: String,
+    /// The backbone's safetensors.
+    pub weights: PathBuf,
+    /// Camera whose `obs/<camera>_image` frames are embedded.
+    pub camera: String,
+    /// Folder of overlay textures; empty: 64 procedural ones (as `seeker features`).
+    pub textures: PathBuf,
+    pub overlay_alpha: f32,
+    pub overlay_prob: f32,
+}
+
+impl Default for PixelSection {
+    fn default() -> Self {
+        PixelSection {
+            backbone: "efficientnet-lite0".into(),
+            weights: PathBuf::from("weights/efficientnet-lite0.safetensors"),
+            camera: "agentview".into(),
+            textures: PathBuf::new(),
+            overlay_alpha: 0.6,
+            overlay_prob: 0.5,
+        }
+    }
 }
 
 /// What the action head is trained with (paper §6 compares the ROIs of all four).
@@ -109,6 +143,27 @@ pub struct TrimSection {
     pub tau_steps: usize,
     /// Weight of `L_trim` in the total loss.
     pub weight: f64,
+    /// Steps over which the weight rises linearly from 0 to `weight` after 2τ (0: at once,
+    /// as in the paper).
+    pub ramp_steps: usize,
+    /// The fine box is grown one cell per side until it holds at least this many cells
+    /// (0: no floor, as in the paper). Guards the trimming loop against collapsing onto one
+    /// patch (docs/decisions.md).
+    pub min_box_cells: usize,
+}
+
+impl TrimSection {
+    /// The trimming weight at `step` (0 before 2τ).
+    pub fn weight_at(&self, step: usize) -> f64 {
+        let start = 2 * self.tau_steps;
+        if self.tau_steps == 0 || step < start {
+            return 0.0;
+        }
+        if self.ramp_steps == 0 {
+            return self.weight;
+        }
+        self.weight * ((step - start + 1) as f64 / self.ramp_steps as f64).min(1.0)
+    }
 }
 
 impl Default for TrimSection {
@@ -116,6 +171,8 @@ impl Default for TrimSection {
         TrimSection {
             tau_steps: 0,
             weight: 1.0,
+            ramp_steps: 0,
+            min_box_cells: 0,
         }
     }
 }
@@ -161,6 +218,7 @@ pub struct TrainConfig {
     pub schedule: ScheduleSection,
     pub trim: TrimSection,
     pub roi: RoiSection,
+    pub pixels: PixelSection,
 }
 
 impl Default for TrainConfig {
@@ -174,6 +232,7 @@ impl Default for TrainConfig {
             schedule: ScheduleSection::default(),
             trim: TrimSection::default(),
             roi: RoiSection::default(),
+            pixels: PixelSection::default(),
         }
     }
 }
@@ -241,6 +300,23 @@ impl TrainConfig {
         }
         if self.optim.batch_size == 0 || self.schedule.steps == 0 {
             return Err("optim.batch_size and schedule.steps must be at least 1".into());
+        }
+        let cached = self
+            .datasets
+            .iter()
+            .filter(|d| d.features.is_some())
+            .count();
+        if cached != 0 && cached != self.datasets.len() {
+            return Err(format!(
+                "datasets: {cached} of {} have `features`; give every dataset a feature cache or none (then all train from pixels with [pixels])",
+                self.datasets.len()
+            ));
+        }
+        if !(self.trim.weight.is_finite() && self.trim.weight >= 0.0) {
+            return Err(format!(
+                "trim.weight must be a finite number >= 0, found {}",
+                self.trim.weight
+            ));
         }
         if m.objective == Objective::Imle && m.imle_samples == 0 {
             return Err("model.imle_samples must be at least 1".into());
@@ -310,7 +386,7 @@ mod tests {
         let mut cfg = TrainConfig {
             datasets: vec![DatasetSpec {
                 path: "a".into(),
-                features: "b".into(),
+                features: Some("b".into()),
                 task: "t".into(),
             }],
             ..TrainConfig::default()
@@ -321,9 +397,28 @@ mod tests {
         cfg.model.horizon = 10;
         assert!(cfg.validate().unwrap_err().contains("model.horizon"));
         cfg.model.horizon = 16;
+        cfg.trim.weight = f64::NAN;
+        assert!(cfg.validate().unwrap_err().contains("trim.weight"));
+        cfg.trim.weight = 1.0;
         cfg.datasets.clear();
         assert!(cfg.validate().unwrap_err().contains("datasets"));
     }
+    #[test]
+    fn the_trimming_weight_starts_at_two_tau_and_ramps() {
+        let mut t = TrimSection {
+            tau_steps: 10,
+            weight: 0.5,
+            ..TrimSection::default()
+        };
+        assert_eq!(t.weight_at(19), 0.0);
+        assert_eq!(t.weight_at(20), 0.5, "no ramp: the full weight at 2τ");
+        t.ramp_steps = 4;
+        let w: Vec<f64> = (19..26).map(|s| t.weight_at(s)).collect();
+        assert_eq!(w, [0.0, 0.125, 0.25, 0.375, 0.5, 0.5, 0.5]);
+        t.tau_steps = 0;
+        assert_eq!(t.weight_at(100), 0.0, "trimming off");
+    }
+
     #[test]
     fn the_shipped_config_loads_with_the_papers_values() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/seeker.toml");

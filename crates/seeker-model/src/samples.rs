@@ -1,6 +1,9 @@
-//! Training samples for Seeker from the feature cache (the fast path): several tasks' datasets
-//! at once, each with its task embedding; Diffusion Policy's windows of 2 observation frames
-//! and a 16-step action chunk; a random cached view (crop + Random Overlay) per frame.
+//! Training samples for Seeker: several tasks' datasets at once, each with its task
+//! embedding; Diffusion Policy's windows of 2 observation frames and a 16-step action chunk.
+//! Tokens come from the feature cache (the fast path: a random cached view, crop + Random
+//! Overlay, per frame) or from the stored frames through the frozen backbone every step (a
+//! fresh random crop and overlay per frame; what a GPU user or a dataset too large to cache
+//! wants).
 //!
 //! Sample `i` of the run is window `sampler.nth(i)` and its views come from a generator
 //! seeded by `(seed, i)`, so a resumed run draws exactly the batches an uninterrupted one would.
@@ -8,10 +11,12 @@
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use seeker_data::image::{Image, RandomOverlay, TextureBank};
 use seeker_data::{Dataset, Normalizers, WindowConfig, WindowSampler};
-use seeker_vision::cache::{DemoTokens, FeatureCache};
+use seeker_vision::cache::{render_view, DemoTokens, FeatureCache, ViewSpec};
+use seeker_vision::{Backbone, BackboneKind};
 
-use crate::config::{DatasetSpec, TrainConfig};
+use crate::config::{DatasetSpec, PixelSection, TrainConfig};
 use crate::error::{Result, SeekerError};
 use crate::seeker::Batch;
 
@@ -122,7 +127,8 @@ impl TokenInfo {
 
 struct DemoData {
     len: usize,
-    tokens: DemoTokens,
+    /// The cached tokens; `None` on the pixel path.
+    tokens: Option<DemoTokens>,
     /// `[T, S]`, normalised.
     state: Vec<f32>,
     /// `[T, A]`, normalised.
@@ -132,6 +138,115 @@ struct DemoData {
 struct TaskData {
     embedding: Vec<f32>,
     demos: Vec<DemoData>,
+    dataset: Dataset,
+}
+
+/// The pixel path: the frozen backbone and the augmentations it applies every step.
+struct Pixels {
+    backbone: Backbone,
+    textures: TextureBank,
+    overlay: RandomOverlay,
+    /// `obs/<camera>_image`.
+    key: String,
+    frame_px: [usize; 2],
+    /// Side of the random crop in stored pixels (224 of 240).
+    crop_px: usize,
+}
+
+impl Pixels {
+    fn load(p: &PixelSection, first: &Dataset, seed: u64) -> Result<Self> {
+        let kind: BackboneKind = p
+            .backbone
+            .parse()
+            .map_err(|e| SeekerError::Invalid(format!("pixels.backbone {:?}: {e}", p.backbone)))?;
+        let backbone = Backbone::load(kind, &p.weights)?;
+        let textures = if p.textures.as_os_str().is_empty() {
+            TextureBank::procedural(64, 256, seed)?
+        } else {
+            TextureBank::from_folder(&p.textures)?
+        };
+        let overlay = RandomOverlay::new(p.overlay_alpha, p.overlay_prob)?;
+        let key = format!("obs/{}_image", p.camera);
+        let shape = first.array(0, &key)?.shape().to_vec();
+        let [_, h, w, 3] = shape[..] else {
+            return Err(SeekerError::file(
+                first.path(),
+                format!("{key}: expected uint8 [T, H, W, 3], found {shape:?}"),
+            ));
+        };
+        Ok(Pixels {
+            backbone,
+            textures,
+            overlay,
+            key,
+            frame_px: [h, w],
+            crop_px: ((h.min(w) as f64) * 224.0 / 240.0).round() as usize,
+        })
+    }
+
+    fn info(&self, camera: &str) -> TokenInfo {
+        let kind = self.backbone.kind();
+        TokenInfo {
+            backbone: kind.name().to_string(),
+            weights_sha256: self.backbone.weights_sha256().to_string(),
+            camera: camera.to_string(),
+            grid: [kind.grid().0, kind.grid().1],
+            dim: kind.dim(),
+            stride_px: kind.stride(),
+            frame_px: self.frame_px,
+        }
+    }
+
+    /// The centre view, or a random crop with Random Overlay.
+    fn view(&self, augmented: bool, rng: &mut ChaCha8Rng) -> ViewSpec {
+        let [h, w] = self.frame_px;
+        let side = self.crop_px.min(h).min(w);
+        if !augmented {
+            return ViewSpec {
+                top: (h - side) / 2,
+                left: (w - side) / 2,
+                side,
+                overlay: None,
+            };
+        }
+        ViewSpec {
+            top: rng.random_range(0..=h - side),
+            left: rng.random_range(0..=w - side),
+            side,
+            overlay: self.overlay.sample(&self.textures, rng),
+        }
+    }
+
+    /// Frame `frame` of demo `demo` through `view` and the backbone input pipeline.
+    fn render(
+        &self,
+        ds: &Dataset,
+        demo: usize,
+        frame: usize,
+        view: &ViewSpec,
+    ) -> Result<Image<u8>> {
+        let images = ds.array(demo, &self.key)?;
+        let shape = images.shape();
+        if shape[1..] != [self.frame_px[0], self.frame_px[1], 3] {
+            return Err(SeekerError::file(
+                ds.path(),
+                format!(
+                    "demo {demo} {}: frames {:?}, expected {:?} like the first demo",
+                    self.key,
+                    &shape[1..],
+                    [self.frame_px[0], self.frame_px[1], 3]
+                ),
+            ));
+        }
+        let px: Vec<u8> = images.read_rows(frame, frame + 1)?;
+        let img = Image::new(self.frame_px[0], self.frame_px[1], 3, px)?;
+        Ok(render_view(
+            &img,
+            view,
+            self.overlay.alpha(),
+            &self.textures,
+        )?)
+    }
 }
 
 /// Every training task's demos, in memory except the memory-mapped tokens.
@@ -141,6 +256,7 @@ pub struct TrainingSet {
     pub env_names: Vec<Option<String>>,
     pub normalizers: Normalizers,
     pub tokens: TokenInfo,
+    /// Cached views per frame (the fewest over the datasets); 0 on the pixel path.
     pub views: usize,
     pub state_dim: usize,
     pub action_dim: usize,
@@ -148,6 +264,7 @@ pub struct TrainingSet {
     window: WindowConfig,
     sampler: WindowSampler,
     seed: u64,
+    pixels: Option<Pixels>,
 }
 
 impl TrainingSet {
@@ -158,17 +275,32 @@ impl TrainingSet {
         normalizers: Option<Normalizers>,
         embed: &mut dyn FnMut(&str) -> Result<Vec<f32>>,
     ) -> Result<Self> {
+        cfg.validate().map_err(SeekerError::Invalid)?;
         let mut opened = Vec::with_capacity(cfg.datasets.len());
         let mut tokens: Option<TokenInfo> = None;
         for spec in &cfg.datasets {
             let (ds, cache) = open_pair(spec)?;
-            let info = TokenInfo::of_cache(&cache);
-            match &tokens {
-                None => tokens = Some(info),
-                Some(first) => first.check_same(&info, &spec.features.display().to_string())?,
+            if let (Some(cache), Some(dir)) = (&cache, &spec.features) {
+                let info = TokenInfo::of_cache(cache);
+                match &tokens {
+                    None => tokens = Some(info),
+                    Some(first) => first.check_same(&info, &dir.display().to_string())?,
+                }
             }
             opened.push((spec, ds, cache));
         }
+        let pixels = match tokens {
+            Some(_) => None,
+            None => {
+                let first = &opened
+                    .first()
+                    .ok_or_else(|| SeekerError::Invalid("no datasets".into()))?
+                    .1;
+                let p = Pixels::load(&cfg.pixels, first, cfg.schedule.seed)?;
+                tokens = Some(p.info(&cfg.pixels.camera));
+                Some(p)
+            }
+        };
         let tokens = tokens.ok_or_else(|| SeekerError::Invalid("no datasets".into()))?;
         let keys = lowdim_keys(cfg.model.rotation);
         let normalizers = match normalizers {
@@ -196,19 +328,23 @@ impl TrainingSet {
         for (spec, ds, cache) in &opened {
             let embedding = embed(&spec.task)?;
             task_dim = embedding.len();
-            views = views.min(cache.meta().views);
+            views = views.min(cache.as_ref().map_or(usize::MAX, |c| c.meta().views));
             let mut demos = Vec::with_capacity(ds.demos().len());
             for (i, d) in ds.demos().iter().enumerate() {
                 let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
                 normalizers.get(ACTIONS)?.normalize(&mut actions);
                 demos.push(DemoData {
                     len: d.len,
-                    tokens: cache.demo(&d.name)?,
+                    tokens: cache.as_ref().map(|c| c.demo(&d.name)).transpose()?,
                     state: proprioception(ds, i, &normalizers, cfg.model.rotation)?,
                     actions,
                 });
             }
-            tasks.push(TaskData { embedding, demos });
+            tasks.push(TaskData {
+                embedding,
+                demos,
+                dataset: ds.clone(),
+            });
         }
         let env_names = opened
             .iter()
@@ -230,13 +366,14 @@ impl TrainingSet {
             env_names,
             normalizers,
             tokens,
-            views,
+            views: if views == usize::MAX { 0 } else { views },
             state_dim,
             action_dim,
             task_dim,
             window,
             sampler,
             seed: cfg.schedule.seed,
+            pixels,
         })
     }
 
@@ -251,13 +388,21 @@ impl TrainingSet {
     }
 
     /// Batch `step` of the run: samples `step·B .. (step+1)·B` of the sampler's endless
-    /// shuffled order. With `augmented`, each frame takes a random cached view.
+    /// shuffled order. With `augmented`, each frame takes a random cached view (or, on the
+    /// pixel path, a fresh random crop and overlay).
     /// → tokens `[B, To, Np, D]`, task `[B, E]`, state `[B, To, S]`, actions `[B, H, A]`.
-    pub fn batch(&self, step: usize, batch_size: usize, augmented: bool, device: &Device) -> Batch {
+    pub fn batch(
+        &self,
+        step: usize,
+        batch_size: usize,
+        augmented: bool,
+        device: &Device,
+    ) -> Result<Batch> {
         let to = self.window.n_obs_steps;
         let h = self.window.horizon;
         let (np, d) = (self.tokens.patches(), self.tokens.dim);
         let mut tok = Vec::with_capacity(batch_size * to * np * d);
+        let mut images = Vec::new();
         let mut task = Vec::with_capacity(batch_size * self.task_dim);
         let mut state = Vec::with_capacity(batch_size * to * self.state_dim);
         let mut actions = Vec::with_capacity(batch_size * h * self.action_dim);
@@ -270,14 +415,33 @@ impl TrainingSet {
             let demo = &t.demos[w.demo];
             task.extend_from_slice(&t.embedding);
             for f in self.window.obs_frames(w.t, demo.len) {
-                let view = if augmented && self.views > 1 {
-                    rng.random_range(0..self.views)
-                } else {
-                    0
-                };
-                match demo.tokens.tokens(f, view) {
-                    Some(v) => tok.extend_from_slice(&v),
-                    None => tok.extend(std::iter::repeat_n(0.0, np * d)),
+                match (&self.pixels, &demo.tokens) {
+                    (Some(p), _) => {
+                        let view = p.view(augmented, &mut rng);
+                        images.push(p.render(&t.dataset, w.demo, f, &view)?);
+                    }
+                    (None, Some(cache)) => {
+                        let view = if augmented && self.views > 1 {
+                            rng.random_range(0..self.views)
+                        } else {
+                            0
+                        };
+                        let v = cache.tokens(f, view).ok_or_else(|| {
+                            SeekerError::Invalid(format!(
+                                "feature cache of {}: no tokens for demo {} frame {f} view {view}",
+                                t.dataset.path().display(),
+                                w.demo
+                            ))
+                        })?;
+                        tok.extend_from_slice(&v);
+                    }
+                    (None, None) => {
+                        return Err(SeekerError::Invalid(format!(
+                            "{}: demo {} has neither cached tokens nor a pixel source",
+                            t.dataset.path().display(),
+                            w.demo
+                        )))
+                    }
                 }
                 let s = self.state_dim;
                 state.extend_from_slice(&demo.state[f * s..(f + 1) * s]);
@@ -287,7 +451,10 @@ impl TrainingSet {
                 actions.extend_from_slice(&demo.actions[f * a..(f + 1) * a]);
             }
         }
-        Batch {
+        if let Some(p) = &self.pixels {
+            tok = p.backbone.embed(&images)?.patches;
+        }
+        Ok(Batch {
             tokens: Tensor::<1>::from_floats(tok.as_slice(), device)
                 .reshape([batch_size, to, np, d]),
             task: Tensor::<1>::from_floats(task.as_slice(), device)
@@ -302,12 +469,17 @@ impl TrainingSet {
                 h,
                 self.action_dim,
             ]),
-        }
+        })
+    }
+
+    /// Whether tokens are computed from pixels every step.
+    pub fn from_pixels(&self) -> bool {
+        self.pixels.is_some()
     }
 }
 
-/// A dataset and its feature cache, checked against each other.
-pub fn open_pair(spec: &DatasetSpec) -> Result<(Dataset, FeatureCache)> {
+/// A dataset and its feature cache (if it has one), checked against each other.
+pub fn open_pair(spec: &DatasetSpec) -> Result<(Dataset, Option<FeatureCache>)> {
     let ds = Dataset::open(&spec.path)?;
     if ds.demos().is_empty() {
         return Err(SeekerError::file(
@@ -315,7 +487,10 @@ pub fn open_pair(spec: &DatasetSpec) -> Result<(Dataset, FeatureCache)> {
             "holds no demos; nothing to train on",
         ));
     }
-    let cache = FeatureCache::open(&spec.features)?;
+    let Some(dir) = &spec.features else {
+        return Ok((ds, None));
+    };
+    let cache = FeatureCache::open(dir)?;
     cache.check_dataset(&ds)?;
-    Ok((ds, cache))
+    Ok((ds, Some(cache)))
 }

@@ -120,6 +120,8 @@ pub struct StepLog {
     pub loss: f32,
     pub fine_loss: Option<f32>,
     pub trim_loss: Option<f32>,
+    /// The trimming weight in force (it ramps over `trim.ramp_steps`).
+    pub trim_weight: Option<f32>,
     pub lr: f64,
     pub steps_per_s: f64,
     pub elapsed_s: f64,
@@ -130,12 +132,13 @@ pub struct StepLog {
     pub stage: String,
 }
 
-/// The top-p box (in cells) of each row's fused map; maps `[N, H, Np]`, weights `[N, H]`
-/// → `[N · Np]` (1 inside the box).
+/// The top-p box (in cells) of each row's fused map, grown to at least `min_cells` cells;
+/// maps `[N, H, Np]`, weights `[N, H]` → `[N · Np]` (1 inside the box).
 fn box_masks(
     out: &ReadoutOutput,
     grid: (usize, usize),
     roi: &RoiConfig,
+    min_cells: usize,
 ) -> Result<(Vec<f32>, Vec<bool>)> {
     let [n, h, np] = out.head_maps.dims();
     let maps: Vec<f32> = tensor_vec(out.head_maps.clone())?;
@@ -150,7 +153,7 @@ fn box_masks(
             roi.drop_heads,
         )?;
         let (mask, _) = roi::top_p_mask(&fused, roi.top_p)?;
-        let b = trim::box_cells(&mask, grid);
+        let b = trim::grow_box(&trim::box_cells(&mask, grid), grid, min_cells);
         flat.extend(b.iter().map(|&v| if v { 1.0 } else { 0.0 }));
         cells.extend(b);
     }
@@ -289,7 +292,7 @@ impl Trainer {
             cfg.optim.batch_size,
             cfg.schedule.augmented_views,
             &self.device,
-        );
+        )?;
         let m = &cfg.model;
         let (loss, out) = self.coarse.loss(
             m.objective,
@@ -301,7 +304,7 @@ impl Trainer {
         );
         let grid = (self.meta.tokens.grid[0], self.meta.tokens.grid[1]);
         let roi_cfg = cfg.roi.config();
-        let (_, coarse_cells) = box_masks(&out, grid, &roi_cfg)?;
+        let (_, coarse_cells) = box_masks(&out, grid, &roi_cfg, 0)?;
         let np = grid.0 * grid.1;
         let mut total = loss.clone();
         let mut log = StepLog {
@@ -336,14 +339,16 @@ impl Trainer {
             log.stage = "coarse+fine".into();
             total = total + fine_loss;
             if stage == Stage::Trimming {
-                let (fine_box, _) = box_masks(&fine_out, grid, &roi_cfg)?;
+                let (fine_box, _) = box_masks(&fine_out, grid, &roi_cfg, cfg.trim.min_box_cells)?;
                 let fine_box =
                     Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
                 let trim =
                     trim::trim_loss(out.head_maps.clone(), out.head_weights.clone(), fine_box);
+                let weight = cfg.trim.weight_at(step);
                 log.trim_loss = Some(trim.clone().into_scalar::<f32>());
+                log.trim_weight = Some(weight as f32);
                 log.stage = "trimming".into();
-                total = total + trim * cfg.trim.weight as f32;
+                total = total + trim * weight as f32;
             }
         }
         // Diagnostics on the current frames (last observation step).

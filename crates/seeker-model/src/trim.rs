@@ -51,6 +51,42 @@ pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
         .collect()
 }
 
+/// A box (cells of a grid rectangle, as `box_cells` gives) grown one cell per side in turn
+/// (up, left, down, right, so it stays near square; clipped at the grid's edge) until it holds at least `min_cells`
+/// cells or the whole grid: `[h·w]` → `[h·w]`.
+pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<bool> {
+    let (h, w) = grid;
+    let count = cells.iter().filter(|c| **c).count();
+    if count >= min_cells.min(h * w) {
+        return cells.to_vec();
+    }
+    let (mut r0, mut r1, mut c0, mut c1) = (h, 0, w, 0);
+    for (i, _) in cells.iter().enumerate().filter(|(_, c)| **c) {
+        r0 = r0.min(i / w);
+        r1 = r1.max(i / w);
+        c0 = c0.min(i % w);
+        c1 = c1.max(i % w);
+    }
+    if r0 > r1 {
+        return vec![true; h * w];
+    }
+    let area = |r0: usize, r1: usize, c0: usize, c1: usize| (r1 - r0 + 1) * (c1 - c0 + 1);
+    let mut side = 0;
+    while area(r0, r1, c0, c1) < min_cells && area(r0, r1, c0, c1) < h * w {
+        match side % 4 {
+            0 if r0 > 0 => r0 -= 1,
+            1 if c0 > 0 => c0 -= 1,
+            2 if r1 + 1 < h => r1 += 1,
+            3 if c1 + 1 < w => c1 += 1,
+            _ => {}
+        }
+        side += 1;
+    }
+    (0..h * w)
+        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
+        .collect()
+}
+
 /// `L_trim`: maps `[B, H, Np]` (the coarse last-step head maps), weights `[B, H]`,
 /// box_mask `[B, Np]` (1 inside the fine box) → scalar `[1]`, averaged over the batch.
 pub fn trim_loss(maps: Tensor<3>, weights: Tensor<2>, box_mask: Tensor<2>) -> Tensor<1> {
@@ -87,6 +123,29 @@ mod tests {
             .collect();
         assert_eq!(b, want);
         assert!(box_cells(&[false; 4], (2, 2)).iter().all(|v| *v));
+    }
+
+    #[test]
+    fn grow_box_reaches_the_floor_and_stops_at_the_edge() {
+        let mut one = vec![false; 25];
+        one[0] = true; // corner (0, 0): can only grow down and right
+        let g = grow_box(&one, (5, 5), 9);
+        let want: Vec<bool> = (0..25).map(|i| i / 5 <= 2 && i % 5 <= 2).collect();
+        assert_eq!(g, want, "a 3×3 box in the corner");
+        let mut mid = vec![false; 25];
+        mid[12] = true; // centre (2, 2)
+        let g = grow_box(&mid, (5, 5), 4);
+        assert_eq!(
+            g.iter().filter(|c| **c).count(),
+            4,
+            "grown just to the floor"
+        );
+        assert!(g[12] && g[7] && g[11] && g[6], "up, then left: a 2×2 box");
+        assert_eq!(grow_box(&mid, (5, 5), 1), mid, "already at the floor");
+        assert!(
+            grow_box(&mid, (5, 5), 100).iter().all(|c| *c),
+            "capped at the grid"
+        );
     }
 
     #[test]

@@ -1,0 +1,147 @@
+//! Training from pixels: the tokens a batch computes through the backbone from the stored
+//! frames equal the feature cache's for the centre view (so the two paths train the same
+//! model), and the augmented views are fresh crops and overlays, drawn again identically for
+//! the same step (so a resumed pixel run repeats its batches). Real EfficientNet-Lite0 weights
+//! (`scripts/setup.sh`).
+
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use seeker_data::image::TextureBank;
+use seeker_data::{Dataset, DatasetWriter, WriteOptions};
+use seeker_model::config::{DatasetSpec, TrainConfig};
+use seeker_model::samples::TrainingSet;
+use seeker_vision::cache::{self, AugmentSpec, BuildConfig};
+use seeker_vision::{Backbone, BackboneKind};
+
+fn weights() -> PathBuf {
+    let p =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../weights/efficientnet-lite0.safetensors");
+    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
+    p
+}
+
+/// Two demos of a red square moving over a grey table, with the low-dim keys Seeker reads.
+fn make_dataset(path: &Path) {
+    let mut w = DatasetWriter::create(
+        path,
+        &serde_json::json!({"env_name": "Stack"}),
+        WriteOptions::default(),
+    )
+    .unwrap();
+    for n in [10usize, 9] {
+        let mut d = w.demo().unwrap();
+        let mut px = vec![0u8; n * 240 * 240 * 3];
+        for (i, v) in px.iter_mut().enumerate() {
+            *v = 60 + ((i / 3 / 240) % 40) as u8 + (i % 3) as u8 * 20;
+        }
+        let (mut eef, mut actions, mut grip) = (vec![], vec![], vec![]);
+        for t in 0..n {
+            let x = 30 + t * 18;
+            for y in 90..126 {
+                for xx in x..x + 36 {
+                    let i = ((t * 240 + y) * 240 + xx) * 3;
+                    px[i..i + 3].copy_from_slice(&[220, 20, 20]);
+                }
+            }
+            eef.extend([t as f64 * 0.1, 0.0, 1.0]);
+            grip.extend([0.04 - 0.002 * t as f64, -0.04 + 0.002 * t as f64]);
+            actions.extend([t as f64 / n as f64, 0.1, 0.0, 0.0, 0.0, 0.0, -1.0]);
+        }
+        d.write("actions", &[n, 7], &actions).unwrap();
+        d.write("obs/agentview_image", &[n, 240, 240, 3], &px)
+            .unwrap();
+        d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
+        d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
+        d.finish().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn config(data: &Path, features: Option<PathBuf>) -> TrainConfig {
+    let mut cfg = TrainConfig {
+        datasets: vec![DatasetSpec {
+            path: data.to_path_buf(),
+            features,
+            task: "stack".into(),
+        }],
+        ..TrainConfig::default()
+    };
+    cfg.pixels.weights = weights();
+    cfg
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    make_dataset(&data);
+    let feats = dir.path().join("d.features");
+    let ds = Dataset::open(&data).unwrap();
+    let backbone = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    let textures = TextureBank::procedural(4, 64, 0).unwrap();
+    let build = BuildConfig {
+        camera: "agentview".into(),
+        augment: AugmentSpec {
+            count: 0,
+            seed: 0,
+            crop_px: 224,
+            overlay_alpha: 0.6,
+            overlay_prob: 0.5,
+            textures: "procedural:4:0".into(),
+        },
+        textures: &textures,
+        batch_frames: 4,
+    };
+    cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
+
+    let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
+    let cached = TrainingSet::load(&config(&data, Some(feats)), None, &mut embed).unwrap();
+    let pixels = TrainingSet::load(&config(&data, None), None, &mut embed).unwrap();
+    assert!(pixels.from_pixels() && !cached.from_pixels());
+    assert_eq!(pixels.tokens.backbone, cached.tokens.backbone);
+    assert_eq!(pixels.tokens.weights_sha256, cached.tokens.weights_sha256);
+    assert_eq!(pixels.tokens.grid, cached.tokens.grid);
+
+    let device = Device::flex();
+    let (b, step) = (3, 1);
+    let a = cached.batch(step, b, false, &device).unwrap();
+    let p = pixels.batch(step, b, false, &device).unwrap();
+    assert_eq!(p.tokens.dims(), a.tokens.dims());
+    assert_eq!(values(p.state), values(a.state));
+    assert_eq!(values(p.actions), values(a.actions));
+    // The cache stores half precision: |x − f16(x)| ≤ 2^-11 |x| (+ subnormals).
+    let (pt, at) = (values(p.tokens), values(a.tokens));
+    let worst = pt
+        .iter()
+        .zip(&at)
+        .map(|(x, y)| (x - y).abs() / (1e-3 + x.abs()))
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 1e-3,
+        "centre-view tokens differ by {worst} (relative)"
+    );
+
+    let aug1 = values(pixels.batch(step, b, true, &device).unwrap().tokens);
+    let aug2 = values(pixels.batch(step, b, true, &device).unwrap().tokens);
+    assert_eq!(
+        aug1, aug2,
+        "the same step must draw the same crops and overlays"
+    );
+    let moved = aug1
+        .iter()
+        .zip(&pt)
+        .filter(|(x, y)| (*x - *y).abs() > 1e-2)
+        .count();
+    assert!(
+        moved > pt.len() / 10,
+        "augmented tokens should differ from the centre view's ({moved} of {} moved)",
+        pt.len()
+    );
+    let other = values(pixels.batch(step + 1, b, true, &device).unwrap().tokens);
+    assert_ne!(aug1, other, "another step draws other samples");
+}
