@@ -80,6 +80,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
             burn::tensor::Distribution::Uniform(-1.0, 1.0),
             &device,
         ),
+        first_view: None,
     };
     let mut step = |model: seeker_model::seeker::Seeker| {
         let (loss, _) = model.diffusion_loss(&batch, None, &schedule, &mut rng);

@@ -104,6 +104,15 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         trainer.step,
         cfg.schedule.steps
     );
+    if let Some(f) = &trainer.data.first_view {
+        eprintln!(
+            "first view: {} (step {}, camera {}), its {}-wide contexts computed for every frame",
+            f.checkpoint.display(),
+            f.step,
+            f.camera,
+            f.context_dim
+        );
+    }
     let total = cfg.schedule.steps;
     let stop = args.until.unwrap_or(total).min(total);
     let bar = if args.quiet {

@@ -79,6 +79,14 @@ fn make_dataset(path: &Path, lens: &[usize]) {
         d.write("actions", &[n, 7], &actions).unwrap();
         d.write("obs/agentview_image", &[n, 240, 240, 3], &px)
             .unwrap();
+        // The wrist camera: the same scene mirrored left to right.
+        let mut eih = px.clone();
+        for row in eih.chunks_exact_mut(240 * 3) {
+            let mirrored: Vec<u8> = row.chunks_exact(3).rev().flatten().copied().collect();
+            row.copy_from_slice(&mirrored);
+        }
+        d.write("obs/robot0_eye_in_hand_image", &[n, 240, 240, 3], &eih)
+            .unwrap();
         d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
         d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
         d.write("obs/agentview_bbox_cubeA", &[n, 4], &a_box)
@@ -100,11 +108,17 @@ fn make_dataset(path: &Path, lens: &[usize]) {
 }
 
 fn features(data: &Path, out: &Path) {
+    features_of(data, out, "agentview");
+}
+
+fn features_of(data: &Path, out: &Path, camera: &str) {
     let w = weights("efficientnet-lite0.safetensors");
     let (code, _, err) = seeker(&[
         "features",
         "--dataset",
         s(data),
+        "--camera",
+        camera,
         "--weights",
         s(&w),
         "--out",
@@ -346,6 +360,66 @@ fn train_resume_extract_evaluate_and_draw() {
         s(&feats),
         "--out",
         s(&dir.path().join("rois_from_px.hdf5")),
+    ]);
+    assert_eq!(code, 0, "{err}");
+
+    // Sequential second view: a wrist-camera Seeker whose head also sees the frozen
+    // agentview Seeker's contexts, computed once per frame from that run.
+    let wrist = dir.path().join("wrist.features");
+    features_of(&data, &wrist, "robot0_eye_in_hand");
+    let run_w = dir.path().join("run_wrist");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let second = |first_feats: &Path| {
+        text.replace(
+            &format!("features = \"{}\"", s(&feats)),
+            &format!(
+                "features = \"{}\"\nfirst_view_features = \"{}\"",
+                s(&wrist),
+                s(first_feats)
+            ),
+        )
+        .replace(
+            &format!("run_dir = \"{}\"", s(&run)),
+            &format!("run_dir = \"{}\"", s(&run_w)),
+        )
+        .replace("steps = 6", "steps = 2")
+            + &format!("[first_view]\ncheckpoint = \"{}\"\n", s(&run))
+    };
+    let cfg_w = dir.path().join("wrist.toml");
+    // The first view's features must be of the camera its Seeker saw.
+    std::fs::write(&cfg_w, second(&wrist)).unwrap();
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg_w), "--quiet"]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("camera robot0_eye_in_hand") && err.lines().count() == 1,
+        "{err}"
+    );
+    std::fs::write(&cfg_w, second(&feats)).unwrap();
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg_w), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("first view:"), "{err}");
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_w.join("checkpoint-000002/meta.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(meta["tokens"]["camera"], "robot0_eye_in_hand");
+    assert_eq!(meta["first_view"]["camera"], "agentview");
+    assert_eq!(meta["first_view"]["context_dim"], 32);
+    assert!(meta["first_view"]["checkpoint"]
+        .as_str()
+        .unwrap()
+        .ends_with("checkpoint-000006"));
+    // Its ROIs are on the wrist camera's frames.
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run_w),
+        "--dataset",
+        s(&data),
+        "--features",
+        s(&wrist),
+        "--out",
+        s(&dir.path().join("rois_wrist.hdf5")),
     ]);
     assert_eq!(code, 0, "{err}");
 

@@ -52,6 +52,20 @@ pub struct CheckpointMeta {
     pub action_dim: usize,
     pub task_dim: usize,
     pub tasks: Vec<TaskEntry>,
+    /// Sequential multi-view: the frozen first-view Seeker this one's head conditions on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_view: Option<FirstViewInfo>,
+}
+
+/// The first view of a sequentially trained multi-view Seeker.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FirstViewInfo {
+    /// The checkpoint folder its contexts were computed with.
+    pub checkpoint: PathBuf,
+    pub step: usize,
+    pub camera: String,
+    /// Width of its context `C̃`.
+    pub context_dim: usize,
 }
 
 /// The models of a run in training.
@@ -225,6 +239,7 @@ impl Checkpoint {
             (t.grid[0], t.grid[1]),
             self.meta.task_dim,
             self.meta.action_dim,
+            self.meta.first_view.as_ref().map_or(0, |f| f.context_dim),
         )
     }
 
@@ -353,6 +368,7 @@ mod tests {
             task: r([3, 1, 4]).reshape([3, 4]),
             state: r([3, 2, 3]),
             actions: r([3, 4, 2]),
+            first_view: None,
         }
     }
 

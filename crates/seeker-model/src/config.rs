@@ -21,6 +21,22 @@ pub struct DatasetSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub features: Option<PathBuf>,
     pub task: String,
+    /// With `[first_view]`: the feature cache of the first view's camera for this dataset,
+    /// from which the frozen first-view Seeker's contexts are computed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_view_features: Option<PathBuf>,
+}
+
+/// Sequential multi-view training (§4): a Seeker for another camera (e.g. the eye-in-hand
+/// view) whose action head is also conditioned on the context `C̃` of an earlier, frozen
+/// Seeker of the first view, computed once per frame from its centre view and cached. The
+/// first view's Seeker is not retrained, so cameras can be added one at a time.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FirstViewSection {
+    /// The first view's run (or one of its checkpoints); unset: a single-view Seeker.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<PathBuf>,
 }
 
 /// Training from pixels (datasets without `features`): every step embeds its frames with the
@@ -219,6 +235,7 @@ pub struct TrainConfig {
     pub trim: TrimSection,
     pub roi: RoiSection,
     pub pixels: PixelSection,
+    pub first_view: FirstViewSection,
 }
 
 impl Default for TrainConfig {
@@ -233,6 +250,7 @@ impl Default for TrainConfig {
             trim: TrimSection::default(),
             roi: RoiSection::default(),
             pixels: PixelSection::default(),
+            first_view: FirstViewSection::default(),
         }
     }
 }
@@ -312,6 +330,18 @@ impl TrainConfig {
                 self.datasets.len()
             ));
         }
+        if self.first_view.checkpoint.is_some() {
+            if let Some(d) = self
+                .datasets
+                .iter()
+                .find(|d| d.first_view_features.is_none())
+            {
+                return Err(format!(
+                    "datasets: {} has no first_view_features; [first_view] needs the first camera's feature cache of every dataset",
+                    d.path.display()
+                ));
+            }
+        }
         if !(self.trim.weight.is_finite() && self.trim.weight >= 0.0) {
             return Err(format!(
                 "trim.weight must be a finite number >= 0, found {}",
@@ -340,6 +370,7 @@ impl TrainConfig {
         grid: (usize, usize),
         task_dim: usize,
         action_dim: usize,
+        first_view_dim: usize,
     ) -> SeekerConfig {
         let m = &self.model;
         let readout = ReadoutConfig::new(token_dim, grid.0, grid.1, self.state_dim(), task_dim)
@@ -353,6 +384,7 @@ impl TrainConfig {
             .with_n_obs(m.n_obs)
             .with_task_proj_dim(m.task_proj_dim)
             .with_down_dims(m.down_dims.clone())
+            .with_first_view_dim(first_view_dim)
     }
 }
 
@@ -388,6 +420,7 @@ mod tests {
                 path: "a".into(),
                 features: Some("b".into()),
                 task: "t".into(),
+                first_view_features: None,
             }],
             ..TrainConfig::default()
         };
@@ -400,6 +433,9 @@ mod tests {
         cfg.trim.weight = f64::NAN;
         assert!(cfg.validate().unwrap_err().contains("trim.weight"));
         cfg.trim.weight = 1.0;
+        cfg.first_view.checkpoint = Some("runs/agentview".into());
+        assert!(cfg.validate().unwrap_err().contains("first_view_features"));
+        cfg.first_view.checkpoint = None;
         cfg.datasets.clear();
         assert!(cfg.validate().unwrap_err().contains("datasets"));
     }

@@ -9,8 +9,9 @@ use seeker_data::image::BoxPx;
 use crate::checkpoint::Checkpoint;
 use crate::error::{Result, SeekerError};
 use crate::keyframes;
-use crate::readout::Readout;
+use crate::readout::{Readout, ReadoutOutput};
 use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
+use crate::train::tensor_vec as read;
 
 /// Frames per readout call.
 const CHUNK: usize = 64;
@@ -101,30 +102,24 @@ impl Extractor {
         })
     }
 
-    /// One demo: `tokens(t)` gives frame t's tokens `[Np·D]`, `state` is `[T, S]` normalised,
-    /// `views[t]` the crop the tokens were taken from.
-    pub fn demo(
+    /// The readout over a demo's frames in chunks: `tokens(t)` gives frame t's tokens
+    /// `[Np·D]`, `state` is `[T, S]` normalised; `each(t0, n, outputs)` sees frames
+    /// `t0..t0+n` (outputs `[n, …]`).
+    fn run(
         &self,
         frames: usize,
         tokens: &mut dyn FnMut(usize) -> Result<Vec<f32>>,
         state: &[f32],
-        views: &[ViewCrop],
-    ) -> Result<DemoRois> {
+        each: &mut dyn FnMut(usize, usize, ReadoutOutput) -> Result<()>,
+    ) -> Result<()> {
         let np = self.geometry.grid.0 * self.geometry.grid.1;
         let (s, d_in) = (self.state_dim, self.token_dim);
-        if state.len() != frames * s || views.len() != frames {
+        if state.len() != frames * s {
             return Err(SeekerError::Invalid(format!(
-                "extract: {frames} frames but {} state values (x{s}) and {} views",
+                "extract: {frames} frames but {} state values (x{s})",
                 state.len(),
-                views.len()
             )));
         }
-        let mut out = DemoRois {
-            frames,
-            patches: np,
-            ..DemoRois::default()
-        };
-        let mut contexts = Vec::with_capacity(frames);
         for t0 in (0..frames).step_by(CHUNK) {
             let n = CHUNK.min(frames - t0);
             let mut tok = Vec::with_capacity(n * np * d_in);
@@ -153,15 +148,54 @@ impl Extractor {
                     .reshape([n, s]),
                 None,
             );
+            each(t0, n, o)?;
+        }
+        Ok(())
+    }
+
+    /// The context vectors `C̃` of a demo's frames, `[T·D]` (what a later view's Seeker
+    /// conditions on); arguments as in [`Extractor::demo`].
+    pub fn contexts(
+        &self,
+        frames: usize,
+        tokens: &mut dyn FnMut(usize) -> Result<Vec<f32>>,
+        state: &[f32],
+    ) -> Result<Vec<f32>> {
+        let mut out = Vec::new();
+        self.run(frames, tokens, state, &mut |_, _, o| {
+            out.extend(read(o.context)?);
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// One demo: `tokens(t)` gives frame t's tokens `[Np·D]`, `state` is `[T, S]` normalised,
+    /// `views[t]` the crop the tokens were taken from.
+    pub fn demo(
+        &self,
+        frames: usize,
+        tokens: &mut dyn FnMut(usize) -> Result<Vec<f32>>,
+        state: &[f32],
+        views: &[ViewCrop],
+    ) -> Result<DemoRois> {
+        let np = self.geometry.grid.0 * self.geometry.grid.1;
+        if views.len() != frames {
+            return Err(SeekerError::Invalid(format!(
+                "extract: {frames} frames but {} views",
+                views.len()
+            )));
+        }
+        let mut out = DemoRois {
+            frames,
+            patches: np,
+            ..DemoRois::default()
+        };
+        let mut contexts = Vec::with_capacity(frames);
+        self.run(frames, tokens, state, &mut |t0, n, o| {
             let h = o.head_weights.dims()[1];
             let d = o.context.dims()[1];
             out.heads = h;
             out.dim = d;
-            let read = |t: Tensor<2>| -> Result<Vec<f32>> {
-                t.into_data()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| SeekerError::Invalid(format!("{e:?}")))
-            };
             let maps = read(o.head_maps.reshape([n, h * np]))?;
             let weights = read(o.head_weights)?;
             let ctx = read(o.context)?;
@@ -188,7 +222,8 @@ impl Extractor {
             out.head_maps.extend_from_slice(&maps);
             out.head_weights.extend_from_slice(&weights);
             out.context.extend_from_slice(&ctx);
-        }
+            Ok(())
+        })?;
         out.keyframe = keyframes::scores(&contexts);
         Ok(out)
     }

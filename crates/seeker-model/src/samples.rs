@@ -16,8 +16,10 @@ use seeker_data::{Dataset, Normalizers, WindowConfig, WindowSampler};
 use seeker_vision::cache::{render_view, DemoTokens, FeatureCache, ViewSpec};
 use seeker_vision::{Backbone, BackboneKind};
 
+use crate::checkpoint::{Checkpoint, FirstViewInfo};
 use crate::config::{DatasetSpec, PixelSection, TrainConfig};
 use crate::error::{Result, SeekerError};
+use crate::extract::Extractor;
 use crate::seeker::Batch;
 
 pub const ACTIONS: &str = "actions";
@@ -133,6 +135,8 @@ struct DemoData {
     state: Vec<f32>,
     /// `[T, A]`, normalised.
     actions: Vec<f32>,
+    /// `[T, D₁]`: the frozen first-view Seeker's contexts (empty for a single view).
+    first_view: Vec<f32>,
 }
 
 struct TaskData {
@@ -265,6 +269,8 @@ pub struct TrainingSet {
     sampler: WindowSampler,
     seed: u64,
     pixels: Option<Pixels>,
+    /// The first view this Seeker's head conditions on (sequential multi-view).
+    pub first_view: Option<FirstViewInfo>,
 }
 
 impl TrainingSet {
@@ -302,6 +308,10 @@ impl TrainingSet {
             }
         };
         let tokens = tokens.ok_or_else(|| SeekerError::Invalid("no datasets".into()))?;
+        let first = match &cfg.first_view.checkpoint {
+            Some(p) => Some(Checkpoint::open(p)?),
+            None => None,
+        };
         let keys = lowdim_keys(cfg.model.rotation);
         let normalizers = match normalizers {
             Some(n) => n,
@@ -330,6 +340,11 @@ impl TrainingSet {
             task_dim = embedding.len();
             views = views.min(cache.as_ref().map_or(usize::MAX, |c| c.meta().views));
             let mut demos = Vec::with_capacity(ds.demos().len());
+            let mut contexts = match &first {
+                Some(c) => first_view_contexts(c, spec, ds)?,
+                None => Vec::new(),
+            }
+            .into_iter();
             for (i, d) in ds.demos().iter().enumerate() {
                 let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
                 normalizers.get(ACTIONS)?.normalize(&mut actions);
@@ -338,6 +353,7 @@ impl TrainingSet {
                     tokens: cache.as_ref().map(|c| c.demo(&d.name)).transpose()?,
                     state: proprioception(ds, i, &normalizers, cfg.model.rotation)?,
                     actions,
+                    first_view: contexts.next().unwrap_or_default(),
                 });
             }
             tasks.push(TaskData {
@@ -374,7 +390,18 @@ impl TrainingSet {
             sampler,
             seed: cfg.schedule.seed,
             pixels,
+            first_view: first.map(|c| FirstViewInfo {
+                checkpoint: c.dir.clone(),
+                step: c.meta.step,
+                camera: c.meta.tokens.camera.clone(),
+                context_dim: c.config.model.dim,
+            }),
         })
+    }
+
+    /// Width of the first view's context per frame (0 for a single view).
+    pub fn first_view_dim(&self) -> usize {
+        self.first_view.as_ref().map_or(0, |f| f.context_dim)
     }
 
     /// The text embedding of dataset `i`'s task string.
@@ -406,6 +433,8 @@ impl TrainingSet {
         let mut task = Vec::with_capacity(batch_size * self.task_dim);
         let mut state = Vec::with_capacity(batch_size * to * self.state_dim);
         let mut actions = Vec::with_capacity(batch_size * h * self.action_dim);
+        let d1 = self.first_view_dim();
+        let mut first = Vec::with_capacity(batch_size * to * d1);
         for i in 0..batch_size {
             let n = (step * batch_size + i) as u64;
             let w = self.sampler.nth(n);
@@ -445,6 +474,9 @@ impl TrainingSet {
                 }
                 let s = self.state_dim;
                 state.extend_from_slice(&demo.state[f * s..(f + 1) * s]);
+                if d1 > 0 {
+                    first.extend_from_slice(&demo.first_view[f * d1..(f + 1) * d1]);
+                }
             }
             for f in self.window.action_frames(w.t, demo.len) {
                 let a = self.action_dim;
@@ -469,6 +501,9 @@ impl TrainingSet {
                 h,
                 self.action_dim,
             ]),
+            first_view: (d1 > 0).then(|| {
+                Tensor::<1>::from_floats(first.as_slice(), device).reshape([batch_size, to, d1])
+            }),
         })
     }
 
@@ -476,6 +511,52 @@ impl TrainingSet {
     pub fn from_pixels(&self) -> bool {
         self.pixels.is_some()
     }
+}
+
+/// The frozen first-view Seeker's context of every frame of every demo of `ds` (`[T·D₁]`
+/// each), from the centre view of the dataset's first-view cache: computed once, before
+/// training, which is what keeps the first view frozen and cheap.
+fn first_view_contexts(
+    ckpt: &Checkpoint,
+    spec: &DatasetSpec,
+    ds: &Dataset,
+) -> Result<Vec<Vec<f32>>> {
+    let dir = spec
+        .first_view_features
+        .as_ref()
+        .ok_or_else(|| SeekerError::file(&spec.path, "no first_view_features for [first_view]"))?;
+    let cache = FeatureCache::open(dir)?;
+    cache.check_dataset(ds)?;
+    let t = &ckpt.meta.tokens;
+    cache.check_backbone(&t.backbone, Some(&t.weights_sha256))?;
+    if cache.meta().camera != t.camera {
+        return Err(SeekerError::file(
+            dir,
+            format!(
+                "features of camera {}, the first view's Seeker {} was trained on {}",
+                cache.meta().camera,
+                ckpt.dir.display(),
+                t.camera
+            ),
+        ));
+    }
+    let entry = ckpt.task(Some(&spec.task), ds.env_name())?;
+    let extractor = Extractor::new(ckpt, entry.embedding.clone())?;
+    let mut out = Vec::with_capacity(ds.demos().len());
+    for (i, d) in ds.demos().iter().enumerate() {
+        let state = proprioception(ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
+        let tokens = cache.demo(&d.name)?;
+        out.push(extractor.contexts(
+            d.len,
+            &mut |f| {
+                tokens.tokens(f, 0).ok_or_else(|| {
+                    SeekerError::file(dir, format!("{}: no tokens for frame {f}", d.name))
+                })
+            },
+            &state,
+        )?);
+    }
+    Ok(out)
 }
 
 /// A dataset and its feature cache (if it has one), checked against each other.

@@ -33,6 +33,10 @@ pub struct SeekerConfig {
     pub down_dims: Vec<usize>,
     #[config(default = 100)]
     pub train_steps: usize,
+    /// Width of a frozen first-view Seeker's context given to the head per observation frame
+    /// (sequential multi-view training, §4); 0 for a single-view Seeker.
+    #[config(default = 0)]
+    pub first_view_dim: usize,
 }
 
 #[derive(Module, Debug)]
@@ -56,12 +60,16 @@ pub struct Batch {
     pub state: Tensor<3>,
     /// `[B, horizon, A]`, normalised to [-1, 1].
     pub actions: Tensor<3>,
+    /// `[B, n_obs, D₁]`: the frozen first-view Seeker's contexts (sequential multi-view);
+    /// `None` for a single-view Seeker.
+    pub first_view: Option<Tensor<3>>,
 }
 
 impl SeekerConfig {
     pub fn init(&self, device: &Device) -> Seeker {
         let d = self.readout.dim;
-        let cond_dim = self.n_obs * (d + self.readout.state_dim) + self.task_proj_dim;
+        let cond_dim =
+            self.n_obs * (d + self.readout.state_dim + self.first_view_dim) + self.task_proj_dim;
         Seeker {
             readout: self.readout.init(device),
             task_proj: LinearConfig::new(self.readout.task_dim, self.task_proj_dim).init(device),
@@ -112,18 +120,29 @@ impl Seeker {
         (out, cond)
     }
 
-    /// [`Seeker::observe`] on a training batch.
+    /// [`Seeker::observe`] on a training batch; the first view's contexts, when given, are
+    /// appended to the condition → `[B, cond + n_obs·D₁]`.
     fn observe_batch(
         &self,
         batch: &Batch,
         key_mask: Option<Tensor<2>>,
     ) -> (ReadoutOutput, Tensor<2>) {
-        self.observe(
+        let (out, cond) = self.observe(
             batch.tokens.clone(),
             batch.task.clone(),
             batch.state.clone(),
             key_mask,
-        )
+        );
+        match &batch.first_view {
+            Some(c) => {
+                let [b, to, d1] = c.dims();
+                (
+                    out,
+                    Tensor::cat(vec![cond, c.clone().reshape([b, to * d1])], 1),
+                )
+            }
+            None => (out, cond),
+        }
     }
 
     /// DDPM ε-prediction loss (mean squared error) on a batch, with timesteps drawn from
@@ -377,6 +396,7 @@ mod tests {
                 task: Tensor::<2>::ones([16, 4], &device),
                 state: Tensor::<3>::zeros([16, 2, 3], &device),
                 actions: Tensor::<1>::from_floats(ramp.as_slice(), &device).reshape([16, 4, 2]),
+                first_view: None,
             };
             let mut losses = Vec::new();
             for _ in 0..250 {
@@ -392,5 +412,56 @@ mod tests {
                 "{objective:?}: loss {first} -> {last}"
             );
         }
+    }
+
+    #[test]
+    fn the_first_views_context_reaches_the_head() {
+        // The action is ±0.8 by the sign of the first view's context alone (tokens, state and
+        // task are the same for every sample): only a head that sees that context can fit it.
+        use crate::config::Objective;
+        let device = Device::flex().autodiff();
+        device.seed(5);
+        let readout = ReadoutConfig::new(4, 2, 2, 3, 4)
+            .with_film_hidden(8)
+            .with_dim(16)
+            .with_heads(4);
+        let schedule = DdpmSchedule::diffusion_policy();
+        let signs: Vec<f32> = (0..16)
+            .map(|i| if i % 3 == 0 { 1.0 } else { -1.0 })
+            .collect();
+        let first: Vec<f32> = signs.iter().flat_map(|&s| [s; 2 * 5]).collect();
+        let act: Vec<f32> = signs.iter().flat_map(|&s| [0.8 * s; 4 * 2]).collect();
+        let mut fitted = Vec::new();
+        for dim in [5, 0] {
+            let cfg = SeekerConfig::new(readout.clone(), 2)
+                .with_horizon(4)
+                .with_down_dims(vec![16, 32])
+                .with_task_proj_dim(4)
+                .with_first_view_dim(dim);
+            let mut model = cfg.init(&device);
+            let mut opt = AdamWConfig::new().init();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+            let batch = Batch {
+                tokens: Tensor::<4>::zeros([16, 2, 4, 4], &device),
+                task: Tensor::<2>::ones([16, 4], &device),
+                state: Tensor::<3>::zeros([16, 2, 3], &device),
+                actions: Tensor::<1>::from_floats(act.as_slice(), &device).reshape([16, 4, 2]),
+                first_view: (dim > 0).then(|| {
+                    Tensor::<1>::from_floats(first.as_slice(), &device).reshape([16, 2, 5])
+                }),
+            };
+            let mut last = f32::NAN;
+            for _ in 0..150 {
+                let (loss, _) =
+                    model.loss(Objective::Regression, &batch, None, &schedule, 1, &mut rng);
+                last = loss.clone().into_scalar::<f32>();
+                let g = GradientsParams::from_grads(loss.backward(), &model);
+                model = opt.step(3e-3, model, g);
+            }
+            fitted.push(last);
+        }
+        // Without the context the best constant leaves the actions' variance, 0.64 − 0.2² = 0.6.
+        assert!(fitted[0] < 0.05, "with the first view: loss {}", fitted[0]);
+        assert!(fitted[1] > 0.3, "without it: loss {}", fitted[1]);
     }
 }

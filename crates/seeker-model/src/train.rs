@@ -160,7 +160,7 @@ fn box_masks(
     Ok((flat, cells))
 }
 
-fn tensor_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
+pub(crate) fn tensor_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()
         .try_to_vec::<f32>()
         .map_err(|e| SeekerError::Invalid(format!("tensor read-back: {e:?}")))
@@ -216,12 +216,25 @@ impl Trainer {
             }
         }
         let data = TrainingSet::load(&cfg, ckpt.as_ref().map(|c| c.normalizers.clone()), embed)?;
+        if let Some(c) = &ckpt {
+            if c.meta.first_view != data.first_view {
+                return Err(SeekerError::file(
+                    c.dir.join("meta.json"),
+                    format!(
+                        "was trained on the first view {:?}, [first_view] now gives {:?}; point it at that checkpoint to resume",
+                        c.meta.first_view.as_ref().map(|f| &f.checkpoint),
+                        data.first_view.as_ref().map(|f| &f.checkpoint)
+                    ),
+                ));
+            }
+        }
         let tokens = data.tokens.clone();
         let seeker_cfg = cfg.seeker_config(
             tokens.dim,
             (tokens.grid[0], tokens.grid[1]),
             data.task_dim,
             data.action_dim,
+            data.first_view_dim(),
         );
         device.seed(cfg.schedule.seed);
         let mut coarse = seeker_cfg.init(&device);
@@ -251,6 +264,7 @@ impl Trainer {
             action_dim: data.action_dim,
             task_dim: data.task_dim,
             tasks,
+            first_view: data.first_view.clone(),
         };
         Ok(Trainer {
             cfg,

@@ -58,6 +58,7 @@ fn synthetic_batch(b: usize, rng: &mut ChaCha8Rng, device: &Device) -> (Batch, V
         task: Tensor::<2>::ones([b, 6], device),
         state: Tensor::<3>::zeros([b, 2, 3], device),
         actions: Tensor::<1>::from_floats(act.as_slice(), device).reshape([b, 4, 2]),
+        first_view: None,
     };
     (batch, where_)
 }
