@@ -18,6 +18,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod conv1d;
 pub mod diffusion;
 pub mod error;
 pub mod extract;

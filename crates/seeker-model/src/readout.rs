@@ -11,7 +11,8 @@
 //!   Q ← FiLM(Q, C̃) = (1 + γ(C̃)) ⊙ Q + β(C̃)
 //! ```
 //! Outputs after step T: context `C̃ [B, D]`, fused map `Ã [B, Np]`, per-head maps
-//! `A [B, H, Np]` and head weights `ω [B, H]`. The FiLM generators start at zero, so the
+//! `A [B, H, Np]` and head weights `ω [B, H]`. `forward` computes this without forming K
+//! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators start at zero, so the
 //! first query is the task embedding itself. The position embedding is fixed, not learned:
 //! CNN tokens carry little absolute position, and a learned one would be one more thing
 //! for the action loss to move.
@@ -162,26 +163,26 @@ impl Readout {
         self.heads
     }
 
-    /// Project tokens to keys and values. tokens `[B, Np, D_in]` → (K, V) `[B, Np, D]`.
-    pub fn keys_values(&self, tokens: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
-        let [_, np, _] = tokens.dims();
-        let mut k = self.key.forward(tokens.clone());
-        let mut v = self.value.forward(tokens);
-        if self.position_embedding && np == self.grid_h * self.grid_w {
-            let d = k.dims()[2];
-            let pos = Tensor::<1>::from_floats(
+    /// The fixed position embedding `[Np, D]` when it applies to `np` tokens of width `d`.
+    fn positions(&self, np: usize, d: usize, device: &Device) -> Option<Tensor<2>> {
+        (self.position_embedding && np == self.grid_h * self.grid_w).then(|| {
+            Tensor::<1>::from_floats(
                 position_embedding_2d(self.grid_h, self.grid_w, d).as_slice(),
-                &k.device(),
+                device,
             )
-            .reshape([1, np, d]);
-            k = k + pos.clone();
-            v = v + pos;
-        }
-        (k, v)
+            .reshape([np, d])
+        })
     }
 
     /// tokens `[B, Np, D_in]`, task `[B, task_dim]`, state `[B, S]`, key_mask
     /// (optional `[B, Np]`, 1 keep / 0 drop, for the fine branch) → [`ReadoutOutput`].
+    ///
+    /// Attention is computed without forming K and V (`[B, Np, D]` each): with
+    /// `K_h = x W_k,h + b_k,h + P_h`, the scores are `x (W_k,h Q*_h) + P_h Q*_h` (the
+    /// `b_k·Q*` term is the same for every token, so softmax drops it), and since the
+    /// attention sums to 1, `C_h = (A_h x) W_v,h + b_v,h + A_h P_h`. The token tensor is
+    /// touched by two small batched products per round instead of two `D_in × D`
+    /// projections of every token; the outputs equal [`Readout::forward_direct`]'s.
     pub fn forward(
         &self,
         tokens: Tensor<3>,
@@ -189,34 +190,125 @@ impl Readout {
         state: Tensor<2>,
         key_mask: Option<Tensor<2>>,
     ) -> ReadoutOutput {
+        let [b, np, din] = tokens.dims();
+        let wk = self.key.weight.val();
+        let d = wk.dims()[1];
+        let (h, dh) = (self.heads, d / self.heads);
+        // Per-head projections [H, D_in, dh]; position embedding per head [H, Np, dh].
+        let wk_h = wk.reshape([din, h, dh]).swap_dims(0, 1);
+        let wv_h = self
+            .value
+            .weight
+            .val()
+            .reshape([din, h, dh])
+            .swap_dims(0, 1);
+        let bv = self
+            .value
+            .bias
+            .as_ref()
+            .map(|bias| bias.val().reshape([1, h, dh]));
+        let pos = self
+            .positions(np, d, &tokens.device())
+            .map(|p| p.reshape([np, h, dh]).swap_dims(0, 1));
+        let tokens_t = tokens.clone().swap_dims(1, 2); // [B, D_in, Np]
+        let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
+            // qs [B, H, dh] → per-head query in token space [B, H, D_in]
+            let qh = qs.swap_dims(0, 1); // [H, B, dh]
+            let qx = qh
+                .clone()
+                .matmul(wk_h.clone().swap_dims(1, 2))
+                .swap_dims(0, 1);
+            let mut scores = qx.matmul(tokens_t.clone()); // [B, H, Np]
+            if let Some(p) = &pos {
+                scores = scores + qh.matmul(p.clone().swap_dims(1, 2)).swap_dims(0, 1);
+            }
+            let attn = self.attention(scores, key_mask.clone(), dh);
+            let pooled = attn.clone().matmul(tokens.clone()); // [B, H, D_in]
+            let mut ctx = pooled.swap_dims(0, 1).matmul(wv_h.clone()); // [H, B, dh]
+            if let Some(p) = &pos {
+                ctx = ctx + attn.clone().swap_dims(0, 1).matmul(p.clone());
+            }
+            let mut ctx = ctx.swap_dims(0, 1); // [B, H, dh]
+            if let Some(bv) = &bv {
+                ctx = ctx + bv.clone();
+            }
+            (attn, ctx)
+        };
+        self.refine(b, task, state, &attend)
+    }
+
+    /// The same outputs as [`Readout::forward`] the textbook way: K and V for every token,
+    /// then per-head attention. Kept as the reference the fast form is tested against.
+    pub fn forward_direct(
+        &self,
+        tokens: Tensor<3>,
+        task: Tensor<2>,
+        state: Tensor<2>,
+        key_mask: Option<Tensor<2>>,
+    ) -> ReadoutOutput {
         let [b, np, _] = tokens.dims();
-        let (k, v) = self.keys_values(tokens);
+        let mut k = self.key.forward(tokens.clone());
+        let mut v = self.value.forward(tokens);
         let d = k.dims()[2];
+        if let Some(p) = self.positions(np, d, &k.device()) {
+            let p = p.reshape([1, np, d]);
+            k = k + p.clone();
+            v = v + p;
+        }
         let (h, dh) = (self.heads, d / self.heads);
         // [B, H, Np, dh]
         let kh = k.reshape([b, np, h, dh]).swap_dims(1, 2);
         let vh = v.reshape([b, np, h, dh]).swap_dims(1, 2);
-        let bias = key_mask.map(|m| ((m - 1.0) * 1e9).reshape([b, 1, 1, np]));
+        let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
+            let qs = qs.reshape([b, h, 1, dh]);
+            let scores = qs.matmul(kh.clone().swap_dims(2, 3)).reshape([b, h, np]);
+            let attn = self.attention(scores, key_mask.clone(), dh);
+            let ctx = attn
+                .clone()
+                .reshape([b, h, 1, np])
+                .matmul(vh.clone())
+                .reshape([b, h, dh]);
+            (attn, ctx)
+        };
+        self.refine(b, task, state, &attend)
+    }
+
+    /// Scaled, masked softmax over the tokens: scores `[B, H, Np]` (unscaled `Q*_h · K_h`),
+    /// key_mask `[B, Np]` → `A [B, H, Np]`.
+    fn attention(&self, scores: Tensor<3>, key_mask: Option<Tensor<2>>, dh: usize) -> Tensor<3> {
+        let [b, _, np] = scores.dims();
+        let mut scores = scores * (1.0 / (dh as f64).sqrt());
+        if let Some(m) = key_mask {
+            scores = scores + ((m - 1.0) * 1e9).reshape([b, 1, np]);
+        }
+        softmax(scores, 2)
+    }
+
+    /// The T rounds of query refinement around `attend(Q* [B, H, dh]) → (A [B, H, Np],
+    /// C [B, H, dh])`.
+    fn refine(
+        &self,
+        b: usize,
+        task: Tensor<2>,
+        state: Tensor<2>,
+        attend: &dyn Fn(Tensor<3>) -> (Tensor<3>, Tensor<3>),
+    ) -> ReadoutOutput {
         let z = self.task.forward(task);
+        let d = z.dims()[1];
+        let (h, dh) = (self.heads, d / self.heads);
         let mut q = self.film_state.apply(state, z);
-        let scale = 1.0 / (dh as f64).sqrt();
         let mut last = None;
         for _ in 0..self.steps {
-            let qs = self.query.forward(q.clone()).reshape([b, h, 1, dh]);
-            let mut scores = qs.clone().matmul(kh.clone().swap_dims(2, 3)) * scale; // [B, H, 1, Np]
-            if let Some(bias) = &bias {
-                scores = scores + bias.clone();
-            }
-            let attn = softmax(scores, 3);
-            let ctx = attn.clone().matmul(vh.clone()).reshape([b, h, dh]); // [B, H, dh]
-            let qbar = qs.reshape([b, h, dh]).mean_dim(1).reshape([b, dh]);
+            let qs = self.query.forward(q.clone()).reshape([b, h, dh]);
+            let (maps, ctx) = attend(qs.clone());
+            let qbar = qs.mean_dim(1).reshape([b, dh]);
             let g = self.gate.forward(qbar).reshape([b, 1, dh]);
             let weights = softmax((ctx.clone() * g).sum_dim(2).reshape([b, h]), 1); // [B, H]
             let fused_ctx = (ctx * weights.clone().reshape([b, h, 1]))
                 .sum_dim(1)
                 .reshape([b, dh]);
             let context = self.out.forward(fused_ctx);
-            let maps = attn.reshape([b, h, np]);
+            let np = maps.dims()[2];
             let fused = (maps.clone() * weights.clone().reshape([b, h, 1]))
                 .sum_dim(1)
                 .reshape([b, np]);

@@ -65,8 +65,26 @@ pub struct Batch {
     pub first_view: Option<Tensor<3>>,
 }
 
+/// burn initialises parameters lazily, on first use, from the device generator: the values a
+/// seed gives would then depend on the order in which a forward pass touches them. This
+/// visitor touches every parameter once, in declaration order, right after `init`.
+struct Materialise;
+
+impl burn::module::ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+        let _ = param.val();
+    }
+}
+
 impl SeekerConfig {
+    /// A new Seeker; its parameters are drawn from the device generator in declaration order.
     pub fn init(&self, device: &Device) -> Seeker {
+        let seeker = self.build(device);
+        seeker.visit(&mut Materialise);
+        seeker
+    }
+
+    fn build(&self, device: &Device) -> Seeker {
         let d = self.readout.dim;
         let cond_dim =
             self.n_obs * (d + self.readout.state_dim + self.first_view_dim) + self.task_proj_dim;

@@ -11,10 +11,13 @@
 //! Res(x, c): h = Block(x); h = (scale(c)) ⊙ h + bias(c); h = Block(h); h + 1×1(x)
 //! Block = Conv1d(k = 5, same padding) → GroupNorm(8) → Mish
 //! ```
+//! The convolutions run as one GEMM over batch × time (`conv1d.rs`).
 
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
 use burn::prelude::*;
+
+use crate::conv1d::{conv1d, conv_transpose1d};
 
 /// Mish, `x · tanh(softplus(x))`, with one exponential: `tanh(ln(1 + e^x)) = n / (n + 2)` for
 /// `n = e^x (e^x + 2)`. Above x = 20 it equals x to f32 precision, so the exponent is clamped
@@ -60,7 +63,7 @@ impl ConvBlock {
     }
     /// `[B, C_in, T]` → `[B, C_out, T]`
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(self.conv.forward(x)))
+        mish(self.norm.forward(conv1d(&self.conv, x)))
     }
 }
 
@@ -93,7 +96,7 @@ impl ResBlock {
         let bias = sb.narrow(1, c, c).reshape([b, c, 1]);
         let h = self.block2.forward(scale * h + bias);
         let skip = match &self.residual {
-            Some(conv) => conv.forward(x),
+            Some(conv) => conv1d(conv, x),
             None => x,
         };
         h + skip
@@ -207,7 +210,7 @@ impl ConditionalUnet1d {
             x = stage.res2.forward(x, g.clone());
             skips.push(x.clone());
             if let Some(down) = &stage.down {
-                x = down.forward(x);
+                x = conv1d(down, x);
             }
         }
         for res in &self.mid {
@@ -220,10 +223,10 @@ impl ConditionalUnet1d {
             x = stage.res1.forward(x, g.clone());
             x = stage.res2.forward(x, g.clone());
             if let Some(up) = &stage.up {
-                x = up.forward(x);
+                x = conv_transpose1d(up, x);
             }
         }
-        let x = self.final_conv.forward(self.final_block.forward(x));
+        let x = conv1d(&self.final_conv, self.final_block.forward(x));
         x.swap_dims(1, 2)
     }
 }

@@ -110,3 +110,79 @@ fn autodiff_gradient_matches_finite_differences() {
     }
     assert!(worst < 0.05, "relative gradient error {worst}");
 }
+
+#[test]
+fn the_fast_form_equals_the_direct_one_with_its_gradients() {
+    // K/V-free attention (forward) against K and V formed for every token (forward_direct):
+    // same maps, weights and context, with and without the position embedding and a key
+    // mask, and the same gradients for tokens, task and state.
+    let device = Device::flex().autodiff();
+    device.seed(11);
+    let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+    for (grid, masked) in [(3, false), (3, true), (2, true)] {
+        let r = tiny(5, 3).with_steps(2).init(&device);
+        let np = grid * grid; // a 2×2 grid on a 3×3 readout: no position embedding
+        let mk = |shape: [usize; 2]| Tensor::<2>::random(shape, normal, &device);
+        let tokens = Tensor::<3>::random([3, np, 5], normal, &device);
+        let (task, state) = (mk([3, 6]), mk([3, 3]));
+        let mask = masked.then(|| {
+            let m: Vec<f32> = (0..3 * np).map(|i| ((i % 3) != 1) as u8 as f32).collect();
+            Tensor::<1>::from_floats(m.as_slice(), &device).reshape([3, np])
+        });
+        let probe_c = mk([3, 16]);
+        let probe_a = mk([3, np]);
+        let run = |fast: bool| {
+            let (t, z, s) = (
+                tokens.clone().require_grad(),
+                task.clone().require_grad(),
+                state.clone().require_grad(),
+            );
+            let out = if fast {
+                r.forward(t.clone(), z.clone(), s.clone(), mask.clone())
+            } else {
+                r.forward_direct(t.clone(), z.clone(), s.clone(), mask.clone())
+            };
+            let loss = (out.context.clone() * probe_c.clone()).sum()
+                + (out.fused.clone() * probe_a.clone()).sum() * 3.0
+                + (out.head_weights.clone() * out.head_weights.clone()).sum();
+            let grads = loss.backward();
+            let g = |x: &Tensor<2>| values(x.grad(&grads).unwrap());
+            let gt: Vec<f32> = t.grad(&grads).unwrap().into_data().try_to_vec().unwrap();
+            (
+                [
+                    values(out.context.inner()),
+                    values(out.fused.inner()),
+                    values(out.head_weights.inner()),
+                ],
+                [gt, g(&z), g(&s)],
+            )
+        };
+        let (fast, fast_g) = run(true);
+        let (direct, direct_g) = run(false);
+        let what = [
+            "context",
+            "fused map",
+            "head weights",
+            "d tokens",
+            "d task",
+            "d state",
+        ];
+        for (i, (a, b)) in fast
+            .iter()
+            .chain(&fast_g)
+            .zip(direct.iter().chain(&direct_g))
+            .enumerate()
+        {
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst < 1e-5,
+                "grid {grid} mask {masked}: {} differs by {worst}",
+                what[i]
+            );
+        }
+    }
+}
