@@ -163,6 +163,22 @@ tau_steps = 2
     p
 }
 
+/// `seeker extract --checkpoint run --dataset data <source_flag> <source> --out out`.
+fn extract(run: &Path, data: &Path, source_flag: &str, source: &Path, out: &Path) -> (i32, String) {
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(run),
+        "--dataset",
+        s(data),
+        source_flag,
+        s(source),
+        "--out",
+        s(out),
+    ]);
+    (code, err)
+}
+
 fn losses(run: &Path) -> Vec<(u64, f64)> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
@@ -268,17 +284,7 @@ fn train_resume_extract_evaluate_and_draw() {
 
     // ROIs to a sidecar; the dataset itself is untouched.
     let rois = dir.path().join("rois.hdf5");
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run),
-        "--dataset",
-        s(&data),
-        "--features",
-        s(&feats),
-        "--out",
-        s(&rois),
-    ]);
+    let (code, err) = extract(&run, &data, "--features", &feats, &rois);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("38 frames of 2 demos"), "{err}");
 
@@ -286,17 +292,7 @@ fn train_resume_extract_evaluate_and_draw() {
     // cache stores half precision, so the fused maps agree to that rounding.
     let rois_px = dir.path().join("rois_px.hdf5");
     let w = weights("efficientnet-lite0.safetensors");
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run),
-        "--dataset",
-        s(&data),
-        "--weights",
-        s(&w),
-        "--out",
-        s(&rois_px),
-    ]);
+    let (code, err) = extract(&run, &data, "--weights", &w, &rois_px);
     assert_eq!(code, 0, "{err}");
     let (a, b) = (
         seeker_data::Dataset::open_sidecar(&rois).unwrap(),
@@ -319,17 +315,7 @@ fn train_resume_extract_evaluate_and_draw() {
     let last = bytes.len() - 1;
     bytes[last] ^= 1;
     std::fs::write(&bad_w, bytes).unwrap();
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run),
-        "--dataset",
-        s(&data),
-        "--weights",
-        s(&bad_w),
-        "--out",
-        s(&dir.path().join("z.hdf5")),
-    ]);
+    let (code, err) = extract(&run, &data, "--weights", &bad_w, &dir.path().join("z.hdf5"));
     assert_eq!(code, 1);
     assert!(err.contains("SHA-256") && err.lines().count() == 1, "{err}");
 
@@ -350,17 +336,13 @@ fn train_resume_extract_evaluate_and_draw() {
     let (code, _, err) = seeker(&["train", "--config", s(&cfg_px), "--quiet"]);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("from pixels every step"), "{err}");
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run_px),
-        "--dataset",
-        s(&data),
+    let (code, err) = extract(
+        &run_px,
+        &data,
         "--features",
-        s(&feats),
-        "--out",
-        s(&dir.path().join("rois_from_px.hdf5")),
-    ]);
+        &feats,
+        &dir.path().join("rois_from_px.hdf5"),
+    );
     assert_eq!(code, 0, "{err}");
 
     // Sequential second view: a wrist-camera Seeker whose head also sees the frozen
@@ -410,17 +392,13 @@ fn train_resume_extract_evaluate_and_draw() {
         .unwrap()
         .ends_with("checkpoint-000006"));
     // Its ROIs are on the wrist camera's frames.
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run_w),
-        "--dataset",
-        s(&data),
+    let (code, err) = extract(
+        &run_w,
+        &data,
         "--features",
-        s(&wrist),
-        "--out",
-        s(&dir.path().join("rois_wrist.hdf5")),
-    ]);
+        &wrist,
+        &dir.path().join("rois_wrist.hdf5"),
+    );
     assert_eq!(code, 0, "{err}");
 
     let (code, out, err) = seeker(&[
@@ -492,17 +470,13 @@ fn train_resume_extract_evaluate_and_draw() {
     // Bad input: features of another dataset, a checkpoint from another backbone.
     let other = dir.path().join("other.hdf5");
     make_dataset(&other, &[5]);
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&run),
-        "--dataset",
-        s(&other),
+    let (code, err) = extract(
+        &run,
+        &other,
         "--features",
-        s(&feats),
-        "--out",
-        s(&dir.path().join("x.hdf5")),
-    ]);
+        &feats,
+        &dir.path().join("x.hdf5"),
+    );
     assert_eq!(code, 1);
     assert!(err.contains("another dataset"), "{err}");
     let foreign = dir.path().join("foreign");
@@ -516,17 +490,13 @@ fn train_resume_extract_evaluate_and_draw() {
         meta.replace("efficientnet-lite0", "dinov2-vits14"),
     )
     .unwrap();
-    let (code, _, err) = seeker(&[
-        "extract",
-        "--checkpoint",
-        s(&foreign),
-        "--dataset",
-        s(&data),
+    let (code, err) = extract(
+        &foreign,
+        &data,
         "--features",
-        s(&feats),
-        "--out",
-        s(&dir.path().join("y.hdf5")),
-    ]);
+        &feats,
+        &dir.path().join("y.hdf5"),
+    );
     assert_eq!(code, 1);
     assert!(
         err.contains("expected dinov2-vits14") && err.lines().count() == 1,

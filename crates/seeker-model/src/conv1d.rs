@@ -120,15 +120,19 @@ mod tests {
     use burn::nn::conv::{Conv1dConfig, ConvTranspose1dConfig};
     use burn::tensor::Distribution;
 
-    fn close(a: Tensor<3>, b: Tensor<3>, what: &str) {
-        assert_eq!(a.dims(), b.dims(), "{what}");
+    /// Largest `|x − y| / (1 + |y|)` between two tensors' values.
+    fn worst<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
         let a: Vec<f32> = a.into_data().try_to_vec().unwrap();
         let b: Vec<f32> = b.into_data().try_to_vec().unwrap();
-        let worst = a
-            .iter()
+        a.iter()
             .zip(&b)
             .map(|(x, y)| (x - y).abs() / (1.0 + y.abs()))
-            .fold(0.0f32, f32::max);
+            .fold(0.0f32, f32::max)
+    }
+
+    fn close(a: Tensor<3>, b: Tensor<3>, what: &str) {
+        assert_eq!(a.dims(), b.dims(), "{what}");
+        let worst = worst(a, b);
         assert!(worst < 1e-4, "{what}: differs from burn's by {worst}");
     }
 
@@ -139,13 +143,7 @@ mod tests {
         gb: &burn::tensor::Gradients,
         what: &str,
     ) {
-        let x: Vec<f32> = a.grad(ga).unwrap().into_data().try_to_vec().unwrap();
-        let y: Vec<f32> = b.grad(gb).unwrap().into_data().try_to_vec().unwrap();
-        let worst = x
-            .iter()
-            .zip(&y)
-            .map(|(p, q)| (p - q).abs() / (1.0 + q.abs()))
-            .fold(0.0f32, f32::max);
+        let worst = worst(a.grad(ga).unwrap(), b.grad(gb).unwrap());
         assert!(worst < 1e-4, "{what} gradient differs by {worst}");
     }
 
