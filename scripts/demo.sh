@@ -6,9 +6,10 @@
 #   extract the ROI of every frame of held-out demos -> evaluate them against the oracle boxes
 #   -> write an HTML report with the pictures (runs/demo/report/index.html; nothing is opened).
 #
-#   scripts/demo.sh          small run (9.5 minutes on 2 cores once set up and built; 800 steps)
-#   scripts/demo.sh --full   the README's quality run: 100 training + 20 held-out demos per task,
-#                            5 000 steps (about 2.5 hours on 2 cores; resumable: rerun to continue)
+#   scripts/demo.sh          small run (minutes on 2 cores once set up and built; 1 500 steps)
+#   scripts/demo.sh --full   the README's quality run (configs/quality.toml): 100 training + 20
+#                            held-out demos per task, 5 000 steps with trimming (about 2 hours on
+#                            2 cores, most of it collection; resumable: rerun to continue)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FULL=0
@@ -20,8 +21,15 @@ S=target/release/seeker
 W=weights/efficientnet-lite0.safetensors
 if [ $FULL = 1 ]; then
   D=data/full; RUN=runs/full; TRAIN_EP=100; TEST_EP=20; STEPS=5000; AUG=3
+  TRIM="tau_steps = 1750
+weight = 0.2
+ramp_steps = 500
+min_box_cells = 4"
 else
-  D=data/demo; RUN=runs/demo; TRAIN_EP=8; TEST_EP=2; STEPS=800; AUG=2
+  D=data/demo; RUN=runs/demo; TRAIN_EP=8; TEST_EP=2; STEPS=1500; AUG=2
+  # Trimming stays off in the small run: 16 demos and 1 500 steps are too few for the fine
+  # branch to localise before 2τ (docs/decisions.md).
+  TRIM="tau_steps = 0"
 fi
 mkdir -p "$D" "$RUN"
 for task in Stack NutAssemblySquare; do
@@ -49,14 +57,12 @@ task = "put the square nut on the square peg"
 down_dims = [64, 128]
 [optim]
 lr = 3e-4
-warmup_steps = 200
+warmup_steps = 300
 [schedule]
 steps = $STEPS
-checkpoint_every = 200
-# Trimming stays off here: at weight 1 it collapsed the quality run's maps onto one patch
-# (docs/decisions.md); set tau_steps to try it.
+checkpoint_every = 250
 [trim]
-tau_steps = 0
+$TRIM
 EOF
 RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
 $S train --config "$RUN/experiment.toml" $RESUME

@@ -359,9 +359,15 @@ mod tests {
             .init(device)
     }
 
+    /// A fixed batch (its own generator: the device's is shared by tests running in parallel).
     fn batch(device: &Device) -> Batch {
-        let r = |shape: [usize; 3]| {
-            Tensor::<3>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), device)
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut r = |shape: [usize; 3]| {
+            let v: Vec<f32> = (0..shape.iter().product::<usize>())
+                .map(|_| rng.random_range(-1.5f32..1.5))
+                .collect();
+            Tensor::<1>::from_floats(v.as_slice(), device).reshape(shape)
         };
         Batch {
             tokens: r([3, 2, 4 * 8]).reshape([3, 2, 4, 8]),
@@ -410,9 +416,10 @@ mod tests {
         let (a1, _) = step(with_state.0, &mut with_state.1, &b);
         let (_, la1) = step(a1, &mut with_state.1, &b);
         assert_eq!(straight.1.to_record().len(), resumed.1.to_record().len());
+        // 10× the tolerance of the equality checked below.
         assert!(
-            (without_state - la1).abs() > 1e-2,
-            "the test cannot tell state from no state"
+            (without_state - la1).abs() > 1e-3 * la1.abs().max(1.0),
+            "the test cannot tell state from no state: {without_state} vs {la1}"
         );
         for k in 0..3 {
             let (a, la) = step(straight.0, &mut straight.1, &b);

@@ -1,4 +1,5 @@
-//! The U-Net's temporal convolutions as one matrix product over batch × time.
+//! The U-Net's temporal convolutions and group norm, channels last (`[B, T, C]`), as one
+//! matrix product over batch × time.
 //!
 //! burn `flex` convolves each sample on its own: with DP's short horizons (16, 8, 4 steps)
 //! every GEMM has 4–16 rows and runs in gemm's narrowest microkernel, which took 64 % of a
@@ -6,20 +7,22 @@
 //! (`[B·T_out, C_in·K]`, im2col) and multiplied once with the `[C_in·K, C_out]` weight, as
 //! PyTorch's oneDNN does; autodiff goes through the same matmul, so the backward pass gets
 //! large GEMMs too. The parameters stay burn's `Conv1d` / `ConvTranspose1d` modules (same
-//! records, same initialisation); only their forward is replaced.
+//! records, same initialisation); only their forward is replaced. Activations stay channels
+//! last through the whole U-Net, so the gathered taps are already the GEMM's row layout and no
+//! step transposes an activation (burn's strided element-wise path was 15 % of a step).
 
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
-use burn::nn::PaddingConfig1d;
+use burn::nn::{GroupNorm, PaddingConfig1d};
 use burn::prelude::*;
 use burn::tensor::ops::PadMode;
 use burn::tensor::s;
 
-/// `conv.forward(x)` for groups = 1, dilation = 1: x `[B, C_in, T]` → `[B, C_out, T_out]`,
-/// `T_out = (T + 2p − K) / stride + 1`.
+/// `conv.forward(x)` for groups = 1, dilation = 1, channels last: x `[B, T, C_in]` →
+/// `[B, T_out, C_out]`, `T_out = (T + 2p − K) / stride + 1`.
 pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
     let w = conv.weight.val();
     let [cout, cin, k] = w.dims();
-    let [b, _, t] = x.dims();
+    let [b, t, _] = x.dims();
     let (left, right) = match &conv.padding {
         PaddingConfig1d::Explicit(l, r) => (*l, *r),
         PaddingConfig1d::Same => ((k - 1) / 2, k - 1 - (k - 1) / 2),
@@ -28,10 +31,10 @@ pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
     let stride = conv.stride;
     let t_out = (t + left + right - k) / stride + 1;
     let cols = if k == 1 && stride == 1 && left + right == 0 {
-        x.swap_dims(1, 2).reshape([b * t, cin])
+        x.reshape([b * t, cin])
     } else {
         let xp = if left + right > 0 {
-            x.pad([(0, 0), (0, 0), (left, right)], PadMode::Constant(0.0))
+            x.pad([(0, 0), (left, right), (0, 0)], PadMode::Constant(0.0))
         } else {
             x
         };
@@ -40,42 +43,40 @@ pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
             .map(|j| {
                 let end = j + (t_out - 1) * stride + 1;
                 if stride == 1 {
-                    xp.clone().slice(s![.., .., j..end])
+                    xp.clone().slice(s![.., j..end, ..])
                 } else {
-                    xp.clone().slice(s![.., .., j..end;stride])
+                    xp.clone().slice(s![.., j..end;stride, ..])
                 }
             })
             .collect();
-        // [B, C_in, T_out, K] → [B, T_out, C_in, K] → [B·T_out, C_in·K]
-        Tensor::stack::<4>(taps, 3)
-            .permute([0, 2, 1, 3])
-            .reshape([b * t_out, cin * k])
+        // [B, T_out, C_in, K] → [B·T_out, C_in·K]
+        Tensor::stack::<4>(taps, 3).reshape([b * t_out, cin * k])
     };
     let mut y = cols.matmul(w.reshape([cout, cin * k]).transpose());
     if let Some(bias) = &conv.bias {
         y = y + bias.val().reshape([1, cout]);
     }
-    y.reshape([b, t_out, cout]).swap_dims(1, 2)
+    y.reshape([b, t_out, cout])
 }
 
-/// `up.forward(x)` for groups = 1, dilation = 1: x `[B, C_in, T]` →
-/// `[B, C_out, (T − 1)·stride − 2p + K + p_out]`. Each input step's `[C_out, K]` product is
+/// `up.forward(x)` for groups = 1, dilation = 1, channels last: x `[B, T, C_in]` →
+/// `[B, (T − 1)·stride − 2p + K + p_out, C_out]`. Each input step's `[C_out, K]` product is
 /// laid down at `i·stride + j` and summed (overlap-add), then `p` is cropped off each end.
 pub fn conv_transpose1d(up: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
     let w = up.weight.val();
     let [cin, cout, k] = w.dims();
-    let [b, _, t] = x.dims();
+    let [b, t, _] = x.dims();
     let stride = up.stride;
     // [B·T, C_in] × [C_in, C_out·K] → [B, T, C_out, K]
     let z = x
-        .swap_dims(1, 2)
         .reshape([b * t, cin])
         .matmul(w.reshape([cin, cout * k]))
         .reshape([b, t, cout, k]);
     let full = (t - 1) * stride + k;
+    let spread_len = (t - 1) * stride + 1;
     let mut sum: Option<Tensor<3>> = None;
     for j in 0..k {
-        // tap j of every step: [B, T, C_out], spread to stride (zeros between) and shifted by j
+        // tap j of every step: [B, T, C_out], spread to stride (zeros between), shifted by j
         let tap = z
             .clone()
             .slice(s![.., .., .., j..j + 1])
@@ -87,10 +88,10 @@ pub fn conv_transpose1d(up: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
             parts.extend((1..stride).map(|_| tap.zeros_like()));
             Tensor::stack::<4>(parts, 2)
                 .reshape([b, t * stride, cout])
-                .slice(s![.., 0..(t - 1) * stride + 1, ..])
+                .slice(s![.., 0..spread_len, ..])
         };
         let placed = spread.pad(
-            [(0, 0), (j, full - j - ((t - 1) * stride + 1)), (0, 0)],
+            [(0, 0), (j, full - j - spread_len), (0, 0)],
             PadMode::Constant(0.0),
         );
         sum = Some(match sum {
@@ -111,7 +112,25 @@ pub fn conv_transpose1d(up: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
     if let Some(bias) = &up.bias {
         y = y + bias.val().reshape([1, 1, cout]);
     }
-    y.swap_dims(1, 2)
+    y
+}
+
+/// `norm.forward(x)` channels last: x `[B, T, C]` → `[B, T, C]`, statistics over the time
+/// steps and the channels of each group (biased variance, as burn's and PyTorch's).
+pub fn group_norm(norm: &GroupNorm, x: Tensor<3>) -> Tensor<3> {
+    let [b, t, c] = x.dims();
+    let g = norm.num_groups;
+    let x = x.reshape([b, t, g, c / g]);
+    let mean = x.clone().mean_dim(3).mean_dim(1); // [B, 1, G, 1]
+    let centred = x - mean;
+    let var = centred.clone().square().mean_dim(3).mean_dim(1);
+    let y = (centred / (var + norm.epsilon).sqrt()).reshape([b, t, c]);
+    match (&norm.gamma, &norm.beta) {
+        (Some(gamma), Some(beta)) if norm.affine => {
+            y * gamma.val().reshape([1, 1, c]) + beta.val().reshape([1, 1, c])
+        }
+        _ => y,
+    }
 }
 
 #[cfg(test)]
@@ -148,7 +167,7 @@ mod tests {
     }
 
     #[test]
-    fn convolutions_match_burns_forward_and_backward() {
+    fn convolutions_and_group_norm_match_burns_forward_and_backward() {
         let device = Device::flex().autodiff();
         device.seed(3);
         // The U-Net's shapes: k 5 same, k 3 stride 2 (down), k 1 (residual, output).
@@ -166,7 +185,7 @@ mod tests {
             let x = Tensor::<3>::random([3, cin, t], Distribution::Normal(0.0, 1.0), &device)
                 .require_grad();
             let x2 = x.clone().detach().require_grad();
-            let ours = conv1d(&conv, x.clone());
+            let ours = conv1d(&conv, x.clone().swap_dims(1, 2)).swap_dims(1, 2);
             let theirs = conv.forward(x2.clone());
             let what = format!("conv k {k} stride {stride} pad {p}");
             close(ours.clone().inner(), theirs.clone().inner(), &what);
@@ -190,7 +209,7 @@ mod tests {
             let x = Tensor::<3>::random([2, cin, t], Distribution::Normal(0.0, 1.0), &device)
                 .require_grad();
             let x2 = x.clone().detach().require_grad();
-            let ours = conv_transpose1d(&up, x.clone());
+            let ours = conv_transpose1d(&up, x.clone().swap_dims(1, 2)).swap_dims(1, 2);
             let theirs = up.forward(x2.clone());
             close(ours.clone().inner(), theirs.clone().inner(), "transpose");
             let probe = Tensor::<3>::random(ours.dims(), Distribution::Normal(0.0, 1.0), &device);

@@ -436,6 +436,8 @@ mod tests {
     fn the_first_views_context_reaches_the_head() {
         // The action is ±0.8 by the sign of the first view's context alone (tokens, state and
         // task are the same for every sample): only a head that sees that context can fit it.
+        // The U-Net sits at the action variance for a while before it uses a condition (150
+        // steps were enough for one initialisation and not for another), hence 400 steps.
         use crate::config::Objective;
         let device = Device::flex().autodiff();
         device.seed(5);
@@ -469,7 +471,7 @@ mod tests {
                 }),
             };
             let mut last = f32::NAN;
-            for _ in 0..150 {
+            for _ in 0..400 {
                 let (loss, _) =
                     model.loss(Objective::Regression, &batch, None, &schedule, 1, &mut rng);
                 last = loss.clone().into_scalar::<f32>();

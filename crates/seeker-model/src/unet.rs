@@ -2,7 +2,7 @@
 //! conditional 1-D temporal U-Net (Chi et al. 2023, `ConditionalUnet1D`).
 //!
 //! ```text
-//! actions [B, T, A] → [B, A, T]
+//! actions [B, T, A] (kept channels last: [B, T, C] throughout)
 //! cond = [SinEmb(k) → Linear → Mish → Linear ; global_cond]          (FiLM input of every block)
 //! down: for each width w_i: Res(w_{i−1} → w_i), Res(w_i → w_i), Downsample (not the last)
 //! mid:  Res(w_L → w_L) × 2
@@ -11,13 +11,14 @@
 //! Res(x, c): h = Block(x); h = (scale(c)) ⊙ h + bias(c); h = Block(h); h + 1×1(x)
 //! Block = Conv1d(k = 5, same padding) → GroupNorm(8) → Mish
 //! ```
-//! The convolutions run as one GEMM over batch × time (`conv1d.rs`).
+//! Activations are kept channels last, `[B, T, C]`; the convolutions run as one GEMM over
+//! batch × time (`conv1d.rs`).
 
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
 use burn::prelude::*;
 
-use crate::conv1d::{conv1d, conv_transpose1d};
+use crate::conv1d::{conv1d, conv_transpose1d, group_norm};
 
 /// Mish, `x · tanh(softplus(x))`, with one exponential: `tanh(ln(1 + e^x)) = n / (n + 2)` for
 /// `n = e^x (e^x + 2)`. Above x = 20 it equals x to f32 precision, so the exponent is clamped
@@ -61,9 +62,9 @@ impl ConvBlock {
             norm: GroupNormConfig::new(groups, cout).init(device),
         }
     }
-    /// `[B, C_in, T]` → `[B, C_out, T]`
+    /// `[B, T, C_in]` → `[B, T, C_out]`
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.norm.forward(conv1d(&self.conv, x)))
+        mish(group_norm(&self.norm, conv1d(&self.conv, x)))
     }
 }
 
@@ -86,14 +87,14 @@ impl ResBlock {
             channels: cout,
         }
     }
-    /// x `[B, C_in, T]`, cond `[B, cond_dim]` → `[B, C_out, T]`
+    /// x `[B, T, C_in]`, cond `[B, cond_dim]` → `[B, T, C_out]`
     fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
         let [b, _, _] = x.dims();
         let c = self.channels;
         let h = self.block1.forward(x.clone());
         let sb = self.cond.forward(mish(cond));
-        let scale = sb.clone().narrow(1, 0, c).reshape([b, c, 1]);
-        let bias = sb.narrow(1, c, c).reshape([b, c, 1]);
+        let scale = sb.clone().narrow(1, 0, c).reshape([b, 1, c]);
+        let bias = sb.narrow(1, c, c).reshape([b, 1, c]);
         let h = self.block2.forward(scale * h + bias);
         let skip = match &self.residual {
             Some(conv) => conv1d(conv, x),
@@ -203,7 +204,8 @@ impl ConditionalUnet1d {
         let temb = sinusoidal_embedding(timesteps, self.step_embed_dim, &device);
         let temb = self.step_out.forward(mish(self.step_hidden.forward(temb)));
         let g = Tensor::cat(vec![temb, cond], 1);
-        let mut x = sample.swap_dims(1, 2);
+        // Channels last throughout: [B, T, C].
+        let mut x = sample;
         let mut skips = Vec::with_capacity(self.down.len());
         for stage in &self.down {
             x = stage.res1.forward(x, g.clone());
@@ -219,15 +221,14 @@ impl ConditionalUnet1d {
         // DP pops the deepest skip first; the deepest one pairs with the mid output.
         for stage in &self.up {
             let skip = skips.pop().expect("one skip per down stage");
-            x = Tensor::cat(vec![x, skip], 1);
+            x = Tensor::cat(vec![x, skip], 2);
             x = stage.res1.forward(x, g.clone());
             x = stage.res2.forward(x, g.clone());
             if let Some(up) = &stage.up {
                 x = conv_transpose1d(up, x);
             }
         }
-        let x = conv1d(&self.final_conv, self.final_block.forward(x));
-        x.swap_dims(1, 2)
+        conv1d(&self.final_conv, self.final_block.forward(x))
     }
 }
 
