@@ -456,6 +456,21 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_config_loads_and_validates() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                // load() parses with unknown keys refused, then validates.
+                TrainConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                seen += 1;
+            }
+        }
+        assert!(seen >= 3, "configs/ holds {seen} experiment files");
+    }
+
+    #[test]
     fn the_shipped_config_loads_with_the_papers_values() {
         let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/seeker.toml");
         let cfg = TrainConfig::load(&p).unwrap();
