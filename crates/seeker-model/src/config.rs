@@ -166,6 +166,10 @@ pub struct TrimSection {
     /// (0: no floor, as in the paper). Guards the trimming loop against collapsing onto one
     /// patch (docs/decisions.md).
     pub min_box_cells: usize,
+    /// Leave a frame out of `L_trim` once its coarse top-p box lies inside its fine box (the
+    /// paper: trimming "tightens the coarse ROI until it largely overlaps the fine ROI");
+    /// false: every frame, always.
+    pub stop_when_inside: bool,
 }
 
 impl TrimSection {
@@ -189,6 +193,7 @@ impl Default for TrimSection {
             weight: 1.0,
             ramp_steps: 0,
             min_box_cells: 0,
+            stop_when_inside: false,
         }
     }
 }

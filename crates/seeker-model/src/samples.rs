@@ -2,8 +2,8 @@
 //! embedding; Diffusion Policy's windows of 2 observation frames and a 16-step action chunk.
 //! Tokens come from the feature cache (the fast path: a random cached view, crop + Random
 //! Overlay, per frame) or from the stored frames through the frozen backbone every step (a
-//! fresh random crop and overlay per frame; what a GPU user or a dataset too large to cache
-//! wants).
+//! fresh random crop and overlay per frame; for datasets too large to cache, or a machine
+//! whose backbone is fast enough).
 //!
 //! Sample `i` of the run is window `sampler.nth(i)` and its views come from a generator
 //! seeded by `(seed, i)`, so a resumed run draws exactly the batches an uninterrupted one would.
@@ -231,13 +231,13 @@ impl Pixels {
     ) -> Result<Image<u8>> {
         let images = ds.array(demo, &self.key)?;
         let shape = images.shape();
-        if shape[1..] != [self.frame_px[0], self.frame_px[1], 3] {
+        if shape.get(1..) != Some(&[self.frame_px[0], self.frame_px[1], 3][..]) {
             return Err(SeekerError::file(
                 ds.path(),
                 format!(
                     "demo {demo} {}: frames {:?}, expected {:?} like the first demo",
                     self.key,
-                    &shape[1..],
+                    shape,
                     [self.frame_px[0], self.frame_px[1], 3]
                 ),
             ));

@@ -122,6 +122,8 @@ pub struct StepLog {
     pub trim_loss: Option<f32>,
     /// The trimming weight in force (it ramps over `trim.ramp_steps`).
     pub trim_weight: Option<f32>,
+    /// With `trim.stop_when_inside`: the fraction of frames still trimmed.
+    pub trim_rows: Option<f32>,
     pub lr: f64,
     pub steps_per_s: f64,
     pub elapsed_s: f64,
@@ -353,11 +355,24 @@ impl Trainer {
             log.stage = "coarse+fine".into();
             total = total + fine_loss;
             if stage == Stage::Trimming {
-                let (fine_box, _) = box_masks(&fine_out, grid, &roi_cfg, cfg.trim.min_box_cells)?;
+                let (fine_box, fine_cells) =
+                    box_masks(&fine_out, grid, &roi_cfg, cfg.trim.min_box_cells)?;
                 let fine_box =
                     Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
-                let trim =
-                    trim::trim_loss(out.head_maps.clone(), out.head_weights.clone(), fine_box);
+                let rows = cfg.trim.stop_when_inside.then(|| {
+                    let keep: Vec<f32> = trim::inside(&coarse_cells, &fine_cells, np)
+                        .iter()
+                        .map(|&inside| if inside { 0.0 } else { 1.0 })
+                        .collect();
+                    log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
+                    Tensor::<1>::from_floats(keep.as_slice(), &self.device)
+                });
+                let trim = trim::trim_loss(
+                    out.head_maps.clone(),
+                    out.head_weights.clone(),
+                    fine_box,
+                    rows,
+                );
                 let weight = cfg.trim.weight_at(step);
                 log.trim_loss = Some(trim.clone().into_scalar::<f32>());
                 log.trim_weight = Some(weight as f32);

@@ -88,8 +88,14 @@ pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<b
 }
 
 /// `L_trim`: maps `[B, H, Np]` (the coarse last-step head maps), weights `[B, H]`,
-/// box_mask `[B, Np]` (1 inside the fine box) → scalar `[1]`, averaged over the batch.
-pub fn trim_loss(maps: Tensor<3>, weights: Tensor<2>, box_mask: Tensor<2>) -> Tensor<1> {
+/// box_mask `[B, Np]` (1 inside the fine box), rows (optional `[B]`, 0 leaves a row out)
+/// → scalar `[1]`, the sum over rows divided by B.
+pub fn trim_loss(
+    maps: Tensor<3>,
+    weights: Tensor<2>,
+    box_mask: Tensor<2>,
+    rows: Option<Tensor<1>>,
+) -> Tensor<1> {
     let [b, h, np] = maps.dims();
     let eps = 1e-12;
     let masked = maps.clone().detach() * box_mask.reshape([b, 1, np]);
@@ -97,7 +103,21 @@ pub fn trim_loss(maps: Tensor<3>, weights: Tensor<2>, box_mask: Tensor<2>) -> Te
     let kl = (target.clone() * ((target + eps).log() - (maps + eps).log()))
         .sum_dim(2)
         .reshape([b, h]);
-    (kl * weights.detach()).sum_dim(1).mean()
+    let per_row = (kl * weights.detach()).sum_dim(1).reshape([b]);
+    match rows {
+        Some(r) => (per_row * r).mean(),
+        None => per_row.mean(),
+    }
+}
+
+/// Whether each row's coarse box lies inside its fine box (both `[B·Np]` cells, row-major):
+/// `[B]`. Trimming with `trim.stop_when_inside` leaves those rows out.
+pub fn inside(coarse: &[bool], fine: &[bool], np: usize) -> Vec<bool> {
+    coarse
+        .chunks(np)
+        .zip(fine.chunks(np))
+        .map(|(c, f)| c.iter().zip(f).all(|(c, f)| !*c || *f))
+        .collect()
 }
 
 #[cfg(test)]
@@ -155,13 +175,25 @@ mod tests {
             Tensor::<3>::from_floats([[[0.5, 0.5, 0.0, 0.0], [0.2, 0.8, 0.0, 0.0]]], &device);
         let w = Tensor::<2>::from_floats([[0.7, 0.3]], &device);
         let mask = Tensor::<2>::from_floats([[1.0, 1.0, 0.0, 0.0]], &device);
-        let l: f32 = trim_loss(inside, w.clone(), mask.clone()).into_scalar::<f32>();
+        let l: f32 = trim_loss(inside, w.clone(), mask.clone(), None).into_scalar::<f32>();
         assert!(l.abs() < 1e-6, "mass already inside the box: KL {l}");
         // head 0 leaks half its mass outside: KL(Â‖A) = Σ Â ln(Â/A) = ln 2 for it
         let leaky =
             Tensor::<3>::from_floats([[[0.25, 0.25, 0.25, 0.25], [0.2, 0.8, 0.0, 0.0]]], &device);
-        let l: f32 = trim_loss(leaky, w, mask).into_scalar::<f32>();
+        let l: f32 = trim_loss(leaky.clone(), w.clone(), mask.clone(), None).into_scalar::<f32>();
         assert!((l - 0.7 * std::f32::consts::LN_2).abs() < 1e-5, "{l}");
+        // a row left out contributes nothing
+        let off = Tensor::<1>::from_floats([0.0], &device);
+        let l: f32 = trim_loss(leaky, w, mask, Some(off)).into_scalar::<f32>();
+        assert_eq!(l, 0.0);
+    }
+
+    #[test]
+    fn a_coarse_box_inside_the_fine_box_counts_as_inside() {
+        // two rows of 4 cells
+        let coarse = [true, true, false, false, false, true, true, false];
+        let fine = [true, true, true, false, false, false, true, true];
+        assert_eq!(inside(&coarse, &fine, 4), [true, false]);
     }
 
     #[test]
@@ -171,7 +203,7 @@ mod tests {
         let w = Tensor::<2>::from_floats([[1.0]], &device).require_grad();
         let maps = burn::tensor::activation::softmax(logits.clone(), 2);
         let mask = Tensor::<2>::from_floats([[1.0, 0.0, 0.0, 1.0]], &device);
-        let grads = trim_loss(maps, w.clone(), mask).backward();
+        let grads = trim_loss(maps, w.clone(), mask, None).backward();
         let g: Vec<f32> = logits
             .grad(&grads)
             .unwrap()
