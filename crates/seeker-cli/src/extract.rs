@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_data::image::{Image, TextureBank};
@@ -16,7 +16,7 @@ use seeker_model::error::SeekerError;
 use seeker_model::extract::{DemoRois, Extractor};
 use seeker_model::roi::ViewCrop;
 use seeker_model::samples::proprioception;
-use seeker_vision::cache::{FeatureCache, ViewSpec};
+use seeker_vision::cache::{self, FeatureCache, ViewSpec};
 use seeker_vision::{Backbone, BackboneKind};
 
 #[derive(Args, Debug)]
@@ -58,24 +58,7 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     let source = match (&args.features, &args.weights) {
         (Some(dir), _) => {
             let cache = FeatureCache::open(dir)?;
-            cache
-                .check_backbone(&t.backbone, Some(&t.weights_sha256))
-                .with_context(|| {
-                    format!(
-                        "the checkpoint {} reads {} tokens",
-                        ckpt.dir.display(),
-                        t.backbone
-                    )
-                })?;
-            cache.check_dataset(&ds)?;
-            if cache.meta().camera != t.camera {
-                bail!(
-                    "{}: features of camera {}, the checkpoint was trained on {}",
-                    dir.display(),
-                    cache.meta().camera,
-                    t.camera
-                );
-            }
+            ckpt.check_features(&cache, &ds)?;
             Source::Cache(cache)
         }
         (None, Some(w)) => {
@@ -151,21 +134,14 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
                     );
                 };
                 // The cache's centre view: a 14/15 crop (224 of 240), resized to 224.
-                let side = (h.min(w) * 14 / 15).max(1);
-                let view = ViewSpec {
-                    top: (h - side) / 2,
-                    left: (w - side) / 2,
-                    side,
-                    overlay: None,
-                };
+                let view = cache::centre_view([h, w], cache::crop_side(h.min(w)));
                 let views = vec![crop(&view); demo.len];
                 extractor.demo(
                     demo.len,
                     &mut |f| {
                         let px: Vec<u8> = images.read_rows(f, f + 1)?;
                         let frame = Image::new(h, w, c, px)?;
-                        let input =
-                            seeker_vision::cache::render_view(&frame, &view, 0.0, &no_textures)?;
+                        let input = cache::render_view(&frame, &view, 0.0, &no_textures)?;
                         let tok = backbone.embed(&[input])?;
                         Ok(tok.patches)
                     },

@@ -72,7 +72,7 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
             .unwrap_or(240)
             .min(a.shape().get(2).copied().unwrap_or(240))
     };
-    let crop_px = ((frame_side as f64) * 224.0 / 240.0).round() as usize;
+    let crop_px = cache::crop_side(frame_side);
     let cfg = BuildConfig {
         camera: args.camera.clone(),
         augment: AugmentSpec {

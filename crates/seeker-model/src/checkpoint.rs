@@ -23,7 +23,8 @@ use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
 use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
 use seeker_data::atomic;
-use seeker_data::Normalizers;
+use seeker_data::{Dataset, Normalizers};
+use seeker_vision::cache::FeatureCache;
 use serde::{Deserialize, Serialize};
 
 use crate::config::TrainConfig;
@@ -229,6 +230,34 @@ impl Checkpoint {
             config,
             normalizers,
         })
+    }
+
+    /// Fails unless `cache` holds this checkpoint's tokens (backbone, weights, camera) for the
+    /// demos of `dataset`.
+    pub fn check_features(&self, cache: &FeatureCache, dataset: &Dataset) -> Result<()> {
+        let t = &self.meta.tokens;
+        cache
+            .check_backbone(&t.backbone, Some(&t.weights_sha256))
+            .map_err(|e| {
+                SeekerError::Invalid(format!(
+                    "{e}; the checkpoint {} reads {} tokens",
+                    self.dir.display(),
+                    t.backbone
+                ))
+            })?;
+        cache.check_dataset(dataset)?;
+        if cache.meta().camera != t.camera {
+            return Err(SeekerError::file(
+                cache.dir(),
+                format!(
+                    "features of camera {}, the checkpoint {} was trained on {}",
+                    cache.meta().camera,
+                    self.dir.display(),
+                    t.camera
+                ),
+            ));
+        }
+        Ok(())
     }
 
     /// The model shape this checkpoint was trained with.

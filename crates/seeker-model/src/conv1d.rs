@@ -20,6 +20,10 @@ use burn::tensor::s;
 /// `conv.forward(x)` for groups = 1, dilation = 1, channels last: x `[B, T, C_in]` →
 /// `[B, T_out, C_out]`, `T_out = (T + 2p − K) / stride + 1`.
 pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
+    debug_assert!(
+        conv.groups == 1 && conv.dilation == 1,
+        "grouped/dilated conv"
+    );
     let w = conv.weight.val();
     let [cout, cin, k] = w.dims();
     let [b, t, _] = x.dims();
@@ -63,6 +67,7 @@ pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
 /// `[B, (T − 1)·stride − 2p + K + p_out, C_out]`. Each input step's `[C_out, K]` product is
 /// laid down at `i·stride + j` and summed (overlap-add), then `p` is cropped off each end.
 pub fn conv_transpose1d(up: &ConvTranspose1d, x: Tensor<3>) -> Tensor<3> {
+    debug_assert!(up.groups == 1 && up.dilation == 1, "grouped/dilated conv");
     let w = up.weight.val();
     let [cin, cout, k] = w.dims();
     let [b, t, _] = x.dims();

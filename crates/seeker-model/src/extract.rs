@@ -7,11 +7,10 @@ use burn::prelude::*;
 use seeker_data::image::BoxPx;
 
 use crate::checkpoint::Checkpoint;
-use crate::error::{Result, SeekerError};
+use crate::error::{tensor_vec, Result, SeekerError};
 use crate::keyframes;
 use crate::readout::{Readout, ReadoutOutput};
 use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
-use crate::train::tensor_vec as read;
 
 /// Frames per readout call.
 const CHUNK: usize = 64;
@@ -163,7 +162,7 @@ impl Extractor {
     ) -> Result<Vec<f32>> {
         let mut out = Vec::new();
         self.run(frames, tokens, state, &mut |_, _, o| {
-            out.extend(read(o.context)?);
+            out.extend(tensor_vec(o.context)?);
             Ok(())
         })?;
         Ok(out)
@@ -196,9 +195,9 @@ impl Extractor {
             let d = o.context.dims()[1];
             out.heads = h;
             out.dim = d;
-            let maps = read(o.head_maps.reshape([n, h * np]))?;
-            let weights = read(o.head_weights)?;
-            let ctx = read(o.context)?;
+            let maps = tensor_vec(o.head_maps.reshape([n, h * np]))?;
+            let weights = tensor_vec(o.head_weights)?;
+            let ctx = tensor_vec(o.context)?;
             for i in 0..n {
                 let r = roi::extract(
                     &maps[i * h * np..(i + 1) * h * np],

@@ -158,6 +158,22 @@ pub fn position_embedding_2d(h: usize, w: usize, d: usize) -> Vec<f32> {
     out
 }
 
+/// The additive attention bias of a key mask `[B, Np]` (1 keep, 0 drop) → `[B, 1, Np]`
+/// (0 or −1e9), formed once for all rounds.
+fn key_bias(key_mask: Option<Tensor<2>>, b: usize, np: usize) -> Option<Tensor<3>> {
+    key_mask.map(|m| ((m - 1.0) * 1e9).reshape([b, 1, np]))
+}
+
+/// Scaled, masked softmax over the tokens: scores `[B, H, Np]` (unscaled `Q*_h · K_h`), bias
+/// `[B, 1, Np]` → `A [B, H, Np]`.
+fn attention(scores: Tensor<3>, bias: Option<Tensor<3>>, dh: usize) -> Tensor<3> {
+    let mut scores = scores * (1.0 / (dh as f64).sqrt());
+    if let Some(bias) = bias {
+        scores = scores + bias;
+    }
+    softmax(scores, 2)
+}
+
 impl Readout {
     pub fn heads(&self) -> usize {
         self.heads
@@ -211,6 +227,7 @@ impl Readout {
             .positions(np, d, &tokens.device())
             .map(|p| p.reshape([np, h, dh]).swap_dims(0, 1));
         let tokens_t = tokens.clone().swap_dims(1, 2); // [B, D_in, Np]
+        let bias = key_bias(key_mask, b, np);
         let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
             // qs [B, H, dh] → per-head query in token space [B, H, D_in]
             let qh = qs.swap_dims(0, 1); // [H, B, dh]
@@ -222,7 +239,7 @@ impl Readout {
             if let Some(p) = &pos {
                 scores = scores + qh.matmul(p.clone().swap_dims(1, 2)).swap_dims(0, 1);
             }
-            let attn = self.attention(scores, key_mask.clone(), dh);
+            let attn = attention(scores, bias.clone(), dh);
             let pooled = attn.clone().matmul(tokens.clone()); // [B, H, D_in]
             let mut ctx = pooled.swap_dims(0, 1).matmul(wv_h.clone()); // [H, B, dh]
             if let Some(p) = &pos {
@@ -259,10 +276,11 @@ impl Readout {
         // [B, H, Np, dh]
         let kh = k.reshape([b, np, h, dh]).swap_dims(1, 2);
         let vh = v.reshape([b, np, h, dh]).swap_dims(1, 2);
+        let bias = key_bias(key_mask, b, np);
         let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
             let qs = qs.reshape([b, h, 1, dh]);
             let scores = qs.matmul(kh.clone().swap_dims(2, 3)).reshape([b, h, np]);
-            let attn = self.attention(scores, key_mask.clone(), dh);
+            let attn = attention(scores, bias.clone(), dh);
             let ctx = attn
                 .clone()
                 .reshape([b, h, 1, np])
@@ -271,17 +289,6 @@ impl Readout {
             (attn, ctx)
         };
         self.refine(b, task, state, &attend)
-    }
-
-    /// Scaled, masked softmax over the tokens: scores `[B, H, Np]` (unscaled `Q*_h · K_h`),
-    /// key_mask `[B, Np]` → `A [B, H, Np]`.
-    fn attention(&self, scores: Tensor<3>, key_mask: Option<Tensor<2>>, dh: usize) -> Tensor<3> {
-        let [b, _, np] = scores.dims();
-        let mut scores = scores * (1.0 / (dh as f64).sqrt());
-        if let Some(m) = key_mask {
-            scores = scores + ((m - 1.0) * 1e9).reshape([b, 1, np]);
-        }
-        softmax(scores, 2)
     }
 
     /// The T rounds of query refinement around `attend(Q* [B, H, dh]) → (A [B, H, Np],

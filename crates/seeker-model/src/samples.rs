@@ -13,7 +13,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::image::{Image, RandomOverlay, TextureBank};
 use seeker_data::{Dataset, Normalizers, WindowConfig, WindowSampler};
-use seeker_vision::cache::{render_view, DemoTokens, FeatureCache, ViewSpec};
+use seeker_vision::cache::{
+    centre_view, crop_side, random_view, render_view, DemoTokens, FeatureCache, ViewSpec,
+};
 use seeker_vision::{Backbone, BackboneKind};
 
 use crate::checkpoint::{Checkpoint, FirstViewInfo};
@@ -184,7 +186,7 @@ impl Pixels {
             overlay,
             key,
             frame_px: [h, w],
-            crop_px: ((h.min(w) as f64) * 224.0 / 240.0).round() as usize,
+            crop_px: crop_side(h.min(w)),
         })
     }
 
@@ -203,21 +205,16 @@ impl Pixels {
 
     /// The centre view, or a random crop with Random Overlay.
     fn view(&self, augmented: bool, rng: &mut ChaCha8Rng) -> ViewSpec {
-        let [h, w] = self.frame_px;
-        let side = self.crop_px.min(h).min(w);
-        if !augmented {
-            return ViewSpec {
-                top: (h - side) / 2,
-                left: (w - side) / 2,
-                side,
-                overlay: None,
-            };
-        }
-        ViewSpec {
-            top: rng.random_range(0..=h - side),
-            left: rng.random_range(0..=w - side),
-            side,
-            overlay: self.overlay.sample(&self.textures, rng),
+        if augmented {
+            random_view(
+                self.frame_px,
+                self.crop_px,
+                &self.overlay,
+                &self.textures,
+                rng,
+            )
+        } else {
+            centre_view(self.frame_px, self.crop_px)
         }
     }
 
@@ -526,20 +523,7 @@ fn first_view_contexts(
         .as_ref()
         .ok_or_else(|| SeekerError::file(&spec.path, "no first_view_features for [first_view]"))?;
     let cache = FeatureCache::open(dir)?;
-    cache.check_dataset(ds)?;
-    let t = &ckpt.meta.tokens;
-    cache.check_backbone(&t.backbone, Some(&t.weights_sha256))?;
-    if cache.meta().camera != t.camera {
-        return Err(SeekerError::file(
-            dir,
-            format!(
-                "features of camera {}, the first view's Seeker {} was trained on {}",
-                cache.meta().camera,
-                ckpt.dir.display(),
-                t.camera
-            ),
-        ));
-    }
+    ckpt.check_features(&cache, ds)?;
     let entry = ckpt.task(Some(&spec.task), ds.env_name())?;
     let extractor = Extractor::new(ckpt, entry.embedding.clone())?;
     let mut out = Vec::with_capacity(ds.demos().len());

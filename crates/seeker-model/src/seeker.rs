@@ -3,7 +3,8 @@
 //!
 //! The readout runs on each of the `n_obs` observation frames; the head's condition is
 //! `[C̃_{t−1}, C̃_t, s_{t−1}, s_t, φ(task)]` (Diffusion Policy's global conditioning over
-//! two observation steps, plus the down-projected task embedding). The head is DP's
+//! two observation steps, plus the down-projected task embedding), followed by a frozen
+//! first-view Seeker's `[C̃¹_{t−1}, C̃¹_t]` when this one learns a second view (§4). The head is DP's
 //! conditional U-Net trained with the DDPM ε-prediction loss; it exists only to train the
 //! readout and is dropped after training.
 

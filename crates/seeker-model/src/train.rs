@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::config::TrainConfig;
 use crate::diffusion::DdpmSchedule;
-use crate::error::{Result, SeekerError};
+use crate::error::{tensor_vec, Result, SeekerError};
 use crate::readout::ReadoutOutput;
 use crate::roi::{self, RoiConfig};
 use crate::samples::TrainingSet;
@@ -160,12 +160,6 @@ fn box_masks(
         cells.extend(b);
     }
     Ok((flat, cells))
-}
-
-pub(crate) fn tensor_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
-    t.into_data()
-        .try_to_vec::<f32>()
-        .map_err(|e| SeekerError::Invalid(format!("tensor read-back: {e:?}")))
 }
 
 /// A training run: the coarse Seeker, its EMA, the fine branch when trimming is on.

@@ -31,48 +31,49 @@ pub fn stage(epoch: usize, tau: usize) -> Stage {
     }
 }
 
-/// The cells of the grid rectangle spanned by a patch mask (its tight box in cell units):
-/// `[h·w]` → `[h·w]`. An empty mask gives the whole grid.
-pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
+/// Rows and columns `(r0, r1, c0, c1)` (inclusive) spanned by the set cells of `[h·w]`;
+/// `None` for an empty mask.
+fn bounds(mask: &[bool], grid: (usize, usize)) -> Option<(usize, usize, usize, usize)> {
     let (h, w) = grid;
     let (mut r0, mut r1, mut c0, mut c1) = (h, 0, w, 0);
     for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
-        let (r, c) = (i / w, i % w);
-        r0 = r0.min(r);
-        r1 = r1.max(r);
-        c0 = c0.min(c);
-        c1 = c1.max(c);
-    }
-    if r0 > r1 {
-        return vec![true; h * w];
-    }
-    (0..h * w)
-        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
-        .collect()
-}
-
-/// A box (cells of a grid rectangle, as `box_cells` gives) grown one cell per side in turn
-/// (up, left, down, right, so it stays near square; clipped at the grid's edge) until it holds at least `min_cells`
-/// cells or the whole grid: `[h·w]` → `[h·w]`.
-pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<bool> {
-    let (h, w) = grid;
-    let count = cells.iter().filter(|c| **c).count();
-    if count >= min_cells.min(h * w) {
-        return cells.to_vec();
-    }
-    let (mut r0, mut r1, mut c0, mut c1) = (h, 0, w, 0);
-    for (i, _) in cells.iter().enumerate().filter(|(_, c)| **c) {
         r0 = r0.min(i / w);
         r1 = r1.max(i / w);
         c0 = c0.min(i % w);
         c1 = c1.max(i % w);
     }
-    if r0 > r1 {
-        return vec![true; h * w];
+    (r0 <= r1).then_some((r0, r1, c0, c1))
+}
+
+/// The cells of rows `r0..=r1` × columns `c0..=c1`: `[h·w]`.
+fn rectangle(b: (usize, usize, usize, usize), grid: (usize, usize)) -> Vec<bool> {
+    let (r0, r1, c0, c1) = b;
+    let w = grid.1;
+    (0..grid.0 * w)
+        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
+        .collect()
+}
+
+/// The cells of the grid rectangle spanned by a patch mask (its tight box in cell units):
+/// `[h·w]` → `[h·w]`. An empty mask gives the whole grid.
+pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
+    match bounds(mask, grid) {
+        Some(b) => rectangle(b, grid),
+        None => vec![true; grid.0 * grid.1],
     }
+}
+
+/// A box (cells of a grid rectangle, as `box_cells` gives) grown one cell per side in turn
+/// (up, left, down, right, so it stays near square; clipped at the grid's edge) until it
+/// holds at least `min_cells` cells or the whole grid: `[h·w]` → `[h·w]`.
+pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<bool> {
+    let (h, w) = grid;
+    let Some((mut r0, mut r1, mut c0, mut c1)) = bounds(cells, grid) else {
+        return vec![true; h * w];
+    };
     let area = |r0: usize, r1: usize, c0: usize, c1: usize| (r1 - r0 + 1) * (c1 - c0 + 1);
     let mut side = 0;
-    while area(r0, r1, c0, c1) < min_cells && area(r0, r1, c0, c1) < h * w {
+    while area(r0, r1, c0, c1) < min_cells.min(h * w) {
         match side % 4 {
             0 if r0 > 0 => r0 -= 1,
             1 if c0 > 0 => c0 -= 1,
@@ -82,9 +83,7 @@ pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<b
         }
         side += 1;
     }
-    (0..h * w)
-        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
-        .collect()
+    rectangle((r0, r1, c0, c1), grid)
 }
 
 /// `L_trim`: maps `[B, H, Np]` (the coarse last-step head maps), weights `[B, H]`,

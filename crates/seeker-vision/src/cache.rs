@@ -164,6 +164,45 @@ fn cache_err(path: &Path, reason: impl Into<String>) -> VisionError {
     }
 }
 
+/// The crop side for frames whose shorter side is `frame_side` px: 224 of 240, the same 14/15
+/// ratio for other sizes (the cache, training from pixels and `extract --weights` agree on it).
+pub fn crop_side(frame_side: usize) -> usize {
+    (((frame_side as f64) * 224.0 / 240.0).round() as usize).max(1)
+}
+
+/// The centre crop of side `side` of a `[H, W]` frame, without overlay.
+pub fn centre_view(frame_px: [usize; 2], side: usize) -> ViewSpec {
+    let [h, w] = frame_px;
+    let side = side.min(h).min(w);
+    ViewSpec {
+        top: (h - side) / 2,
+        left: (w - side) / 2,
+        side,
+        overlay: None,
+    }
+}
+
+/// A random crop of side `side` with Random Overlay; draws the top, the left, then the overlay
+/// from `rng`.
+pub fn random_view<R: Rng + ?Sized>(
+    frame_px: [usize; 2],
+    side: usize,
+    overlay: &RandomOverlay,
+    textures: &TextureBank,
+    rng: &mut R,
+) -> ViewSpec {
+    let [h, w] = frame_px;
+    let side = side.min(h).min(w);
+    let top = rng.random_range(0..=h - side);
+    let left = rng.random_range(0..=w - side);
+    ViewSpec {
+        top,
+        left,
+        side,
+        overlay: overlay.sample(textures, rng),
+    }
+}
+
 /// The views of one frame: centre crop first, then `count` seeded random crops with overlay.
 pub fn frame_views(
     spec: &AugmentSpec,
@@ -172,14 +211,7 @@ pub fn frame_views(
     frame: usize,
     textures: &TextureBank,
 ) -> Vec<ViewSpec> {
-    let [h, w] = frame_px;
-    let side = spec.crop_px.min(h).min(w);
-    let mut views = vec![ViewSpec {
-        top: (h - side) / 2,
-        left: (w - side) / 2,
-        side,
-        overlay: None,
-    }];
+    let mut views = vec![centre_view(frame_px, spec.crop_px)];
     let mut rng = ChaCha8Rng::seed_from_u64(
         spec.seed
             ^ demo_number.wrapping_mul(0x9E37_79B9_7F4A_7C15)
@@ -187,15 +219,13 @@ pub fn frame_views(
     );
     let overlay = RandomOverlay::new(spec.overlay_alpha, spec.overlay_prob).unwrap_or_default();
     for _ in 0..spec.count {
-        let top = rng.random_range(0..=h - side);
-        let left = rng.random_range(0..=w - side);
-        let tex = overlay.sample(textures, &mut rng);
-        views.push(ViewSpec {
-            top,
-            left,
-            side,
-            overlay: tex,
-        });
+        views.push(random_view(
+            frame_px,
+            spec.crop_px,
+            &overlay,
+            textures,
+            &mut rng,
+        ));
     }
     views
 }
@@ -446,6 +476,11 @@ impl FeatureCache {
 
     pub fn meta(&self) -> &CacheMeta {
         &self.meta
+    }
+
+    /// The cache's folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
     }
 
     /// Fail unless every demo of `dataset` is in the cache with the same frame count.
