@@ -105,6 +105,9 @@ pub struct ModelSection {
     pub objective: Objective,
     /// Candidates per example for IMLE.
     pub imle_samples: usize,
+    /// Train both branches with the last round's context pooled only from the tokens inside
+    /// the ROI box (straight through; `readout::BoxBottleneck`). Off in the paper.
+    pub box_bottleneck: bool,
 }
 
 impl Default for ModelSection {
@@ -122,6 +125,7 @@ impl Default for ModelSection {
             rotation: false,
             objective: Objective::Diffusion,
             imle_samples: 8,
+            box_bottleneck: false,
         }
     }
 }
@@ -170,6 +174,9 @@ pub struct TrimSection {
     /// paper: trimming "tightens the coarse ROI until it largely overlaps the fine ROI");
     /// false: every frame, always.
     pub stop_when_inside: bool,
+    /// Leave a frame out of `L_trim` while its coarse top-p box holds at most this many cells
+    /// (0: never). Bounds the coarse box the way `min_box_cells` bounds the fine one.
+    pub stop_below_cells: usize,
 }
 
 impl TrimSection {
@@ -194,6 +201,7 @@ impl Default for TrimSection {
             ramp_steps: 0,
             min_box_cells: 0,
             stop_when_inside: false,
+            stop_below_cells: 0,
         }
     }
 }

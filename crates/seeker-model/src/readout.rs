@@ -13,7 +13,9 @@
 //! Outputs after step T: context `C̃ [B, D]`, fused map `Ã [B, Np]`, per-head maps
 //! `A [B, H, Np]` and head weights `ω [B, H]`. `forward` computes this without forming K
 //! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators start at zero, so the
-//! first query is the task embedding itself. The position embedding is fixed, not learned:
+//! first query is the task embedding itself. With a [`BoxBottleneck`] set (training option
+//! `model.box_bottleneck`, off in the paper), the last round's context is pooled only from the
+//! tokens inside the ROI box that round's maps give, with the full maps' gradient. The position embedding is fixed, not learned:
 //! CNN tokens carry little absolute position, and a learned one would be one more thing
 //! for the action loss to move.
 
@@ -82,6 +84,18 @@ impl FilmGenerator {
     }
 }
 
+/// The context of the last round pooled only from the tokens inside the ROI box of that
+/// round's maps (the box extraction gives: `drop_heads` dropped, `top_p` kept, tight box),
+/// straight through: the forward uses the maps masked to the box and renormalised per head,
+/// the backward the gradient of the unmasked maps, so a token outside the box still learns
+/// whether the action wants it inside. Information outside the ROI then cannot serve the
+/// action loss, as it cannot serve a policy that sees only the crop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxBottleneck {
+    pub top_p: f32,
+    pub drop_heads: usize,
+}
+
 /// One Seeker readout.
 #[derive(Module, Debug)]
 pub struct Readout {
@@ -98,6 +112,9 @@ pub struct Readout {
     grid_h: usize,
     grid_w: usize,
     position_embedding: bool,
+    /// Not saved: a training option the trainer sets on its working copy.
+    #[module(skip)]
+    bottleneck: Option<BoxBottleneck>,
 }
 
 /// Everything the readout produces for a batch.
@@ -134,6 +151,7 @@ impl ReadoutConfig {
             grid_h: self.grid_h,
             grid_w: self.grid_w,
             position_embedding: self.position_embedding,
+            bottleneck: None,
         }
     }
 }
@@ -177,6 +195,40 @@ fn attention(scores: Tensor<3>, bias: Option<Tensor<3>>, dh: usize) -> Tensor<3>
 impl Readout {
     pub fn heads(&self) -> usize {
         self.heads
+    }
+
+    /// Pool the last round from the ROI box only (training); `None` restores the paper's form.
+    pub fn set_bottleneck(&mut self, bottleneck: Option<BoxBottleneck>) {
+        self.bottleneck = bottleneck;
+    }
+
+    /// The box mask `[B, Np]` (1 inside) of each row's last-round maps `[B, H, Np]` and
+    /// weights `[B, H]`; a row whose map has no mass (NaN) keeps every token.
+    fn box_mask(&self, bn: &BoxBottleneck, maps: &Tensor<3>, weights: &Tensor<2>) -> Tensor<2> {
+        let [b, h, np] = maps.dims();
+        let grid = (self.grid_h, self.grid_w);
+        let read = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let m = read(maps.clone().detach());
+        let w = read(weights.clone().detach().reshape([b, h, 1]));
+        let mut flat = vec![1.0f32; b * np];
+        if np != grid.0 * grid.1 || m.len() != b * h * np || w.len() != b * h {
+            return Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]);
+        }
+        for (i, row) in flat.chunks_mut(np).enumerate() {
+            let fused = crate::roi::fuse_heads(
+                &m[i * h * np..(i + 1) * h * np],
+                &w[i * h..(i + 1) * h],
+                np,
+                bn.drop_heads,
+            );
+            let Ok((mask, _)) = fused.and_then(|f| crate::roi::top_p_mask(&f, bn.top_p)) else {
+                continue;
+            };
+            for (v, inside) in row.iter_mut().zip(crate::trim::box_cells(&mask, grid)) {
+                *v = if inside { 1.0 } else { 0.0 };
+            }
+        }
+        Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np])
     }
 
     /// The fixed position embedding `[Np, D]` when it applies to `np` tokens of width `d`.
@@ -228,7 +280,7 @@ impl Readout {
             .map(|p| p.reshape([np, h, dh]).swap_dims(0, 1));
         let tokens_t = tokens.clone().swap_dims(1, 2); // [B, D_in, Np]
         let bias = key_bias(key_mask, b, np);
-        let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
+        let attend = |qs: Tensor<3>| -> Tensor<3> {
             // qs [B, H, dh] → per-head query in token space [B, H, D_in]
             let qh = qs.swap_dims(0, 1); // [H, B, dh]
             let qx = qh
@@ -239,19 +291,21 @@ impl Readout {
             if let Some(p) = &pos {
                 scores = scores + qh.matmul(p.clone().swap_dims(1, 2)).swap_dims(0, 1);
             }
-            let attn = attention(scores, bias.clone(), dh);
+            attention(scores, bias.clone(), dh)
+        };
+        let pool = |attn: Tensor<3>| -> Tensor<3> {
             let pooled = attn.clone().matmul(tokens.clone()); // [B, H, D_in]
             let mut ctx = pooled.swap_dims(0, 1).matmul(wv_h.clone()); // [H, B, dh]
             if let Some(p) = &pos {
-                ctx = ctx + attn.clone().swap_dims(0, 1).matmul(p.clone());
+                ctx = ctx + attn.swap_dims(0, 1).matmul(p.clone());
             }
             let mut ctx = ctx.swap_dims(0, 1); // [B, H, dh]
             if let Some(bv) = &bv {
                 ctx = ctx + bv.clone();
             }
-            (attn, ctx)
+            ctx
         };
-        self.refine(b, task, state, &attend)
+        self.refine(b, task, state, &attend, &pool)
     }
 
     /// The same outputs as [`Readout::forward`] the textbook way: K and V for every token,
@@ -277,40 +331,49 @@ impl Readout {
         let kh = k.reshape([b, np, h, dh]).swap_dims(1, 2);
         let vh = v.reshape([b, np, h, dh]).swap_dims(1, 2);
         let bias = key_bias(key_mask, b, np);
-        let attend = |qs: Tensor<3>| -> (Tensor<3>, Tensor<3>) {
+        let attend = |qs: Tensor<3>| -> Tensor<3> {
             let qs = qs.reshape([b, h, 1, dh]);
             let scores = qs.matmul(kh.clone().swap_dims(2, 3)).reshape([b, h, np]);
-            let attn = attention(scores, bias.clone(), dh);
-            let ctx = attn
-                .clone()
-                .reshape([b, h, 1, np])
-                .matmul(vh.clone())
-                .reshape([b, h, dh]);
-            (attn, ctx)
+            attention(scores, bias.clone(), dh)
         };
-        self.refine(b, task, state, &attend)
+        let pool = |attn: Tensor<3>| -> Tensor<3> {
+            attn.reshape([b, h, 1, np])
+                .matmul(vh.clone())
+                .reshape([b, h, dh])
+        };
+        self.refine(b, task, state, &attend, &pool)
     }
 
-    /// The T rounds of query refinement around `attend(Q* [B, H, dh]) → (A [B, H, Np],
-    /// C [B, H, dh])`.
+    /// The T rounds of query refinement around `attend(Q* [B, H, dh]) → A [B, H, Np]` and
+    /// `pool(A) → C [B, H, dh]`.
     fn refine(
         &self,
         b: usize,
         task: Tensor<2>,
         state: Tensor<2>,
-        attend: &dyn Fn(Tensor<3>) -> (Tensor<3>, Tensor<3>),
+        attend: &dyn Fn(Tensor<3>) -> Tensor<3>,
+        pool: &dyn Fn(Tensor<3>) -> Tensor<3>,
     ) -> ReadoutOutput {
         let z = self.task.forward(task);
         let d = z.dims()[1];
         let (h, dh) = (self.heads, d / self.heads);
         let mut q = self.film_state.apply(state, z);
         let mut last = None;
-        for _ in 0..self.steps {
+        for round in 0..self.steps {
             let qs = self.query.forward(q.clone()).reshape([b, h, dh]);
-            let (maps, ctx) = attend(qs.clone());
+            let maps = attend(qs.clone());
+            let mut ctx = pool(maps.clone());
             let qbar = qs.mean_dim(1).reshape([b, dh]);
             let g = self.gate.forward(qbar).reshape([b, 1, dh]);
             let weights = softmax((ctx.clone() * g).sum_dim(2).reshape([b, h]), 1); // [B, H]
+            if let (Some(bn), true) = (&self.bottleneck, round + 1 == self.steps) {
+                // Straight through: the box-masked maps forward, the full maps' gradient back.
+                let np = maps.dims()[2];
+                let inside = self.box_mask(bn, &maps, &weights).reshape([b, 1, np]);
+                let masked = maps.clone().detach() * inside;
+                let masked = masked.clone() / (masked.sum_dim(2) + 1e-12);
+                ctx = pool(masked + maps.clone() - maps.clone().detach());
+            }
             let fused_ctx = (ctx * weights.clone().reshape([b, h, 1]))
                 .sum_dim(1)
                 .reshape([b, dh]);

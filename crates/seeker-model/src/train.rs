@@ -14,7 +14,7 @@ use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::config::TrainConfig;
 use crate::diffusion::DdpmSchedule;
 use crate::error::{tensor_vec, Result, SeekerError};
-use crate::readout::ReadoutOutput;
+use crate::readout::{BoxBottleneck, ReadoutOutput};
 use crate::roi::{self, RoiConfig};
 use crate::samples::TrainingSet;
 use crate::seeker::Seeker;
@@ -122,7 +122,7 @@ pub struct StepLog {
     pub trim_loss: Option<f32>,
     /// The trimming weight in force (it ramps over `trim.ramp_steps`).
     pub trim_weight: Option<f32>,
-    /// With `trim.stop_when_inside`: the fraction of frames still trimmed.
+    /// With `trim.stop_when_inside` or `trim.stop_below_cells`: the fraction of frames still trimmed.
     pub trim_rows: Option<f32>,
     pub lr: f64,
     pub steps_per_s: f64,
@@ -244,6 +244,17 @@ impl Trainer {
             ),
             None => (adamw(&cfg.optim), 0),
         };
+        if cfg.model.box_bottleneck {
+            let roi = cfg.roi.config();
+            let bn = Some(BoxBottleneck {
+                top_p: roi.top_p,
+                drop_heads: roi.drop_heads,
+            });
+            coarse.readout.set_bottleneck(bn);
+            if let Some(f) = fine.as_mut() {
+                f.readout.set_bottleneck(bn);
+            }
+        }
         let mut tasks = Vec::new();
         for (i, (spec, env_name)) in cfg.datasets.iter().zip(&data.env_names).enumerate() {
             tasks.push(checkpoint::TaskEntry {
@@ -353,11 +364,14 @@ impl Trainer {
                     box_masks(&fine_out, grid, &roi_cfg, cfg.trim.min_box_cells)?;
                 let fine_box =
                     Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
-                let rows = cfg.trim.stop_when_inside.then(|| {
-                    let keep: Vec<f32> = trim::inside(&coarse_cells, &fine_cells, np)
-                        .iter()
-                        .map(|&inside| if inside { 0.0 } else { 1.0 })
-                        .collect();
+                let rows = trim::active_rows(
+                    &coarse_cells,
+                    &fine_cells,
+                    np,
+                    cfg.trim.stop_when_inside,
+                    cfg.trim.stop_below_cells,
+                )
+                .map(|keep| {
                     log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
                     Tensor::<1>::from_floats(keep.as_slice(), &self.device)
                 });

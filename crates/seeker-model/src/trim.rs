@@ -119,6 +119,36 @@ pub fn inside(coarse: &[bool], fine: &[bool], np: usize) -> Vec<bool> {
         .collect()
 }
 
+/// The rows `L_trim` still applies to (`[B]`, 1 or 0), from the coarse and fine boxes (both
+/// `[B·Np]` cells): a row leaves once its coarse box is inside its fine box (with
+/// `stop_when_inside`) or holds at most `stop_below` cells (when > 0). `None`: every row.
+pub fn active_rows(
+    coarse: &[bool],
+    fine: &[bool],
+    np: usize,
+    stop_when_inside: bool,
+    stop_below: usize,
+) -> Option<Vec<f32>> {
+    if !stop_when_inside && stop_below == 0 {
+        return None;
+    }
+    let within = inside(coarse, fine, np);
+    Some(
+        coarse
+            .chunks(np)
+            .zip(within)
+            .map(|(c, within)| {
+                let small = stop_below > 0 && c.iter().filter(|v| **v).count() <= stop_below;
+                if (stop_when_inside && within) || small {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect(),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,6 +223,30 @@ mod tests {
         let coarse = [true, true, false, false, false, true, true, false];
         let fine = [true, true, true, false, false, false, true, true];
         assert_eq!(inside(&coarse, &fine, 4), [true, false]);
+    }
+
+    #[test]
+    fn rows_leave_trimming_when_inside_or_small() {
+        // three rows of 4 cells: inside and 2 cells; not inside, 2 cells; not inside, 3 cells
+        let coarse = [
+            true, true, false, false, false, true, true, false, true, true, true, false,
+        ];
+        let fine = [
+            true, true, true, false, false, false, true, true, false, false, false, true,
+        ];
+        assert_eq!(active_rows(&coarse, &fine, 4, false, 0), None);
+        assert_eq!(
+            active_rows(&coarse, &fine, 4, true, 0),
+            Some(vec![0.0, 1.0, 1.0])
+        );
+        assert_eq!(
+            active_rows(&coarse, &fine, 4, false, 2),
+            Some(vec![0.0, 0.0, 1.0])
+        );
+        assert_eq!(
+            active_rows(&coarse, &fine, 4, true, 3),
+            Some(vec![0.0, 0.0, 0.0])
+        );
     }
 
     #[test]

@@ -186,3 +186,75 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
         }
     }
 }
+
+/// The box bottleneck pools the last round from the ROI box only: with one round and one head
+/// (so that the head weights play no part), its context is the key-masked readout's over that box, the maps stay the unmasked ones, and (straight
+/// through) a token outside the box still gets a gradient, where a key mask gives it none.
+#[test]
+fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
+    use seeker_model::readout::BoxBottleneck;
+    use seeker_model::{roi, trim};
+    let device = Device::flex().autodiff();
+    let grid = 4;
+    let np = grid * grid;
+    let mut r = tiny(5, grid).with_steps(1).with_heads(1).init(&device);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let tok: Vec<f32> = (0..np * 5).map(|_| rng.random_range(-6.0..6.0)).collect();
+    let tokens = |grad: bool| {
+        let t = Tensor::<1>::from_floats(tok.as_slice(), &device).reshape([1, np, 5]);
+        if grad {
+            t.require_grad()
+        } else {
+            t
+        }
+    };
+    let task = Tensor::<2>::from_floats([[0.9, -0.4, 0.5, 0.1, -0.8, 0.2]], &device);
+    let state = Tensor::<2>::from_floats([[0.1, 0.7, -0.3]], &device);
+    let plain = r.forward(tokens(false), task.clone(), state.clone(), None);
+    let bn = BoxBottleneck {
+        top_p: 0.2,
+        drop_heads: 0,
+    };
+    let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
+    let weights = values(plain.head_weights.clone());
+    let fused = roi::fuse_heads(&maps, &weights, np, bn.drop_heads).unwrap();
+    let (mask, _) = roi::top_p_mask(&fused, bn.top_p).unwrap();
+    let inside = trim::box_cells(&mask, (grid, grid));
+    let n_in = inside.iter().filter(|v| **v).count();
+    assert!(
+        n_in > 0 && n_in < np,
+        "the test needs a box smaller than the grid: {n_in}"
+    );
+    let key: Vec<f32> = inside.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+    let key = Tensor::<1>::from_floats(key.as_slice(), &device).reshape([1, np]);
+
+    r.set_bottleneck(Some(bn));
+    let t_bn = tokens(true);
+    let out = r.forward(t_bn.clone(), task.clone(), state.clone(), None);
+    r.set_bottleneck(None);
+    let t_key = tokens(true);
+    let keyed = r.forward(t_key.clone(), task.clone(), state.clone(), Some(key));
+    let (c, k) = (values(out.context.clone()), values(keyed.context.clone()));
+    for (a, b) in c.iter().zip(&k) {
+        assert!((a - b).abs() < 1e-5, "context {a} vs key-masked {b}");
+    }
+    for (a, b) in values(out.fused.clone()).iter().zip(values(plain.fused)) {
+        assert!((a - b).abs() < 1e-6, "the maps are the unmasked ones");
+    }
+    let outside = inside.iter().position(|v| !*v).unwrap();
+    let row = |gv: Vec<f32>| -> f32 {
+        gv[outside * 5..outside * 5 + 5]
+            .iter()
+            .map(|v| v.abs())
+            .sum()
+    };
+    let g = out.context.sum().backward();
+    let gv: Vec<f32> = t_bn.grad(&g).unwrap().into_data().try_to_vec().unwrap();
+    assert!(
+        row(gv) > 1e-6,
+        "straight through: a gradient outside the box"
+    );
+    let g = keyed.context.sum().backward();
+    let gv: Vec<f32> = t_key.grad(&g).unwrap().into_data().try_to_vec().unwrap();
+    assert!(row(gv) < 1e-9, "a key mask gives none");
+}
