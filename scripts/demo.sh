@@ -7,9 +7,10 @@
 #   -> write an HTML report with the pictures (runs/demo/report/index.html; nothing is opened).
 #
 #   scripts/demo.sh          small run (minutes on 2 cores once set up and built; 1 500 steps)
-#   scripts/demo.sh --full   the README's quality run (configs/quality.toml): 100 training + 20
-#                            held-out demos per task, 5 000 steps with trimming (about 2 hours on
-#                            2 cores, most of it collection; resumable: rerun to continue)
+#   scripts/demo.sh --full   the README's reported quality run (configs/quality-long.toml): 100
+#                            training + 20 held-out demos per task, 8 000 steps with trimming
+#                            from 6 000 (about 2.5 hours on 2 cores, half of it collection;
+#                            resumable: rerun to continue)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 FULL=0
@@ -20,11 +21,12 @@ export SEEKER_PYTHON="$PWD/.venv/bin/python"
 S=target/release/seeker
 W=weights/efficientnet-lite0.safetensors
 if [ $FULL = 1 ]; then
-  D=data/full; RUN=runs/full; TRAIN_EP=100; TEST_EP=20; STEPS=5000; AUG=3
-  TRIM="tau_steps = 1750
+  D=data/full; RUN=runs/full; TRAIN_EP=100; TEST_EP=20; STEPS=8000; AUG=3
+  TRIM="tau_steps = 3000
 weight = 0.2
 ramp_steps = 500
-min_box_cells = 4"
+min_box_cells = 4
+stop_below_cells = 16"
 else
   D=data/demo; RUN=runs/demo; TRAIN_EP=8; TEST_EP=2; STEPS=1500; AUG=2
   # Trimming stays off in the small run: 16 demos and 1 500 steps are too few for the fine
