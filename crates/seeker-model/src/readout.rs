@@ -12,12 +12,12 @@
 //! ```
 //! Outputs after step T: context `C̃ [B, D]`, fused map `Ã [B, Np]`, per-head maps
 //! `A [B, H, Np]` and head weights `ω [B, H]`. `forward` computes this without forming K
-//! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators start at zero, so the
-//! first query is the task embedding itself. With a [`BoxBottleneck`] set (training option
-//! `model.box_bottleneck`, off in the paper), the last round's context is pooled only from the
-//! tokens inside the ROI box that round's maps give, with the full maps' gradient. The position embedding is fixed, not learned:
-//! CNN tokens carry little absolute position, and a learned one would be one more thing
-//! for the action loss to move.
+//! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators
+//! start at zero, so the first query is the task embedding itself. With a [`BoxBottleneck`]
+//! set (training option `model.box_bottleneck`, off in the paper), the last round's context
+//! is pooled only from the tokens inside the ROI box that round's maps give, with the full
+//! maps' gradient. The position embedding is fixed, not learned: CNN tokens carry little
+//! absolute position, and a learned one would be one more thing for the action loss to move.
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
@@ -215,16 +215,16 @@ impl Readout {
             return Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]);
         }
         for (i, row) in flat.chunks_mut(np).enumerate() {
-            let fused = crate::roi::fuse_heads(
+            let Ok(cells) = crate::trim::roi_box(
                 &m[i * h * np..(i + 1) * h * np],
                 &w[i * h..(i + 1) * h],
-                np,
+                grid,
+                bn.top_p,
                 bn.drop_heads,
-            );
-            let Ok((mask, _)) = fused.and_then(|f| crate::roi::top_p_mask(&f, bn.top_p)) else {
+            ) else {
                 continue;
             };
-            for (v, inside) in row.iter_mut().zip(crate::trim::box_cells(&mask, grid)) {
+            for (v, inside) in row.iter_mut().zip(cells) {
                 *v = if inside { 1.0 } else { 0.0 };
             }
         }

@@ -15,7 +15,7 @@ use crate::config::TrainConfig;
 use crate::diffusion::DdpmSchedule;
 use crate::error::{tensor_vec, Result, SeekerError};
 use crate::readout::{BoxBottleneck, ReadoutOutput};
-use crate::roi::{self, RoiConfig};
+use crate::roi::RoiConfig;
 use crate::samples::TrainingSet;
 use crate::seeker::Seeker;
 use crate::trim::{self, Stage};
@@ -148,14 +148,14 @@ fn box_masks(
     let mut cells = Vec::with_capacity(n * np);
     let mut flat = Vec::with_capacity(n * np);
     for i in 0..n {
-        let fused = roi::fuse_heads(
+        let cells_i = trim::roi_box(
             &maps[i * h * np..(i + 1) * h * np],
             &weights[i * h..(i + 1) * h],
-            np,
+            grid,
+            roi.top_p,
             roi.drop_heads,
         )?;
-        let (mask, _) = roi::top_p_mask(&fused, roi.top_p)?;
-        let b = trim::grow_box(&trim::box_cells(&mask, grid), grid, min_cells);
+        let b = trim::grow_box(&cells_i, grid, min_cells);
         flat.extend(b.iter().map(|&v| if v { 1.0 } else { 0.0 }));
         cells.extend(b);
     }

@@ -63,6 +63,20 @@ pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
     }
 }
 
+/// The ROI box in cells (`[h·w]`) of one frame's head maps `[H·Np]` and weights `[H]`, as
+/// extraction draws it: the `drop_heads` lowest heads dropped, the top-p patch set, its tight box.
+pub fn roi_box(
+    maps: &[f32],
+    weights: &[f32],
+    grid: (usize, usize),
+    top_p: f32,
+    drop_heads: usize,
+) -> Result<Vec<bool>, crate::roi::RoiError> {
+    let fused = crate::roi::fuse_heads(maps, weights, grid.0 * grid.1, drop_heads)?;
+    let (mask, _) = crate::roi::top_p_mask(&fused, top_p)?;
+    Ok(box_cells(&mask, grid))
+}
+
 /// A box (cells of a grid rectangle, as `box_cells` gives) grown one cell per side in turn
 /// (up, left, down, right, so it stays near square; clipped at the grid's edge) until it
 /// holds at least `min_cells` cells or the whole grid: `[h·w]` → `[h·w]`.

@@ -193,7 +193,7 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
 #[test]
 fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     use seeker_model::readout::BoxBottleneck;
-    use seeker_model::{roi, trim};
+    use seeker_model::trim;
     let device = Device::flex().autodiff();
     let grid = 4;
     let np = grid * grid;
@@ -217,9 +217,7 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     };
     let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
     let weights = values(plain.head_weights.clone());
-    let fused = roi::fuse_heads(&maps, &weights, np, bn.drop_heads).unwrap();
-    let (mask, _) = roi::top_p_mask(&fused, bn.top_p).unwrap();
-    let inside = trim::box_cells(&mask, (grid, grid));
+    let inside = trim::roi_box(&maps, &weights, (grid, grid), bn.top_p, bn.drop_heads).unwrap();
     let n_in = inside.iter().filter(|v| **v).count();
     assert!(
         n_in > 0 && n_in < np,
