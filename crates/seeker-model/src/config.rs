@@ -106,7 +106,7 @@ pub struct ModelSection {
     /// Candidates per example for IMLE.
     pub imle_samples: usize,
     /// Train both branches with the last round's context pooled only from the tokens inside
-    /// the ROI box (straight through; `readout::BoxBottleneck`). Off in the paper.
+    /// the ROI box (straight through; `Readout::set_bottleneck`). Off in the paper.
     pub box_bottleneck: bool,
 }
 

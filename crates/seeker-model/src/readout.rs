@@ -13,7 +13,7 @@
 //! Outputs after step T: context `C̃ [B, D]`, fused map `Ã [B, Np]`, per-head maps
 //! `A [B, H, Np]` and head weights `ω [B, H]`. `forward` computes this without forming K
 //! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators
-//! start at zero, so the first query is the task embedding itself. With a [`BoxBottleneck`]
+//! start at zero, so the first query is the task embedding itself. With a box bottleneck
 //! set (training option `model.box_bottleneck`, off in the paper), the last round's context
 //! is pooled only from the tokens inside the ROI box that round's maps give, with the full
 //! maps' gradient. The position embedding is fixed, not learned: CNN tokens carry little
@@ -23,6 +23,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
+use crate::roi::{roi_cells, RoiConfig};
 use crate::unet::mish;
 
 /// Readout shape; the defaults are the paper's (D = 384, H = 6, T = 2).
@@ -84,18 +85,6 @@ impl FilmGenerator {
     }
 }
 
-/// The context of the last round pooled only from the tokens inside the ROI box of that
-/// round's maps (the box extraction gives: `drop_heads` dropped, `top_p` kept, tight box),
-/// straight through: the forward uses the maps masked to the box and renormalised per head,
-/// the backward the gradient of the unmasked maps, so a token outside the box still learns
-/// whether the action wants it inside. Information outside the ROI then cannot serve the
-/// action loss, as it cannot serve a policy that sees only the crop.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BoxBottleneck {
-    pub top_p: f32,
-    pub drop_heads: usize,
-}
-
 /// One Seeker readout.
 #[derive(Module, Debug)]
 pub struct Readout {
@@ -112,9 +101,14 @@ pub struct Readout {
     grid_h: usize,
     grid_w: usize,
     position_embedding: bool,
+    /// The box bottleneck: the ROI box (drawn as extraction draws it) the last round pools
+    /// from, straight through: the forward uses the maps masked to the box and renormalised
+    /// per head, the backward the gradient of the unmasked maps, so a token outside the box
+    /// still learns whether the action wants it inside. Information outside the ROI then
+    /// cannot serve the action loss, as it cannot serve a policy that sees only the crop.
     /// Not saved: a training option the trainer sets on its working copy.
     #[module(skip)]
-    bottleneck: Option<BoxBottleneck>,
+    bottleneck: Option<RoiConfig>,
 }
 
 /// Everything the readout produces for a batch.
@@ -198,13 +192,13 @@ impl Readout {
     }
 
     /// Pool the last round from the ROI box only (training); `None` restores the paper's form.
-    pub fn set_bottleneck(&mut self, bottleneck: Option<BoxBottleneck>) {
+    pub fn set_bottleneck(&mut self, bottleneck: Option<RoiConfig>) {
         self.bottleneck = bottleneck;
     }
 
     /// The box mask `[B, Np]` (1 inside) of each row's last-round maps `[B, H, Np]` and
     /// weights `[B, H]`; a row whose map has no mass (NaN) keeps every token.
-    fn box_mask(&self, bn: &BoxBottleneck, maps: &Tensor<3>, weights: &Tensor<2>) -> Tensor<2> {
+    fn box_mask(&self, roi: &RoiConfig, maps: &Tensor<3>, weights: &Tensor<2>) -> Tensor<2> {
         let [b, h, np] = maps.dims();
         let grid = (self.grid_h, self.grid_w);
         let read = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
@@ -215,12 +209,11 @@ impl Readout {
             return Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]);
         }
         for (i, row) in flat.chunks_mut(np).enumerate() {
-            let Ok(cells) = crate::trim::roi_box(
+            let Ok(cells) = roi_cells(
                 &m[i * h * np..(i + 1) * h * np],
                 &w[i * h..(i + 1) * h],
                 grid,
-                bn.top_p,
-                bn.drop_heads,
+                roi,
             ) else {
                 continue;
             };
@@ -366,10 +359,10 @@ impl Readout {
             let qbar = qs.mean_dim(1).reshape([b, dh]);
             let g = self.gate.forward(qbar).reshape([b, 1, dh]);
             let weights = softmax((ctx.clone() * g).sum_dim(2).reshape([b, h]), 1); // [B, H]
-            if let (Some(bn), true) = (&self.bottleneck, round + 1 == self.steps) {
+            if let (Some(roi), true) = (&self.bottleneck, round + 1 == self.steps) {
                 // Straight through: the box-masked maps forward, the full maps' gradient back.
                 let np = maps.dims()[2];
-                let inside = self.box_mask(bn, &maps, &weights).reshape([b, 1, np]);
+                let inside = self.box_mask(roi, &maps, &weights).reshape([b, 1, np]);
                 let masked = maps.clone().detach() * inside;
                 let masked = masked.clone() / (masked.sum_dim(2) + 1e-12);
                 ctx = pool(masked + maps.clone() - maps.clone().detach());

@@ -218,6 +218,55 @@ pub fn mask_box(mask: &[bool], geometry: &CellGeometry) -> Option<BoxPx> {
     out
 }
 
+/// Rows and columns `(r0, r1, c0, c1)` (inclusive) spanned by the set cells of `[h·w]`;
+/// `None` for an empty mask.
+pub(crate) fn cell_bounds(
+    mask: &[bool],
+    grid: (usize, usize),
+) -> Option<(usize, usize, usize, usize)> {
+    let (h, w) = grid;
+    let (mut r0, mut r1, mut c0, mut c1) = (h, 0, w, 0);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        r0 = r0.min(i / w);
+        r1 = r1.max(i / w);
+        c0 = c0.min(i % w);
+        c1 = c1.max(i % w);
+    }
+    (r0 <= r1).then_some((r0, r1, c0, c1))
+}
+
+/// The cells of rows `r0..=r1` × columns `c0..=c1`: `[h·w]`.
+pub(crate) fn cell_rectangle(b: (usize, usize, usize, usize), grid: (usize, usize)) -> Vec<bool> {
+    let (r0, r1, c0, c1) = b;
+    let w = grid.1;
+    (0..grid.0 * w)
+        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
+        .collect()
+}
+
+/// The cells of the grid rectangle spanned by a patch mask (its tight box in cell units):
+/// `[h·w]` → `[h·w]`. An empty mask gives the whole grid.
+pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
+    match cell_bounds(mask, grid) {
+        Some(b) => cell_rectangle(b, grid),
+        None => vec![true; grid.0 * grid.1],
+    }
+}
+
+/// The ROI box in cells (`[h·w]`) of one frame's head maps `[H·Np]` and weights `[H]`, as
+/// [`extract`] draws it: the `drop_heads` lowest heads dropped, the top-p patch set, its tight
+/// box.
+pub fn roi_cells(
+    maps: &[f32],
+    weights: &[f32],
+    grid: (usize, usize),
+    cfg: &RoiConfig,
+) -> Result<Vec<bool>, RoiError> {
+    let fused = fuse_heads(maps, weights, grid.0 * grid.1, cfg.drop_heads)?;
+    let (mask, _) = top_p_mask(&fused, cfg.top_p)?;
+    Ok(box_cells(&mask, grid))
+}
+
 /// The whole extraction for one frame. maps `[H, h·w]`, weights `[H]`.
 pub fn extract(
     maps: &[f32],
@@ -241,6 +290,19 @@ pub fn extract(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn box_cells_fill_the_rectangle() {
+        let mut m = vec![false; 12];
+        m[1] = true; // (0, 1)
+        m[6] = true; // (1, 2)
+        let b = box_cells(&m, (3, 4));
+        let want: Vec<bool> = (0..12)
+            .map(|i| i / 4 <= 1 && (1..=2).contains(&(i % 4)))
+            .collect();
+        assert_eq!(b, want);
+        assert!(box_cells(&[false; 4], (2, 2)).iter().all(|v| *v));
+    }
 
     const G: CellGeometry = CellGeometry {
         grid: (14, 14),

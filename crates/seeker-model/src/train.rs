@@ -14,8 +14,8 @@ use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
 use crate::config::TrainConfig;
 use crate::diffusion::DdpmSchedule;
 use crate::error::{tensor_vec, Result, SeekerError};
-use crate::readout::{BoxBottleneck, ReadoutOutput};
-use crate::roi::RoiConfig;
+use crate::readout::ReadoutOutput;
+use crate::roi::{self, RoiConfig};
 use crate::samples::TrainingSet;
 use crate::seeker::Seeker;
 use crate::trim::{self, Stage};
@@ -148,12 +148,11 @@ fn box_masks(
     let mut cells = Vec::with_capacity(n * np);
     let mut flat = Vec::with_capacity(n * np);
     for i in 0..n {
-        let cells_i = trim::roi_box(
+        let cells_i = roi::roi_cells(
             &maps[i * h * np..(i + 1) * h * np],
             &weights[i * h..(i + 1) * h],
             grid,
-            roi.top_p,
-            roi.drop_heads,
+            roi,
         )?;
         let b = trim::grow_box(&cells_i, grid, min_cells);
         flat.extend(b.iter().map(|&v| if v { 1.0 } else { 0.0 }));
@@ -245,11 +244,7 @@ impl Trainer {
             None => (adamw(&cfg.optim), 0),
         };
         if cfg.model.box_bottleneck {
-            let roi = cfg.roi.config();
-            let bn = Some(BoxBottleneck {
-                top_p: roi.top_p,
-                drop_heads: roi.drop_heads,
-            });
+            let bn = Some(cfg.roi.config());
             coarse.readout.set_bottleneck(bn);
             if let Some(f) = fine.as_mut() {
                 f.readout.set_bottleneck(bn);

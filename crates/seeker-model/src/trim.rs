@@ -13,6 +13,8 @@
 
 use burn::prelude::*;
 
+use crate::roi::{cell_bounds, cell_rectangle};
+
 /// Training stage at `epoch` with stage stride `tau` (in epochs, or steps).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -31,58 +33,12 @@ pub fn stage(epoch: usize, tau: usize) -> Stage {
     }
 }
 
-/// Rows and columns `(r0, r1, c0, c1)` (inclusive) spanned by the set cells of `[h·w]`;
-/// `None` for an empty mask.
-fn bounds(mask: &[bool], grid: (usize, usize)) -> Option<(usize, usize, usize, usize)> {
-    let (h, w) = grid;
-    let (mut r0, mut r1, mut c0, mut c1) = (h, 0, w, 0);
-    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
-        r0 = r0.min(i / w);
-        r1 = r1.max(i / w);
-        c0 = c0.min(i % w);
-        c1 = c1.max(i % w);
-    }
-    (r0 <= r1).then_some((r0, r1, c0, c1))
-}
-
-/// The cells of rows `r0..=r1` × columns `c0..=c1`: `[h·w]`.
-fn rectangle(b: (usize, usize, usize, usize), grid: (usize, usize)) -> Vec<bool> {
-    let (r0, r1, c0, c1) = b;
-    let w = grid.1;
-    (0..grid.0 * w)
-        .map(|i| (r0..=r1).contains(&(i / w)) && (c0..=c1).contains(&(i % w)))
-        .collect()
-}
-
-/// The cells of the grid rectangle spanned by a patch mask (its tight box in cell units):
-/// `[h·w]` → `[h·w]`. An empty mask gives the whole grid.
-pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
-    match bounds(mask, grid) {
-        Some(b) => rectangle(b, grid),
-        None => vec![true; grid.0 * grid.1],
-    }
-}
-
-/// The ROI box in cells (`[h·w]`) of one frame's head maps `[H·Np]` and weights `[H]`, as
-/// extraction draws it: the `drop_heads` lowest heads dropped, the top-p patch set, its tight box.
-pub fn roi_box(
-    maps: &[f32],
-    weights: &[f32],
-    grid: (usize, usize),
-    top_p: f32,
-    drop_heads: usize,
-) -> Result<Vec<bool>, crate::roi::RoiError> {
-    let fused = crate::roi::fuse_heads(maps, weights, grid.0 * grid.1, drop_heads)?;
-    let (mask, _) = crate::roi::top_p_mask(&fused, top_p)?;
-    Ok(box_cells(&mask, grid))
-}
-
-/// A box (cells of a grid rectangle, as `box_cells` gives) grown one cell per side in turn
+/// A box (cells of a grid rectangle, as `roi::box_cells` gives) grown one cell per side in turn
 /// (up, left, down, right, so it stays near square; clipped at the grid's edge) until it
 /// holds at least `min_cells` cells or the whole grid: `[h·w]` → `[h·w]`.
 pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<bool> {
     let (h, w) = grid;
-    let Some((mut r0, mut r1, mut c0, mut c1)) = bounds(cells, grid) else {
+    let Some((mut r0, mut r1, mut c0, mut c1)) = cell_bounds(cells, grid) else {
         return vec![true; h * w];
     };
     let area = |r0: usize, r1: usize, c0: usize, c1: usize| (r1 - r0 + 1) * (c1 - c0 + 1);
@@ -97,7 +53,7 @@ pub fn grow_box(cells: &[bool], grid: (usize, usize), min_cells: usize) -> Vec<b
         }
         side += 1;
     }
-    rectangle((r0, r1, c0, c1), grid)
+    cell_rectangle((r0, r1, c0, c1), grid)
 }
 
 /// `L_trim`: maps `[B, H, Np]` (the coarse last-step head maps), weights `[B, H]`,
@@ -173,19 +129,6 @@ mod tests {
         assert_eq!(stage(9, 10), Stage::Coarse);
         assert_eq!(stage(10, 10), Stage::CoarseAndFine);
         assert_eq!(stage(20, 10), Stage::Trimming);
-    }
-
-    #[test]
-    fn box_cells_fill_the_rectangle() {
-        let mut m = vec![false; 12];
-        m[1] = true; // (0, 1)
-        m[6] = true; // (1, 2)
-        let b = box_cells(&m, (3, 4));
-        let want: Vec<bool> = (0..12)
-            .map(|i| i / 4 <= 1 && (1..=2).contains(&(i % 4)))
-            .collect();
-        assert_eq!(b, want);
-        assert!(box_cells(&[false; 4], (2, 2)).iter().all(|v| *v));
     }
 
     #[test]

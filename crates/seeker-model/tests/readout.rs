@@ -192,8 +192,7 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
 /// through) a token outside the box still gets a gradient, where a key mask gives it none.
 #[test]
 fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
-    use seeker_model::readout::BoxBottleneck;
-    use seeker_model::trim;
+    use seeker_model::roi::{roi_cells, RoiConfig};
     let device = Device::flex().autodiff();
     let grid = 4;
     let np = grid * grid;
@@ -211,13 +210,13 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     let task = Tensor::<2>::from_floats([[0.9, -0.4, 0.5, 0.1, -0.8, 0.2]], &device);
     let state = Tensor::<2>::from_floats([[0.1, 0.7, -0.3]], &device);
     let plain = r.forward(tokens(false), task.clone(), state.clone(), None);
-    let bn = BoxBottleneck {
+    let bn = RoiConfig {
         top_p: 0.2,
         drop_heads: 0,
     };
     let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
     let weights = values(plain.head_weights.clone());
-    let inside = trim::roi_box(&maps, &weights, (grid, grid), bn.top_p, bn.drop_heads).unwrap();
+    let inside = roi_cells(&maps, &weights, (grid, grid), &bn).unwrap();
     let n_in = inside.iter().filter(|v| **v).count();
     assert!(
         n_in > 0 && n_in < np,
