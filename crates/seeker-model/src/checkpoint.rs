@@ -414,12 +414,36 @@ mod tests {
         (opt.step(1e-2, m, g), v)
     }
 
+    /// Every parameter redrawn from its own generator: `init` draws from the device's, which
+    /// tests running in parallel share, so the starting point (and how far two runs' rounding
+    /// drifts apart) would change from run to run.
+    fn redrawn(m: Seeker, seed: u64) -> Seeker {
+        use rand::{Rng, SeedableRng};
+        struct Redraw(rand_chacha::ChaCha8Rng);
+        impl burn::module::ModuleMapper for Redraw {
+            fn map_float<const D: usize>(
+                &mut self,
+                p: burn::module::Param<Tensor<D>>,
+            ) -> burn::module::Param<Tensor<D>> {
+                p.map(|t| {
+                    let shape = t.shape();
+                    let v: Vec<f32> = (0..shape.num_elements())
+                        .map(|_| self.0.random_range(-1.0f32..1.0))
+                        .collect();
+                    Tensor::<1>::from_floats(v.as_slice(), &t.device())
+                        .reshape(shape)
+                        .require_grad()
+                })
+            }
+        }
+        m.map(&mut Redraw(rand_chacha::ChaCha8Rng::seed_from_u64(seed)))
+    }
+
     #[test]
     fn model_and_adamw_state_round_trip_through_burnpack() {
         let device = Device::flex().autodiff();
-        device.seed(3);
         let b = batch(&device);
-        let mut m = tiny(&device);
+        let mut m = redrawn(tiny(&device), 3);
         let mut opt = adamw(&OptimConfig::default());
         for _ in 0..3 {
             m = step(m, &mut opt, &b).0;
