@@ -63,9 +63,8 @@ def load(path):
 
 
 def knn_r2(x, y, xt, yt, k=10):
-    # Columns standardised, so each input counts alike; s_{t-1} enters as the velocity s_t - s_{t-1}
-    # and the target as its offset from the end effector (the same information, in the form a
-    # nearest-neighbour regressor can use).
+    """R² on (xt, yt) of the mean of the k nearest training rows; columns standardised, so
+    each input counts alike."""
     mu, sd = x.mean(0), x.std(0) + 1e-8
     x, xt = (x - mu) / sd, (xt - mu) / sd
     pred = np.empty_like(yt)
@@ -76,30 +75,39 @@ def knn_r2(x, y, xt, yt, k=10):
     return 1 - ((pred - yt) ** 2).sum() / ((yt - yt.mean(0)) ** 2).sum()
 
 
+def inputs(s, prev, target):
+    """The four input sets of the module doc; s_{t-1} enters as the velocity s_t - s_{t-1} and
+    the target as its offset from the end effector (the same information, in the form a
+    nearest-neighbour regressor can use)."""
+    vel, offset = s - prev, target - s[:, :3]
+    return {
+        "s_t": s,
+        "s_{t-1}, s_t": np.hstack([s, vel]),
+        "s_t + target": np.hstack([s, offset]),
+        "s_{t-1}, s_t + target": np.hstack([s, vel, offset]),
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data/quality")
     ap.add_argument("--tasks", default=",".join(TASKS))
     args = ap.parse_args()
     for task in args.tasks.split(","):
-        st, s, p, g, a = load(f"{args.data}/{task}_train.hdf5")
-        stt, st_, pt, gt, at = load(f"{args.data}/{task}_test.hdf5")
-        lo, hi = a.min(0), a.max(0)
+        stage, s, prev, target, chunk = load(f"{args.data}/{task}_train.hdf5")
+        stage_t, s_t, prev_t, target_t, chunk_t = load(f"{args.data}/{task}_test.hdf5")
+        # Min-max to [-1, 1] over the training demos, as Seeker's normaliser does.
+        lo, hi = chunk.min(0), chunk.max(0)
         scale = np.where(hi > lo, hi - lo, 1.0)
-        a, at = 2 * (a - lo) / scale - 1, 2 * (at - lo) / scale - 1
-        inputs = {
-            "s_t": (s, st_),
-            "s_{t-1}, s_t": (np.hstack([s, s - p]), np.hstack([st_, st_ - pt])),
-            "s_t + target": (np.hstack([s, g - s[:, :3]]), np.hstack([st_, gt - st_[:, :3]])),
-            "s_{t-1}, s_t + target": (np.hstack([s, s - p, g - s[:, :3]]), np.hstack([st_, st_ - pt, gt - st_[:, :3]])),
-        }
-        print(f"{task}: {len(a)} training / {len(at)} held-out frames; R² of the 16-step action chunk")
-        print(f"  {'stage':8s}" + "".join(f"{k:>24s}" for k in inputs))
+        chunk, chunk_t = 2 * (chunk - lo) / scale - 1, 2 * (chunk_t - lo) / scale - 1
+        train, test = inputs(s, prev, target), inputs(s_t, prev_t, target_t)
+        print(f"{task}: {len(chunk)} training / {len(chunk_t)} held-out frames; R² of the 16-step action chunk")
+        print(f"  {'stage':8s}" + "".join(f"{k:>24s}" for k in train))
         for i, name in enumerate(STAGES):
-            m, mt = st == i, stt == i
+            m, mt = stage == i, stage_t == i
             if m.sum() < 20 or mt.sum() < 5:
                 continue
-            r = [knn_r2(x[m], a[m], xt[mt], at[mt]) for x, xt in inputs.values()]
+            r = [knn_r2(train[k][m], chunk[m], test[k][mt], chunk_t[mt]) for k in train]
             print(f"  {name:8s}" + "".join(f"{v:24.3f}" for v in r))
 
 
