@@ -32,9 +32,15 @@ pub struct FeaturesArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Augmented views per frame besides the centre crop: seeded random 224 crops of the
-    /// 240 frame with Random Overlay (alpha 0.6, p 0.5).
+    /// 240 frame with Random Overlay (`--overlay-alpha`, `--overlay-prob`).
     #[arg(long, default_value_t = 4)]
     pub augment: usize,
+    /// Random Overlay: weight of the frame in `alpha * I + (1 - alpha) * texture` (paper: 0.6).
+    #[arg(long, default_value_t = 0.6)]
+    pub overlay_alpha: f32,
+    /// Random Overlay: probability that an augmented view is overlaid (paper: 0.5).
+    #[arg(long, default_value_t = 0.5)]
+    pub overlay_prob: f32,
     /// Seed of the crops and overlays.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -79,8 +85,8 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
             count: args.augment,
             seed: args.seed,
             crop_px,
-            overlay_alpha: 0.6,
-            overlay_prob: 0.5,
+            overlay_alpha: args.overlay_alpha,
+            overlay_prob: args.overlay_prob,
             textures: source,
         },
         textures: &textures,

@@ -198,4 +198,45 @@ fn features_caches_every_frame_and_resumes() {
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("refusing to mix caches"), "{err}");
+    // so are other overlay settings
+    let mut other = args.to_vec();
+    other.extend(["--overlay-prob", "1"]);
+    let (code, _, err) = seeker(&other);
+    assert_eq!(code, 1);
+    assert!(err.contains("refusing to mix caches"), "{err}");
+
+    // --overlay-prob 1: every augmented view is overlaid, and the cache records it
+    let out = dir.path().join("feat-overlaid");
+    let mut all = args.to_vec();
+    all[6] = s(&out);
+    all.extend(["--overlay-prob", "1", "--overlay-alpha", "0.5"]);
+    let (code, _, err) = seeker(&all);
+    assert_eq!(code, 0, "{err}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["augment"]["overlay_prob"], 1.0);
+    assert_eq!(meta["augment"]["overlay_alpha"], 0.5);
+    let views: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("demo_0.views.json")).unwrap())
+            .unwrap();
+    let frames = views.as_array().unwrap();
+    assert_eq!(frames.len(), 4);
+    for f in frames {
+        let f = f.as_array().unwrap();
+        assert!(
+            f[0]["overlay"].is_null(),
+            "the centre view is never overlaid"
+        );
+        assert!(f[1..].iter().all(|v| v["overlay"].is_u64()), "{f:?}");
+    }
+    // a probability outside [0, 1] is refused in one line, before anything is written
+    let bad = dir.path().join("feat-bad");
+    let mut wrong = args.to_vec();
+    wrong[6] = s(&bad);
+    wrong.extend(["--overlay-prob", "1.5"]);
+    let (code, _, err) = seeker(&wrong);
+    assert_eq!(code, 1);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("Random Overlay probability"), "{err}");
+    assert!(!bad.join("meta.json").exists());
 }
