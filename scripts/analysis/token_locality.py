@@ -9,6 +9,11 @@ the target cube (reach), (b) the mean of all tokens, (c) the corner token, (d) t
 the predicted cube itself. If the token under the gripper already knew where the other cube
 is, attention would not need to move there.
 
+Then the same question under Random Overlay: on the training cache's augmented views (random
+crops, about half of them overlaid), fitted on demos 0-79 and scored on demos 80-99, the mean of
+all tokens and the token under cube B predict cube B's centre in the crop, on clean and on
+overlaid views apart (docs/decisions.md, "A supervised attention map on the same tokens").
+
     .venv/bin/python scripts/analysis/token_locality.py [--data data/quality]
 """
 import argparse
@@ -85,6 +90,48 @@ def main():
         for k in x:
             err = np.linalg.norm(yt - ridge(x[k], y, xt[k]), axis=1).mean()
             print(f"  {k:32s} {err:5.1f} px")
+    overlay_probe(args.data)
+
+
+def augmented_views(root, lo, hi):
+    """Carry + place frames of training demos lo..hi, every augmented view: mean token, token
+    under cube B and cube B's centre in the crop, keyed by clean / overlaid."""
+    meta = json.load(open(f"{root}/stack_train.features/meta.json"))
+    g, d, views = meta["grid"][0], meta["dim"], meta["views"]
+    out = {k: ([], [], []) for k in ("clean", "overlaid")}
+    with h5py.File(f"{root}/stack_train.hdf5", "r") as f:
+        for demo in meta["demos"][lo:hi]:
+            name, t = demo["name"], demo["frames"]
+            tok = np.fromfile(f"{root}/stack_train.features/{name}.tokens.f16", dtype=np.float16).reshape(t, views, g * g, d)
+            crops = json.load(open(f"{root}/stack_train.features/{name}.views.json"))
+            obs = f[f"data/{name}/obs"]
+            stage, b = obs["stage"][:], obs["agentview_bbox_cubeB"][:]
+            for i in np.nonzero(np.isin(stage, [2, 3]))[0]:
+                for v in range(1, views):
+                    crop = crops[i][v]
+                    cx = (b[i, 0] + b[i, 2]) / 2 - crop["left"]
+                    cy = (b[i, 1] + b[i, 3]) / 2 - crop["top"]
+                    c = int(np.clip(cy // meta["stride_px"], 0, g - 1) * g + np.clip(cx // meta["stride_px"], 0, g - 1))
+                    x = tok[i, v].astype(np.float32)
+                    m, under, y = out["clean" if crop["overlay"] is None else "overlaid"]
+                    m.append(x.mean(0))
+                    under.append(x[c])
+                    y.append([cx, cy])
+    return {k: tuple(np.array(a) for a in v) for k, v in out.items()}
+
+
+def overlay_probe(root):
+    fit, score = augmented_views(root, 0, 80), augmented_views(root, 80, 100)
+    print("carry + place, augmented views: cube B's centre in the crop")
+    for k in ("clean", "overlaid"):
+        (m, under, y), (mt, undert, yt) = fit[k], score[k]
+        if len(y) == 0 or len(yt) == 0:
+            print(f"  {k}: no such views in the cache")
+            continue
+        base = np.linalg.norm(yt - y.mean(0), axis=1).mean()
+        print(f"  {k} ({len(y)} / {len(yt)} views; training mean {base:.1f} px)")
+        for title, a, at in (("mean of all tokens", m, mt), ("token under cube B", under, undert)):
+            print(f"    {title:30s} {np.linalg.norm(yt - ridge(a, y, at), axis=1).mean():5.1f} px")
 
 
 if __name__ == "__main__":
