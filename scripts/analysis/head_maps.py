@@ -51,7 +51,7 @@ def main():
                 boxes = np.stack([obs[f"agentview_bbox_{o}"][:] for o in objects], 1)
                 oracle = obs["oracle_bbox_agentview"][:]
             except KeyError as e:
-                fail(f"data/{dn}: missing {e}; expected `seeker extract` output and `seeker sim collect` keys")
+                fail(f"{args.dataset} / {args.rois}: data/{dn}: missing {e}; expected `seeker sim collect` keys and `seeker extract` output")
             t, _, n = maps.shape
             g = int(round(np.sqrt(n)))
             if g * g != n:
