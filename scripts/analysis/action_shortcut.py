@@ -26,7 +26,8 @@ import argparse
 import h5py
 import numpy as np
 
-STAGES = ("reach", "grasp", "carry", "place", "release")
+from stages import STAGES, target_object
+
 TASKS = ("stack", "square")
 HORIZON = 16
 
@@ -50,9 +51,8 @@ def load(path):
             s = np.hstack([obs["robot0_eef_pos"][:], obs["robot0_gripper_qpos"][:, :1]])
             stage = obs["stage"][:]
             # The object the ROI should find: the one being picked, then its target.
-            which = np.where(np.isin(stage, (0, 1)), obs["stage_object"][:], obs["stage_target"][:])
             pos = np.stack([obs[f"{o}_pos"][:] for o in objects], 1)
-            target = pos[np.arange(len(s)), np.clip(which, 0, len(objects) - 1)]
+            target = pos[np.arange(len(s)), target_object(obs)]
             a = d["actions"][:]
             t = len(a)
             # Diffusion Policy's window: the chunk starts at the current frame, padded with the last action.

@@ -27,7 +27,7 @@ import sys
 import h5py
 import numpy as np
 
-STAGES = ("reach", "grasp", "carry", "place", "release")
+from stages import STAGES, inside, target_boxes
 
 
 def fail(msg):
@@ -69,16 +69,13 @@ def load(root, name):
             grp = f[f"data/{dn}"]
             obs = grp["obs"]
             try:
-                objects = grp.attrs["objects"].split(",")
-                stage, picked, target = obs["stage"][:], obs["stage_object"][:], obs["stage_target"][:]
-                boxes = np.stack([obs[f"agentview_bbox_{o}"][:] for o in objects], 1)
+                stage = obs["stage"][:]
+                target = target_boxes(obs, grp.attrs["objects"].split(","))
                 oracle = obs["oracle_bbox_agentview"][:]
                 eef = project(obs["robot0_eef_pos"][:], obs["agentview_intrinsics"][:], obs["agentview_world_from_camera"][:])
             except KeyError as e:
                 fail(f"{path}: data/{dn}: missing {e}; expected the keys `seeker sim collect` writes")
-            # The stage's target object, as eval-roi counts a hit.
-            obj = np.where((target >= 0) & (stage >= 2), target, picked)
-            out["target"].append(boxes[np.arange(t), obj])
+            out["target"].append(target)
             out["oracle"].append(oracle)
             out["stage"].append(stage)
             out["eef"].append(eef)
@@ -158,10 +155,6 @@ def iou(a, b):
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0)
 
 
-def inside(box, pt):
-    return (pt[:, 0] >= box[:, 0]) & (pt[:, 0] <= box[:, 2]) & (pt[:, 1] >= box[:, 1]) & (pt[:, 1] <= box[:, 3])
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data/quality")
@@ -191,9 +184,9 @@ def main():
                 pt = np.exp(lt - lt.max(1, keepdims=True))
                 pt /= pt.sum(1, keepdims=True)
                 box[te] = roi_box(pt, test["cell_box"])
-                peak[te] = inside(test["oracle"][te], test["centre"][pt.argmax(1)])
+                peak[te] = inside(test["oracle"][te], *test["centre"][pt.argmax(1)].T)
             tc = (test["target"][:, :2] + test["target"][:, 2:]) / 2
-            hit = inside(box, tc)
+            hit = inside(box, *tc.T)
             ious = iou(box, test["oracle"])
             area = (box[:, 2] - box[:, 0]) * (box[:, 3] - box[:, 1]) / 240**2
             print(f"  {title:20s} {100 * hit.mean():5.1f} / {ious.mean():.3f} / {100 * area.mean():4.1f} / {100 * peak.mean():5.1f}")

@@ -17,15 +17,11 @@ import sys
 import h5py
 import numpy as np
 
-STAGES = ("reach", "grasp", "carry", "place", "release")
+from stages import STAGES, inside, target_boxes
 
 
 def fail(msg):
     sys.exit(f"head_maps: {msg}")
-
-
-def inside(box, x, y):
-    return (x >= box[..., 0]) & (x <= box[..., 2]) & (y >= box[..., 1]) & (y <= box[..., 3])
 
 
 def main():
@@ -46,9 +42,8 @@ def main():
             try:
                 roi = r[f"data/{dn}/roi"]
                 maps, weights, view = roi["head_maps"][:], roi["head_weights"][:], roi["view"][:]
-                objects = grp.attrs["objects"].split(",")
-                stage, picked, target = obs["stage"][:], obs["stage_object"][:], obs["stage_target"][:]
-                boxes = np.stack([obs[f"agentview_bbox_{o}"][:] for o in objects], 1)
+                stage = obs["stage"][:]
+                tbox = target_boxes(obs, grp.attrs["objects"].split(","))
                 oracle = obs["oracle_bbox_agentview"][:]
             except KeyError as e:
                 fail(f"{args.dataset} / {args.rois}: data/{dn}: missing {e}; expected `seeker sim collect` keys and `seeker extract` output")
@@ -56,8 +51,6 @@ def main():
             g = int(round(np.sqrt(n)))
             if g * g != n:
                 fail(f"{args.rois}: data/{dn}/roi/head_maps: expected a square grid, found {n} cells")
-            obj = np.where((target >= 0) & (stage >= 2), target, picked)
-            tbox = boxes[np.arange(t), obj]
             # Cell centres in frame pixels through each frame's view crop (top, left, side).
             centre = np.arange(g) * args.stride + args.offset + args.stride / 2
             scale = view[:, 2:3] / 224.0
