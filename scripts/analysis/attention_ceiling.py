@@ -21,12 +21,12 @@ the readout has to infer from the gripper state.
     .venv/bin/python scripts/analysis/attention_ceiling.py [--data data/quality] [--iters 300]
 """
 import argparse
-import json
 import sys
 
 import h5py
 import numpy as np
 
+from feature_cache import read_meta, read_tokens
 from stages import STAGES, inside, target_boxes
 
 
@@ -45,12 +45,8 @@ def project(eef, k, world_from_camera):
 
 
 def load(root, name):
-    meta_path = f"{root}/{name}.features/meta.json"
-    try:
-        meta = json.load(open(meta_path))
-    except OSError as e:
-        fail(f"{meta_path}: {e.strerror}; expected the feature cache of {root}/{name}.hdf5")
-    g, d, views, stride = meta["grid"][0], meta["dim"], meta["views"], meta["stride_px"]
+    meta = read_meta(f"{root}/{name}.features")
+    g, stride = meta["grid"][0], meta["stride_px"]
     off = (meta["frame_px"][0] - 224) // 2
     out = {k: [] for k in ("tok", "oracle", "target", "stage", "eef")}
     path = f"{root}/{name}.hdf5"
@@ -60,12 +56,8 @@ def load(root, name):
         fail(f"{path}: cannot open; expected a robomimic HDF5 made by `seeker sim collect`")
     with f:
         for demo in meta["demos"]:
-            dn, t = demo["name"], demo["frames"]
-            tok_path = f"{root}/{name}.features/{dn}.tokens.f16"
-            raw = np.fromfile(tok_path, dtype=np.float16)
-            if raw.size != t * views * g * g * d:
-                fail(f"{tok_path}: expected {t}x{views}x{g * g}x{d} halves, found {raw.size}")
-            out["tok"].append(raw.reshape(t, views, g * g, d)[:, 0])
+            dn = demo["name"]
+            out["tok"].append(read_tokens(f"{root}/{name}.features", meta, demo)[:, 0])
             grp = f[f"data/{dn}"]
             obs = grp["obs"]
             try:

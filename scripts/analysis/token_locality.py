@@ -17,23 +17,22 @@ overlaid views apart (docs/decisions.md, "A supervised attention map on the same
     .venv/bin/python scripts/analysis/token_locality.py [--data data/quality]
 """
 import argparse
-import json
 
 import h5py
 import numpy as np
 
+from feature_cache import read_meta, read_tokens, read_views
+
 
 def load(root, split):
-    meta = json.load(open(f"{root}/stack_{split}.features/meta.json"))
-    g, d, views = meta["grid"][0], meta["dim"], meta["views"]
+    cache = f"{root}/stack_{split}.features"
+    meta = read_meta(cache)
+    g = meta["grid"][0]
     rows = []
     with h5py.File(f"{root}/stack_{split}.hdf5", "r") as f:
         for demo in meta["demos"]:
-            name, t = demo["name"], demo["frames"]
-            raw = np.fromfile(f"{root}/stack_{split}.features/{name}.tokens.f16", dtype=np.float16)
-            if raw.size != t * views * g * g * d:
-                raise SystemExit(f"{name}.tokens.f16: expected {t}x{views}x{g * g}x{d} halves, found {raw.size}")
-            tok = raw.reshape(t, views, g * g, d)[:, 0].astype(np.float32)
+            name = demo["name"]
+            tok = read_tokens(cache, meta, demo)[:, 0].astype(np.float32)
             obs = f[f"data/{name}/obs"]
             rows.append((tok, obs["stage"][:], obs["agentview_bbox_cubeA"][:], obs["agentview_bbox_cubeB"][:]))
     return rows, g, meta["stride_px"], (meta["frame_px"][0] - 224) // 2
@@ -96,14 +95,15 @@ def main():
 def augmented_views(root, lo, hi):
     """Carry + place frames of training demos lo..hi, every augmented view: mean token, token
     under cube B and cube B's centre in the crop, keyed by clean / overlaid."""
-    meta = json.load(open(f"{root}/stack_train.features/meta.json"))
-    g, d, views = meta["grid"][0], meta["dim"], meta["views"]
+    cache = f"{root}/stack_train.features"
+    meta = read_meta(cache)
+    g, views = meta["grid"][0], meta["views"]
     out = {k: ([], [], []) for k in ("clean", "overlaid")}
     with h5py.File(f"{root}/stack_train.hdf5", "r") as f:
         for demo in meta["demos"][lo:hi]:
-            name, t = demo["name"], demo["frames"]
-            tok = np.fromfile(f"{root}/stack_train.features/{name}.tokens.f16", dtype=np.float16).reshape(t, views, g * g, d)
-            crops = json.load(open(f"{root}/stack_train.features/{name}.views.json"))
+            name = demo["name"]
+            tok = read_tokens(cache, meta, demo)
+            crops = read_views(cache, demo)
             obs = f[f"data/{name}/obs"]
             stage, b = obs["stage"][:], obs["agentview_bbox_cubeB"][:]
             for i in np.nonzero(np.isin(stage, [2, 3]))[0]:
