@@ -12,9 +12,10 @@ use burn::prelude::*;
 use clap::Args;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use seeker_model::diffusion::DdpmSchedule;
+use seeker_model::diffusion_head::Objective;
 use seeker_model::readout::ReadoutConfig;
 use seeker_model::roi::{self, CellGeometry, RoiConfig, ViewCrop};
+use seeker_model::scheduler::{DdpmScheduler, NoiseSchedule};
 use seeker_model::seeker::{Batch, SeekerConfig};
 
 #[derive(Args, Debug)]
@@ -61,13 +62,13 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
     if args.batch == 0 || args.steps == 0 {
         bail!("--batch and --steps must be at least 1");
     }
-    let device = Device::flex().autodiff();
+    let device = seeker_model::device::training();
     device.seed(0);
     let readout = ReadoutConfig::new(args.token_dim, 14, 14, 5, 384);
     let cfg = SeekerConfig::new(readout, 7).with_down_dims(args.down_dims.clone());
     let mut model = cfg.init(&device);
-    let mut optim = seeker_model::train::adamw(&seeker_model::train::OptimConfig::default());
-    let schedule = DdpmSchedule::diffusion_policy();
+    let mut optim = seeker_model::optim::adamw(&seeker_model::optim::OptimConfig::default());
+    let schedule = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
     let b = args.batch;
@@ -82,37 +83,34 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         ),
         first_view: None,
     };
-    let mut step = |model: seeker_model::seeker::Seeker| {
-        let (loss, _) = model.diffusion_loss(&batch, None, &schedule, &mut rng);
+    let mut step = |model: seeker_model::seeker::Seeker| -> Result<seeker_model::seeker::Seeker> {
+        let (loss, _) = model.loss(Objective::Diffusion, &batch, None, &schedule, 1, &mut rng)?;
         let grads = GradientsParams::from_grads(loss.backward(), &model);
-        optim.step(1e-4, model, grads)
+        Ok(optim.step(1e-4, model, grads))
     };
-    model = step(model); // warm-up
+    model = step(model)?; // warm-up
     let t = Instant::now();
     for _ in 0..args.steps {
         seeker_data::atomic::check_interrupt()?;
-        model = step(model);
+        model = step(model)?;
     }
     let train_step_ms = 1e3 * t.elapsed().as_secs_f64() / args.steps as f64;
 
     // Inference: readout on one frame per sample, then top-p extraction.
     let plain = model.valid();
-    let cpu = Device::flex();
+    let cpu = seeker_model::device::inference();
     let tokens = Tensor::<4>::random([b, 2, 196, args.token_dim], normal, &cpu);
     let task = Tensor::<2>::random([b, 384], normal, &cpu);
     let state = Tensor::<3>::random([b, 2, 5], normal, &cpu);
     let t = Instant::now();
-    let (out, _) = plain.observe(tokens, task, state, None);
-    let maps: Vec<f32> = out
-        .head_maps
-        .into_data()
-        .try_to_vec::<f32>()
-        .unwrap_or_default();
-    let weights: Vec<f32> = out
-        .head_weights
-        .into_data()
-        .try_to_vec::<f32>()
-        .unwrap_or_default();
+    let (out, _) = plain.observe(tokens, task, state, None, None)?;
+    let read = |t: Tensor<3>| {
+        t.into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| anyhow::anyhow!("reading the readout's maps back: {e:?}"))
+    };
+    let maps: Vec<f32> = read(out.head_maps)?;
+    let weights: Vec<f32> = read(out.head_weights.unsqueeze_dim(2))?;
     let forward_ms = 1e3 * t.elapsed().as_secs_f64();
     let geometry = CellGeometry::efficientnet_lite0();
     let view = ViewCrop {
@@ -164,7 +162,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         train_step_ms,
         forward_ms,
         roi_extraction_ms_per_frame: (forward_ms + extract_ms) / frames as f64,
-        backend: "burn 0.22.1 flex (CPU)",
+        backend: seeker_model::device::backend_name(),
         torch_train_step_ms: torch_ms,
         ratio_vs_torch: torch_ms.map(|t| train_step_ms / t),
         torch_params,

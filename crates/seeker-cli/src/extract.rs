@@ -14,8 +14,8 @@ use seeker_data::{Dataset, KeyTarget, KeyWriter, WriteOptions};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::SeekerError;
 use seeker_model::extract::{DemoRois, Extractor};
+use seeker_model::proprio::proprioception;
 use seeker_model::roi::ViewCrop;
-use seeker_model::samples::proprioception;
 use seeker_vision::cache::{self, FeatureCache, ViewSpec};
 use seeker_vision::{Backbone, BackboneKind};
 

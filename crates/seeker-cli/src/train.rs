@@ -1,8 +1,7 @@
 //! `seeker train --config FILE.toml [--resume] [--steps N]`: train Seeker through the action
 //! loss alone on cached tokens of several tasks at once.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -11,7 +10,8 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_model::config::TrainConfig;
 use seeker_model::error::SeekerError;
-use seeker_model::train::{StepLog, Trainer};
+use seeker_model::run::RunDir;
+use seeker_model::train::Trainer;
 use seeker_vision::text::TextEncoder;
 
 #[derive(Args, Debug)]
@@ -36,27 +36,6 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
-/// Keeps the lines of `metrics.jsonl` up to `step` (a resumed run rewrites what came after).
-fn truncate_metrics(path: &Path, step: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let kept: Vec<&str> = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<StepLog>(l)
-                .map(|s| s.step < step)
-                .unwrap_or(false)
-        })
-        .collect();
-    let mut out = kept.join("\n");
-    if !out.is_empty() {
-        out.push('\n');
-    }
-    seeker_data::atomic::write_bytes(path, out.as_bytes())?;
-    Ok(())
-}
-
 pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let mut cfg = TrainConfig::load(&args.config)?;
     if let Some(s) = args.steps {
@@ -75,16 +54,9 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     })?;
     let mut embed = |s: &str| text.embed(s).map_err(SeekerError::from);
     let mut trainer = Trainer::new(cfg.clone(), args.resume, &mut embed)?;
-    let run_dir = cfg.run_dir.clone();
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    seeker_data::atomic::write_bytes(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
-    let metrics_path = run_dir.join("metrics.jsonl");
-    truncate_metrics(&metrics_path, trainer.step)?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
+    let run = RunDir::new(&cfg.run_dir);
+    run.write_config(&cfg.to_toml()?)?;
+    let mut metrics = run.metrics(trainer.step)?;
     let (readout_params, all_params) = trainer.parameters();
     eprintln!(
         "seeker train: {} task(s), {} windows, tokens {} {}x{}x{} ({}); readout {:.2} M params, with head {:.2} M; steps {}..{}",
@@ -149,8 +121,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         log.steps_per_s = (done - first) as f64 / elapsed.max(1e-9);
         bar.set_position(done as u64);
         if log.step.is_multiple_of(cfg.schedule.log_every.max(1)) || done == stop {
-            let line = serde_json::to_string(&log)?;
-            writeln!(metrics, "{line}").context("writing metrics.jsonl")?;
+            let line = metrics.append(&log)?;
             bar.set_message(format!(
                 "loss {:.4} box {:.0}% peak {:.2} {}",
                 log.loss,
@@ -167,7 +138,7 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             last_saved = done;
         }
     }
-    if last_saved != trainer.step || seeker_model::checkpoint::latest(&run_dir)?.is_none() {
+    if last_saved != trainer.step || run.latest()?.is_none() {
         let p = trainer.save()?;
         bar.finish();
         eprintln!(

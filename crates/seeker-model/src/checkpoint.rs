@@ -1,28 +1,23 @@
-//! A training run on disk.
+//! A Seeker checkpoint: what the generic run folder ([`crate::run`]) holds for Seeker.
 //!
 //! ```text
-//! RUN/config.toml               the resolved experiment (every default written out)
-//! RUN/metrics.jsonl             one JSON line per logged step
-//! RUN/latest                    name of the newest complete checkpoint
 //! RUN/checkpoint-000500/
 //!     readout.safetensors       the EMA coarse readout: what `seeker extract` loads
 //!     meta.json                 tokens it reads (backbone, weights SHA-256, grid), widths, step,
 //!                               the task strings and their embeddings
 //!     normalizers.json          min/max of actions and proprioception
 //!     config.toml
-//!     state/*.bpk               coarse, EMA, fine models and AdamW state, for --resume
+//!     state/{coarse,ema,fine,optim}.bpk   for --resume
 //! ```
-//! A checkpoint folder is written under a temporary name and renamed when complete, then
-//! `latest` is replaced atomically; the two newest checkpoints are kept. The fine branch and
-//! the action heads live only in `state/`: after training only the coarse readout is used.
+//! The two newest checkpoints are kept, and the last one before each trimming stage begins
+//! (steps τ and 2τ), so the model before trimming can always be compared with the one after.
+//! The fine branch and the action heads live only in `state/`: after training only the
+//! coarse readout is used.
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
-use burn::store::{BurnpackStore, ModuleSnapshot, SafetensorsStore};
-use seeker_data::atomic;
 use seeker_data::{Dataset, Normalizers};
 use seeker_vision::cache::FeatureCache;
 use serde::{Deserialize, Serialize};
@@ -30,10 +25,63 @@ use serde::{Deserialize, Serialize};
 use crate::config::TrainConfig;
 use crate::error::{Result, SeekerError};
 use crate::readout::Readout;
-use crate::samples::TokenInfo;
-use crate::seeker::Seeker;
+use crate::run::{CheckpointDir, RunDir};
+use crate::seeker::{Seeker, SeekerConfig};
 
-pub const FORMAT: u32 = 1;
+/// Version of `meta.json` and `state/`. 2: the action head's parameters sit under
+/// `head.unet.*` (the `DiffusionHead`); a version-1 checkpoint's readout still loads for
+/// extraction, its training state does not resume.
+pub const FORMAT: u32 = 2;
+
+/// What the tokens are: the backbone that made the cache and its grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TokenInfo {
+    pub backbone: String,
+    pub weights_sha256: String,
+    pub camera: String,
+    pub grid: [usize; 2],
+    pub dim: usize,
+    pub stride_px: usize,
+    pub frame_px: [usize; 2],
+}
+
+impl TokenInfo {
+    pub fn of_cache(cache: &FeatureCache) -> Self {
+        let m = cache.meta();
+        TokenInfo {
+            backbone: m.backbone.clone(),
+            weights_sha256: m.weights_sha256.clone(),
+            camera: m.camera.clone(),
+            grid: m.grid,
+            dim: m.dim,
+            stride_px: m.stride_px,
+            frame_px: m.frame_px,
+        }
+    }
+
+    pub fn patches(&self) -> usize {
+        self.grid[0] * self.grid[1]
+    }
+
+    /// Fails unless `other` (another cache) has the same backbone, weights and grid.
+    pub fn check_same(&self, other: &TokenInfo, what: &str) -> Result<()> {
+        let a = (&self.backbone, &self.weights_sha256, self.grid, self.dim);
+        let b = (
+            &other.backbone,
+            &other.weights_sha256,
+            other.grid,
+            other.dim,
+        );
+        if a != b || self.camera != other.camera {
+            return Err(SeekerError::Invalid(format!(
+                "{what}: tokens from {} ({}x{}x{}, camera {}), expected {} ({}x{}x{}, camera {}) like the others",
+                other.backbone, other.grid[0], other.grid[1], other.dim, other.camera,
+                self.backbone, self.grid[0], self.grid[1], self.dim, self.camera
+            )));
+        }
+        Ok(())
+    }
+}
 
 /// One task the run was trained on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,158 +125,66 @@ pub struct TrainState<'a> {
     pub optim: &'a ModuleOptimizer,
 }
 
+/// Writes checkpoint `meta.step` of the run atomically and points `latest` at it; prunes as
+/// the module doc says.
+pub fn write(
+    run: &RunDir,
+    meta: &CheckpointMeta,
+    config: &TrainConfig,
+    normalizers: &Normalizers,
+    state: &TrainState<'_>,
+) -> Result<PathBuf> {
+    let toml = config.to_toml()?;
+    let w = run.begin(meta.step)?;
+    w.safetensors("readout.safetensors", &state.ema.readout)?;
+    w.json("meta.json", meta)?;
+    w.text("config.toml", &toml)?;
+    w.normalizers(normalizers)?;
+    w.state("coarse", state.coarse)?;
+    w.state("ema", state.ema)?;
+    if let Some(fine) = state.fine {
+        w.state("fine", fine)?;
+    }
+    w.optimizer(state.optim)?;
+    let tau = config.trim.tau_steps;
+    let stages: Vec<usize> = if tau > 0 { vec![tau, 2 * tau] } else { vec![] };
+    w.commit(2, &stages)
+}
+
 /// A finished checkpoint, opened for reading.
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub meta: CheckpointMeta,
     pub config: TrainConfig,
     pub normalizers: Normalizers,
-}
-
-fn store_err(path: &Path, e: impl std::fmt::Debug) -> SeekerError {
-    SeekerError::file(path, format!("{e:?}"))
-}
-
-fn bpk(path: &Path) -> BurnpackStore {
-    BurnpackStore::from_file(path)
-        .overwrite(true)
-        .auto_extension(false)
-}
-
-/// The checkpoint `latest` of a run names, if any.
-pub fn latest(run_dir: &Path) -> Result<Option<PathBuf>> {
-    let p = run_dir.join("latest");
-    match std::fs::read_to_string(&p) {
-        Ok(name) => Ok(Some(run_dir.join(name.trim()))),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(SeekerError::file(&p, e.to_string())),
-    }
-}
-
-/// Writes checkpoint `step` of the run atomically and points `latest` at it. Older checkpoints
-/// are removed except the two newest and the last one before each trimming stage begins
-/// (steps τ and 2τ), so the model before trimming can always be compared with the one after.
-pub fn write(
-    run_dir: &Path,
-    meta: &CheckpointMeta,
-    config: &TrainConfig,
-    normalizers: &Normalizers,
-    state: &TrainState<'_>,
-) -> Result<PathBuf> {
-    let name = format!("checkpoint-{:06}", meta.step);
-    let target = run_dir.join(&name);
-    let tmp = run_dir.join(format!(".{name}.partial"));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| SeekerError::file(&tmp, e.to_string()))?;
-    }
-    let io = |p: &Path, e: std::io::Error| SeekerError::file(p, e.to_string());
-    std::fs::create_dir_all(tmp.join("state")).map_err(|e| io(&tmp, e))?;
-    let readout_path = tmp.join("readout.safetensors");
-    let mut store = SafetensorsStore::from_file(&readout_path).overwrite(true);
-    state
-        .ema
-        .readout
-        .save_into(&mut store)
-        .map_err(|e| store_err(&readout_path, e))?;
-    let text =
-        serde_json::to_string_pretty(meta).map_err(|e| SeekerError::Invalid(e.to_string()))?;
-    std::fs::write(tmp.join("meta.json"), text).map_err(|e| io(&tmp, e))?;
-    std::fs::write(tmp.join("config.toml"), config.to_toml()).map_err(|e| io(&tmp, e))?;
-    normalizers.save(&tmp.join("normalizers.json"))?;
-    let models = [
-        ("coarse", Some(state.coarse)),
-        ("ema", Some(state.ema)),
-        ("fine", state.fine),
-    ];
-    for (what, model) in models {
-        if let Some(m) = model {
-            let p = tmp.join("state").join(format!("{what}.bpk"));
-            m.save_into(&mut bpk(&p)).map_err(|e| store_err(&p, e))?;
-        }
-    }
-    let p = tmp.join("state").join("optim.bpk");
-    state
-        .optim
-        .to_record()
-        .save(&p)
-        .map_err(|e| store_err(&p, e))?;
-    if target.exists() {
-        std::fs::remove_dir_all(&target).map_err(|e| io(&target, e))?;
-    }
-    std::fs::rename(&tmp, &target).map_err(|e| io(&target, e))?;
-    atomic::write_bytes(&run_dir.join("latest"), name.as_bytes())?;
-    let tau = config.trim.tau_steps;
-    let stages: Vec<usize> = if tau > 0 { vec![tau, 2 * tau] } else { vec![] };
-    prune(run_dir, 2, &stages)?;
-    Ok(target)
-}
-
-/// Removes all but the `keep` newest checkpoints and, for each step in `stages`, the newest
-/// checkpoint at or before it.
-fn prune(run_dir: &Path, keep: usize, stages: &[usize]) -> Result<()> {
-    let mut names: Vec<String> = std::fs::read_dir(run_dir)
-        .map_err(|e| SeekerError::file(run_dir, e.to_string()))?
-        .filter_map(|e| e.ok())
-        .filter_map(|e| e.file_name().into_string().ok())
-        .filter(|n| n.starts_with("checkpoint-"))
-        .collect();
-    names.sort();
-    let step_of = |n: &str| n.trim_start_matches("checkpoint-").parse::<usize>().ok();
-    let kept_for_stage: Vec<String> = stages
-        .iter()
-        .filter_map(|&s| {
-            names
-                .iter()
-                .rfind(|n| step_of(n).is_some_and(|k| k <= s))
-                .cloned()
-        })
-        .collect();
-    let n = names.len();
-    for old in names
-        .into_iter()
-        .take(n.saturating_sub(keep))
-        .filter(|n| !kept_for_stage.contains(n))
-    {
-        let p = run_dir.join(old);
-        std::fs::remove_dir_all(&p).map_err(|e| SeekerError::file(&p, e.to_string()))?;
-    }
-    Ok(())
+    folder: CheckpointDir,
 }
 
 impl Checkpoint {
     /// Opens a checkpoint folder, or the latest checkpoint of a run folder.
     pub fn open(path: &Path) -> Result<Self> {
-        let dir = if path.join("meta.json").exists() {
-            path.to_path_buf()
-        } else {
-            latest(path)?.ok_or_else(|| {
-                SeekerError::file(
-                    path,
-                    "is neither a checkpoint (no meta.json) nor a run folder (no `latest`)",
-                )
-            })?
-        };
-        let mp = dir.join("meta.json");
-        let text =
-            std::fs::read_to_string(&mp).map_err(|e| SeekerError::file(&mp, e.to_string()))?;
-        let meta: CheckpointMeta = serde_json::from_str(&text)
-            .map_err(|e| SeekerError::file(&mp, format!("expected checkpoint meta JSON ({e})")))?;
-        if meta.format != FORMAT {
+        Self::from_dir(CheckpointDir::open(path)?)
+    }
+
+    fn from_dir(folder: CheckpointDir) -> Result<Self> {
+        let meta: CheckpointMeta = folder.json("meta.json", "checkpoint meta JSON")?;
+        if meta.format == 0 || meta.format > FORMAT {
             return Err(SeekerError::file(
-                &mp,
+                folder.path("meta.json"),
                 format!(
-                    "checkpoint format {}, this build reads {FORMAT}",
+                    "checkpoint format {}, this build reads 1..={FORMAT}",
                     meta.format
                 ),
             ));
         }
-        let config = TrainConfig::load(&dir.join("config.toml"))?;
-        let normalizers = Normalizers::load(&dir.join("normalizers.json"))?;
+        let config = TrainConfig::load(&folder.path("config.toml"))?;
+        let normalizers = folder.normalizers()?;
         Ok(Checkpoint {
-            dir,
+            dir: folder.dir.clone(),
             meta,
             config,
             normalizers,
+            folder,
         })
     }
 
@@ -261,7 +217,7 @@ impl Checkpoint {
     }
 
     /// The model shape this checkpoint was trained with.
-    pub fn seeker_config(&self) -> crate::seeker::SeekerConfig {
+    pub fn seeker_config(&self) -> SeekerConfig {
         let t = &self.meta.tokens;
         self.config.seeker_config(
             t.dim,
@@ -274,30 +230,9 @@ impl Checkpoint {
 
     /// The EMA coarse readout, for inference.
     pub fn readout(&self, device: &Device) -> Result<Readout> {
-        let mut readout = self.seeker_config().readout.init(device);
-        let p = self.dir.join("readout.safetensors");
-        if !p.exists() {
-            return Err(SeekerError::file(
-                &p,
-                "missing; the checkpoint is incomplete",
-            ));
-        }
-        let mut store = SafetensorsStore::from_file(&p);
-        let applied = readout
-            .load_from(&mut store)
-            .map_err(|e| store_err(&p, e))?;
-        if !applied.unused.is_empty() || !applied.missing.is_empty() || !applied.errors.is_empty() {
-            return Err(SeekerError::file(
-                &p,
-                format!(
-                    "does not fit the readout of meta.json: {} missing, {} unexpected, {} bad tensors",
-                    applied.missing.len(),
-                    applied.unused.len(),
-                    applied.errors.len()
-                ),
-            ));
-        }
-        Ok(readout)
+        let readout = self.seeker_config().readout.init(device);
+        self.folder
+            .load_safetensors("readout.safetensors", readout, "readout of meta.json")
     }
 
     /// The task embedding for a dataset: by task string when given, else by `env_name`,
@@ -337,43 +272,33 @@ impl Checkpoint {
         ema: &mut Seeker,
         fine: Option<&mut Seeker>,
     ) -> Result<ModuleOptimizer> {
-        let state = self.dir.join("state");
-        let load = |m: &mut Seeker, what: &str| -> Result<()> {
-            let p = state.join(format!("{what}.bpk"));
-            if !p.exists() {
-                return Err(SeekerError::file(
-                    &p,
-                    "missing; cannot resume from this checkpoint",
-                ));
-            }
-            m.load_from(&mut bpk(&p)).map_err(|e| store_err(&p, e))?;
-            Ok(())
-        };
-        load(coarse, "coarse")?;
-        load(ema, "ema")?;
+        if self.meta.format != FORMAT {
+            return Err(SeekerError::file(
+                self.folder.path("meta.json"),
+                format!(
+                    "checkpoint format {} was written by an older build: its readout still extracts, its training state cannot be resumed (format {FORMAT})",
+                    self.meta.format
+                ),
+            ));
+        }
+        self.folder.load_state("coarse", coarse)?;
+        self.folder.load_state("ema", ema)?;
         if let Some(f) = fine {
-            let p = state.join("fine.bpk");
-            if p.exists() {
-                f.load_from(&mut bpk(&p)).map_err(|e| store_err(&p, e))?;
+            if self.folder.has_state("fine") {
+                self.folder.load_state("fine", f)?;
             }
         }
-        let p = state.join("optim.bpk");
-        let record = burn::optim::OptimizerRecord::load(&p).map_err(|e| store_err(&p, e))?;
-        Ok(crate::train::adamw(&self.config.optim).load_record(record))
+        self.folder.optimizer(&self.config.optim)
     }
-}
-
-/// Number of parameters of a module.
-pub fn parameters<M: Module>(m: &M) -> usize {
-    m.num_params()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::optim::{adamw, OptimConfig};
     use crate::readout::ReadoutConfig;
+    use crate::run::RunDir;
     use crate::seeker::{Batch, SeekerConfig};
-    use crate::train::{adamw, OptimConfig};
     use burn::optim::GradientsParams;
 
     fn tiny(device: &Device) -> Seeker {
@@ -408,7 +333,20 @@ mod tests {
     }
 
     fn step(m: Seeker, opt: &mut ModuleOptimizer, b: &Batch) -> (Seeker, f32) {
-        let (loss, _) = m.regression_loss(b, None);
+        let scheduler = crate::scheduler::DdpmScheduler::new(
+            crate::scheduler::NoiseSchedule::diffusion_policy(),
+            100,
+        );
+        let (loss, _) = m
+            .loss(
+                crate::diffusion_head::Objective::Regression,
+                b,
+                None,
+                &scheduler,
+                1,
+                &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0),
+            )
+            .unwrap();
         let v = loss.clone().into_scalar::<f32>();
         let g = GradientsParams::from_grads(loss.backward(), &m);
         (opt.step(1e-2, m, g), v)
@@ -449,15 +387,17 @@ mod tests {
             m = step(m, &mut opt, &b).0;
         }
         let dir = tempfile::tempdir().unwrap();
-        let (mp, op) = (dir.path().join("m.bpk"), dir.path().join("o.bpk"));
-        m.save_into(&mut bpk(&mp)).unwrap();
-        opt.to_record().save(&op).unwrap();
+        let run = RunDir::new(dir.path());
+        let w = run.begin(3).unwrap();
+        w.json("meta.json", &3).unwrap();
+        w.state("coarse", &m).unwrap();
+        w.optimizer(&opt).unwrap();
+        let saved = crate::run::CheckpointDir::open(&w.commit(2, &[]).unwrap()).unwrap();
         let mut straight = (m, opt);
         let mut resumed = {
             let mut fresh = tiny(&device);
-            fresh.load_from(&mut bpk(&mp)).unwrap();
-            let rec = burn::optim::OptimizerRecord::load(&op).unwrap();
-            (fresh, adamw(&OptimConfig::default()).load_record(rec))
+            saved.load_state("coarse", &mut fresh).unwrap();
+            (fresh, saved.optimizer(&OptimConfig::default()).unwrap())
         };
         // Without the AdamW moments the second resumed step's loss differs by ~0.15 at this
         // rate; with them by ~2e-6 (release) to 2e-5 (debug) relative: loaded tensors are laid

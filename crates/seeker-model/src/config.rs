@@ -6,10 +6,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::diffusion_head::Objective;
+pub use crate::error::ConfigError;
+pub use crate::optim::OptimConfig;
 use crate::readout::ReadoutConfig;
 use crate::roi::RoiConfig;
 use crate::seeker::SeekerConfig;
-use crate::train::OptimConfig;
 
 /// One task's demonstrations: the robomimic file, its feature cache and the task string the
 /// text encoder embeds (it only identifies the task). Without `features`, the tokens are
@@ -69,21 +71,6 @@ impl Default for PixelSection {
             overlay_prob: 0.5,
         }
     }
-}
-
-/// What the action head is trained with (paper §6 compares the ROIs of all four).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Objective {
-    /// DDPM ε-prediction (the paper's choice).
-    #[default]
-    Diffusion,
-    /// Direct regression of the action chunk (BC).
-    Regression,
-    /// Rectified-flow velocity matching.
-    FlowMatching,
-    /// Implicit maximum likelihood: the nearest of several one-step samples is pulled to the data.
-    Imle,
 }
 
 /// The readout and its head.
@@ -268,14 +255,6 @@ impl Default for TrainConfig {
     }
 }
 
-/// A config that cannot be used, with the file it came from.
-#[derive(Debug, thiserror::Error)]
-#[error("{path}: {message}")]
-pub struct ConfigError {
-    pub path: String,
-    pub message: String,
-}
-
 impl TrainConfig {
     /// Reads a TOML file; relative paths inside it are taken relative to the working directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -289,8 +268,12 @@ impl TrainConfig {
         Ok(cfg)
     }
 
-    pub fn to_toml(&self) -> String {
-        toml::to_string_pretty(self).unwrap_or_default()
+    /// The config as TOML, every default written out (what a run folder records).
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string_pretty(self).map_err(|e| ConfigError {
+            path: self.run_dir.join("config.toml").display().to_string(),
+            message: format!("cannot write the config as TOML: {e}"),
+        })
     }
 
     /// Checks what serde cannot: ranges and the relations between fields.
@@ -418,7 +401,7 @@ mod tests {
         assert_eq!((cfg.roi.top_p, cfg.roi.drop_heads), (0.8, 2));
         assert_eq!(cfg.optim, OptimConfig::default());
         cfg.validate().unwrap();
-        let back: TrainConfig = toml::from_str(&cfg.to_toml()).unwrap();
+        let back: TrainConfig = toml::from_str(&cfg.to_toml().unwrap()).unwrap();
         assert_eq!(back, cfg);
         assert!(toml::from_str::<TrainConfig>("[model]\nwidth = 3\n").is_err());
         let flow: TrainConfig =

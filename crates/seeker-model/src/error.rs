@@ -9,7 +9,7 @@ pub enum SeekerError {
     #[error(transparent)]
     Vision(#[from] VisionError),
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] ConfigError),
     #[error(transparent)]
     Image(#[from] seeker_data::image::ImageError),
     #[error(transparent)]
@@ -27,6 +27,14 @@ impl SeekerError {
             message: message.into(),
         }
     }
+}
+
+/// A config that cannot be used, with the file it came from.
+#[derive(Debug, thiserror::Error)]
+#[error("{path}: {message}")]
+pub struct ConfigError {
+    pub path: String,
+    pub message: String,
 }
 
 pub type Result<T> = std::result::Result<T, SeekerError>;

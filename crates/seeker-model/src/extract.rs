@@ -3,12 +3,17 @@
 //! in stored-image pixels, the fused map after head dropping, the per-head maps and weights,
 //! the context vector and the keyframe score.
 
+use std::path::Path;
+
 use burn::prelude::*;
 use seeker_data::image::BoxPx;
+use seeker_data::Dataset;
+use seeker_vision::cache::FeatureCache;
 
 use crate::checkpoint::Checkpoint;
 use crate::error::{tensor_vec, Result, SeekerError};
 use crate::keyframes;
+use crate::proprio::proprioception;
 use crate::readout::{Readout, ReadoutOutput};
 use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
 
@@ -81,7 +86,7 @@ pub struct Extractor {
 
 impl Extractor {
     pub fn new(ckpt: &Checkpoint, task_embedding: Vec<f32>) -> Result<Self> {
-        let device = Device::flex();
+        let device = crate::device::inference();
         let t = &ckpt.meta.tokens;
         if task_embedding.len() != ckpt.meta.task_dim {
             return Err(SeekerError::Invalid(format!(
@@ -146,7 +151,7 @@ impl Extractor {
                 Tensor::<1>::from_floats(&state[t0 * s..(t0 + n) * s], &self.device)
                     .reshape([n, s]),
                 None,
-            );
+            )?;
             each(t0, n, o)?;
         }
         Ok(())
@@ -226,4 +231,35 @@ impl Extractor {
         out.keyframe = keyframes::scores(&contexts);
         Ok(out)
     }
+}
+
+/// A frozen Seeker's context of every frame of every demo of `ds` (`[T·D]` each), from the
+/// centre view of the dataset's cache `features` of that Seeker's camera: what a second view's
+/// Seeker conditions on (§4), computed once before training, which keeps the first view
+/// frozen and cheap.
+pub fn first_view_contexts(
+    ckpt: &Checkpoint,
+    features: &Path,
+    task: &str,
+    ds: &Dataset,
+) -> Result<Vec<Vec<f32>>> {
+    let cache = FeatureCache::open(features)?;
+    ckpt.check_features(&cache, ds)?;
+    let entry = ckpt.task(Some(task), ds.env_name())?;
+    let extractor = Extractor::new(ckpt, entry.embedding.clone())?;
+    let mut out = Vec::with_capacity(ds.demos().len());
+    for (i, d) in ds.demos().iter().enumerate() {
+        let state = proprioception(ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
+        let tokens = cache.demo(&d.name)?;
+        out.push(extractor.contexts(
+            d.len,
+            &mut |f| {
+                tokens.tokens(f, 0).ok_or_else(|| {
+                    SeekerError::file(features, format!("{}: no tokens for frame {f}", d.name))
+                })
+            },
+            &state,
+        )?);
+    }
+    Ok(out)
 }

@@ -1,33 +1,56 @@
 //! Seeker: a readout over frozen patch tokens that learns where to look from actions.
 //!
-//! | file | paper |
-//! | --- | --- |
-//! | [`roi`] | §3 "Action-supervised ROI interface", App. A.2 mask extraction: drop the two lowest heads, top-p mask, tight box |
-//! | [`roi_metrics`] | ROI quality against oracle boxes: hit rate, IoU, area, peak rate, grid ceiling, no-learning reference boxes |
-//! | [`extract`] | §5: the ROI of every frame of a demo with a trained readout |
-//! | [`keyframes`] | keyframe score: cosine distance between consecutive contexts |
-//! | [`readout`] | §3 "Robot-conditioned query", "Iterative gated readout": FiLM query, T = 2 rounds of gated multi-head cross-attention |
-//! | [`diffusion`] | the DDPM noise schedule and sampler of the action head (Diffusion Policy defaults) |
-//! | [`unet`] | the head's noise-prediction network, DP's conditional 1-D U-Net |
-//! | [`train`] | App. A.2 "Hyperparameters": DP's AdamW, cosine schedule with warm-up, EMA decay |
-//! | [`trim`] | App. A.2 coarse-to-fine attention trimming: stages, box mask, `L_trim` |
-//! | [`config`] | the `seeker train` experiment file (TOML), paper defaults |
-//! | [`samples`] | training windows from the feature cache, several tasks at once |
-//! | [`checkpoint`] | a run on disk: EMA readout as safetensors, config, normalisers, resumable state |
-//! | [`seeker`] | readout + head over two observation frames, the ε-prediction loss, action sampling |
+//! The modules are layers; a module imports only from layers below it (docs/architecture.md).
+//! Where a lower layer needs something computed above it (a frozen first view's contexts), it
+//! takes it as an argument.
+//!
+//! | layer | file | paper |
+//! | --- | --- | --- |
+//! | 0 building blocks | [`nn`] | Mish, the U-Net's channels-last GEMM convolutions and group norm |
+//! | | [`device`] | the one place that picks burn's device (CPU `flex`; `cuda`/`wgpu` features) |
+//! | | [`optim`] | DP's AdamW, cosine schedule with warm-up, EMA — for any model |
+//! | | [`scheduler`] | DDPM and DDIM over device tensors (the `Scheduler` trait) |
+//! | | [`roi`] | §3 "Action-supervised ROI interface", App. A.2 mask extraction: drop the two lowest heads, top-p mask, tight box |
+//! | | [`roi_metrics`] | ROI quality against oracle boxes: hit rate, IoU, area, peak rate, grid ceiling |
+//! | | [`trim`] | App. A.2 coarse-to-fine attention trimming: stages, box mask, `L_trim` |
+//! | | [`keyframes`] | keyframe score: cosine distance between consecutive contexts |
+//! | | [`proprio`] | the proprioception Seeker reads, normalised |
+//! | 1 networks | [`readout`] | §3 "Robot-conditioned query", "Iterative gated readout": FiLM query, T = 2 rounds of gated multi-head cross-attention |
+//! | | [`unet`] | DP's conditional 1-D U-Net |
+//! | 2 action head | [`diffusion_head`] | the U-Net with a scheduler: `compute_loss`, `conditional_sample`, `predict_action`; the §6 ablation objectives |
+//! | 3 model | [`seeker`] | readout + head over two observation frames |
+//! | 4 experiment | [`config`] | the `seeker train` experiment file (TOML), paper defaults |
+//! | 5 run | [`run`] | a run folder for any model: atomic checkpoints, resume, metrics |
+//! | | [`checkpoint`] | what a Seeker checkpoint holds: EMA readout, meta, normalisers, state |
+//! | 6 data and inference | [`samples`] | training windows from the feature cache, several tasks at once |
+//! | | [`extract`] | §5: the ROI of every frame of a demo with a trained readout |
+//! | 7 training | [`train`] | the training loop: loss, trimming, diagnostics, update |
 
-pub mod checkpoint;
-pub mod config;
-pub mod conv1d;
-pub mod diffusion;
+pub mod nn;
+
+pub mod device;
 pub mod error;
-pub mod extract;
 pub mod keyframes;
-pub mod readout;
+pub mod optim;
+pub mod proprio;
 pub mod roi;
 pub mod roi_metrics;
-pub mod samples;
-pub mod seeker;
-pub mod train;
+pub mod scheduler;
 pub mod trim;
+
+pub mod readout;
 pub mod unet;
+
+pub mod diffusion_head;
+
+pub mod seeker;
+
+pub mod config;
+
+pub mod checkpoint;
+pub mod run;
+
+pub mod extract;
+pub mod samples;
+
+pub mod train;

@@ -1,4 +1,4 @@
-//! The Seeker readout (paper §3, SPEC §3): a task- and state-conditioned query that
+//! The Seeker readout (paper §3): a task- and state-conditioned query that
 //! attends twice over frozen patch tokens with query-dependent head gating.
 //!
 //! ```text
@@ -23,8 +23,9 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 
+use crate::error::{self, tensor_vec, SeekerError};
+use crate::nn::mish;
 use crate::roi::{roi_cells, RoiConfig};
-use crate::unet::mish;
 
 /// Readout shape; the defaults are the paper's (D = 384, H = 6, T = 2).
 #[derive(Config, Debug)]
@@ -197,17 +198,25 @@ impl Readout {
     }
 
     /// The box mask `[B, Np]` (1 inside) of each row's last-round maps `[B, H, Np]` and
-    /// weights `[B, H]`; a row whose map has no mass (NaN) keeps every token.
-    fn box_mask(&self, roi: &RoiConfig, maps: &Tensor<3>, weights: &Tensor<2>) -> Tensor<2> {
+    /// weights `[B, H]`; a row whose map has no mass (NaN) keeps every token. A failed
+    /// read-back or maps off the grid are errors: the bottleneck is never silently off.
+    fn box_mask(
+        &self,
+        roi: &RoiConfig,
+        maps: &Tensor<3>,
+        weights: &Tensor<2>,
+    ) -> error::Result<Tensor<2>> {
         let [b, h, np] = maps.dims();
         let grid = (self.grid_h, self.grid_w);
-        let read = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
-        let m = read(maps.clone().detach());
-        let w = read(weights.clone().detach().reshape([b, h, 1]));
-        let mut flat = vec![1.0f32; b * np];
-        if np != grid.0 * grid.1 || m.len() != b * h * np || w.len() != b * h {
-            return Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]);
+        if np != grid.0 * grid.1 {
+            return Err(SeekerError::Invalid(format!(
+                "box bottleneck: {np} tokens per frame, the readout's grid is {}x{}",
+                grid.0, grid.1
+            )));
         }
+        let m = tensor_vec(maps.clone().detach())?;
+        let w = tensor_vec(weights.clone().detach())?;
+        let mut flat = vec![1.0f32; b * np];
         for (i, row) in flat.chunks_mut(np).enumerate() {
             let Ok(cells) = roi_cells(
                 &m[i * h * np..(i + 1) * h * np],
@@ -221,7 +230,7 @@ impl Readout {
                 *v = if inside { 1.0 } else { 0.0 };
             }
         }
-        Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np])
+        Ok(Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]))
     }
 
     /// The fixed position embedding `[Np, D]` when it applies to `np` tokens of width `d`.
@@ -250,7 +259,7 @@ impl Readout {
         task: Tensor<2>,
         state: Tensor<2>,
         key_mask: Option<Tensor<2>>,
-    ) -> ReadoutOutput {
+    ) -> error::Result<ReadoutOutput> {
         let [b, np, din] = tokens.dims();
         let wk = self.key.weight.val();
         let d = wk.dims()[1];
@@ -309,7 +318,7 @@ impl Readout {
         task: Tensor<2>,
         state: Tensor<2>,
         key_mask: Option<Tensor<2>>,
-    ) -> ReadoutOutput {
+    ) -> error::Result<ReadoutOutput> {
         let [b, np, _] = tokens.dims();
         let mut k = self.key.forward(tokens.clone());
         let mut v = self.value.forward(tokens);
@@ -346,7 +355,7 @@ impl Readout {
         state: Tensor<2>,
         attend: &dyn Fn(Tensor<3>) -> Tensor<3>,
         pool: &dyn Fn(Tensor<3>) -> Tensor<3>,
-    ) -> ReadoutOutput {
+    ) -> error::Result<ReadoutOutput> {
         let z = self.task.forward(task);
         let d = z.dims()[1];
         let (h, dh) = (self.heads, d / self.heads);
@@ -362,7 +371,7 @@ impl Readout {
             if let (Some(roi), true) = (&self.bottleneck, round + 1 == self.steps) {
                 // Straight through: the box-masked maps forward, the full maps' gradient back.
                 let np = maps.dims()[2];
-                let inside = self.box_mask(roi, &maps, &weights).reshape([b, 1, np]);
+                let inside = self.box_mask(roi, &maps, &weights)?.reshape([b, 1, np]);
                 let masked = maps.clone().detach() * inside;
                 let masked = masked.clone() / (masked.sum_dim(2) + 1e-12);
                 ctx = pool(masked + maps.clone() - maps.clone().detach());
@@ -383,6 +392,6 @@ impl Readout {
                 head_weights: weights,
             });
         }
-        last.expect("steps ≥ 1")
+        last.ok_or_else(|| SeekerError::Invalid("the readout has 0 rounds (model.steps)".into()))
     }
 }

@@ -18,115 +18,19 @@ use seeker_vision::cache::{
 };
 use seeker_vision::{Backbone, BackboneKind};
 
-use crate::checkpoint::{Checkpoint, FirstViewInfo};
+use crate::checkpoint::{FirstViewInfo, TokenInfo};
 use crate::config::{DatasetSpec, PixelSection, TrainConfig};
 use crate::error::{Result, SeekerError};
-use crate::extract::Extractor;
+use crate::proprio::{lowdim_keys, proprioception, ACTIONS};
 use crate::seeker::Batch;
 
-pub const ACTIONS: &str = "actions";
-pub const EEF_POS: &str = "obs/robot0_eef_pos";
-pub const GRIPPER: &str = "obs/robot0_gripper_qpos";
-pub const EEF_QUAT: &str = "obs/robot0_eef_quat";
-
-/// The low-dimensional keys Seeker reads, normalised to [-1, 1] over all training datasets.
-pub fn lowdim_keys(rotation: bool) -> Vec<&'static str> {
-    let mut keys = vec![ACTIONS, EEF_POS, GRIPPER];
-    if rotation {
-        keys.push(EEF_QUAT);
-    }
-    keys
-}
-
-/// Seeker's proprioception of one demo, normalised: `[T, S]` (eef translation, gripper
-/// [, rotation]).
-pub fn proprioception(
-    dataset: &Dataset,
-    demo: usize,
-    normalizers: &Normalizers,
-    rotation: bool,
-) -> Result<Vec<f32>> {
-    let keys = &lowdim_keys(rotation)[1..];
-    let len = dataset
-        .demos()
-        .get(demo)
-        .map(|d| d.len)
-        .ok_or_else(|| SeekerError::Invalid(format!("demo index {demo} out of range")))?;
-    let mut parts = Vec::with_capacity(keys.len());
-    for key in keys {
-        let mut v = dataset.array(demo, key)?.read_all_f32()?;
-        let norm = normalizers.get(key)?;
-        if v.len() != len * norm.dim() {
-            return Err(SeekerError::file(
-                dataset.path(),
-                format!(
-                    "{key}: expected {len} x {} values, found {}",
-                    norm.dim(),
-                    v.len()
-                ),
-            ));
-        }
-        norm.normalize(&mut v);
-        parts.push((v, norm.dim()));
-    }
-    let s: usize = parts.iter().map(|p| p.1).sum();
-    let mut out = Vec::with_capacity(len * s);
-    for t in 0..len {
-        for (v, d) in &parts {
-            out.extend_from_slice(&v[t * d..(t + 1) * d]);
-        }
-    }
-    Ok(out)
-}
-
-/// What the tokens are: the backbone that made the cache and its grid.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct TokenInfo {
-    pub backbone: String,
-    pub weights_sha256: String,
-    pub camera: String,
-    pub grid: [usize; 2],
-    pub dim: usize,
-    pub stride_px: usize,
-    pub frame_px: [usize; 2],
-}
-
-impl TokenInfo {
-    pub fn of_cache(cache: &FeatureCache) -> Self {
-        let m = cache.meta();
-        TokenInfo {
-            backbone: m.backbone.clone(),
-            weights_sha256: m.weights_sha256.clone(),
-            camera: m.camera.clone(),
-            grid: m.grid,
-            dim: m.dim,
-            stride_px: m.stride_px,
-            frame_px: m.frame_px,
-        }
-    }
-
-    pub fn patches(&self) -> usize {
-        self.grid[0] * self.grid[1]
-    }
-
-    /// Fails unless `other` (another cache) has the same backbone, weights and grid.
-    pub fn check_same(&self, other: &TokenInfo, what: &str) -> Result<()> {
-        let a = (&self.backbone, &self.weights_sha256, self.grid, self.dim);
-        let b = (
-            &other.backbone,
-            &other.weights_sha256,
-            other.grid,
-            other.dim,
-        );
-        if a != b || self.camera != other.camera {
-            return Err(SeekerError::Invalid(format!(
-                "{what}: tokens from {} ({}x{}x{}, camera {}), expected {} ({}x{}x{}, camera {}) like the others",
-                other.backbone, other.grid[0], other.grid[1], other.dim, other.camera,
-                self.backbone, self.grid[0], self.grid[1], self.dim, self.camera
-            )));
-        }
-        Ok(())
-    }
+/// The frozen first-view Seeker a second view's head conditions on (sequential multi-view,
+/// §4), as training data needs it: what it is, and its context of every frame. The caller
+/// (the trainer) runs that Seeker; loading samples never runs a model.
+pub trait FirstViewSource {
+    fn info(&self) -> &FirstViewInfo;
+    /// The context `[T·D₁]` of every demo of `ds`, in demo order.
+    fn contexts(&mut self, spec: &DatasetSpec, ds: &Dataset) -> Result<Vec<Vec<f32>>>;
 }
 
 struct DemoData {
@@ -272,11 +176,13 @@ pub struct TrainingSet {
 
 impl TrainingSet {
     /// Opens every dataset and its cache, checks that they match, fits the normalisers (or
-    /// uses `normalizers`, on resume) and embeds each task string with `embed`.
+    /// uses `normalizers`, on resume), embeds each task string with `embed` and, for a
+    /// second view, takes the first view's contexts from `first`.
     pub fn load(
         cfg: &TrainConfig,
         normalizers: Option<Normalizers>,
         embed: &mut dyn FnMut(&str) -> Result<Vec<f32>>,
+        mut first: Option<&mut dyn FirstViewSource>,
     ) -> Result<Self> {
         cfg.validate().map_err(SeekerError::Invalid)?;
         let mut opened = Vec::with_capacity(cfg.datasets.len());
@@ -305,10 +211,13 @@ impl TrainingSet {
             }
         };
         let tokens = tokens.ok_or_else(|| SeekerError::Invalid("no datasets".into()))?;
-        let first = match &cfg.first_view.checkpoint {
-            Some(p) => Some(Checkpoint::open(p)?),
-            None => None,
-        };
+        if cfg.first_view.checkpoint.is_some() != first.is_some() {
+            return Err(SeekerError::Invalid(format!(
+                "[first_view] checkpoint is {:?} but the first view's contexts were {}given",
+                cfg.first_view.checkpoint,
+                if first.is_some() { "" } else { "not " }
+            )));
+        }
         let keys = lowdim_keys(cfg.model.rotation);
         let normalizers = match normalizers {
             Some(n) => n,
@@ -337,11 +246,24 @@ impl TrainingSet {
             task_dim = embedding.len();
             views = views.min(cache.as_ref().map_or(usize::MAX, |c| c.meta().views));
             let mut demos = Vec::with_capacity(ds.demos().len());
-            let mut contexts = match &first {
-                Some(c) => first_view_contexts(c, spec, ds)?,
+            let contexts = match first.as_deref_mut() {
+                Some(f) => {
+                    let c = f.contexts(spec, ds)?;
+                    if c.len() != ds.demos().len() {
+                        return Err(SeekerError::file(
+                            &spec.path,
+                            format!(
+                                "{} demos but first-view contexts for {}",
+                                ds.demos().len(),
+                                c.len()
+                            ),
+                        ));
+                    }
+                    c
+                }
                 None => Vec::new(),
-            }
-            .into_iter();
+            };
+            let mut contexts = contexts.into_iter();
             for (i, d) in ds.demos().iter().enumerate() {
                 let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
                 normalizers.get(ACTIONS)?.normalize(&mut actions);
@@ -387,12 +309,7 @@ impl TrainingSet {
             sampler,
             seed: cfg.schedule.seed,
             pixels,
-            first_view: first.map(|c| FirstViewInfo {
-                checkpoint: c.dir.clone(),
-                step: c.meta.step,
-                camera: c.meta.tokens.camera.clone(),
-                context_dim: c.config.model.dim,
-            }),
+            first_view: first.map(|f| f.info().clone()),
         })
     }
 
@@ -508,39 +425,6 @@ impl TrainingSet {
     pub fn from_pixels(&self) -> bool {
         self.pixels.is_some()
     }
-}
-
-/// The frozen first-view Seeker's context of every frame of every demo of `ds` (`[T·D₁]`
-/// each), from the centre view of the dataset's first-view cache: computed once, before
-/// training, which is what keeps the first view frozen and cheap.
-fn first_view_contexts(
-    ckpt: &Checkpoint,
-    spec: &DatasetSpec,
-    ds: &Dataset,
-) -> Result<Vec<Vec<f32>>> {
-    let dir = spec
-        .first_view_features
-        .as_ref()
-        .ok_or_else(|| SeekerError::file(&spec.path, "no first_view_features for [first_view]"))?;
-    let cache = FeatureCache::open(dir)?;
-    ckpt.check_features(&cache, ds)?;
-    let entry = ckpt.task(Some(&spec.task), ds.env_name())?;
-    let extractor = Extractor::new(ckpt, entry.embedding.clone())?;
-    let mut out = Vec::with_capacity(ds.demos().len());
-    for (i, d) in ds.demos().iter().enumerate() {
-        let state = proprioception(ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
-        let tokens = cache.demo(&d.name)?;
-        out.push(extractor.contexts(
-            d.len,
-            &mut |f| {
-                tokens.tokens(f, 0).ok_or_else(|| {
-                    SeekerError::file(dir, format!("{}: no tokens for frame {f}", d.name))
-                })
-            },
-            &state,
-        )?);
-    }
-    Ok(out)
 }
 
 /// A dataset and its feature cache (if it has one), checked against each other.

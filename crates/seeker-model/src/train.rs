@@ -1,117 +1,29 @@
-//! Training schedules with Diffusion Policy's defaults: AdamW lr 1e-4, cosine decay after
-//! 500 linear warm-up steps (diffusers' `get_scheduler("cosine")`), and the EMA of the
-//! weights with DP's warm-up decay (`EMAModel`: inv_gamma 1, power 0.75, max 0.9999).
+//! Seeker's training loop (paper §3 and App. A.2): the coarse Seeker through the action loss,
+//! with coarse-to-fine trimming once τ steps have passed, DP's optimizer, schedule and EMA
+//! ([`crate::optim`]), checkpoints in a run folder ([`crate::run`], [`crate::checkpoint`]).
+//!
+//! One step is four named parts, so a policy trainer reuses the same shape: the loss of the
+//! batch ([`Trainer::coarse_loss`]), trimming ([`Trainer::trimming`]), diagnostics
+//! ([`Trainer::diagnostics`]) and the update ([`Trainer::update`]).
 
-use std::collections::HashMap;
-
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::checkpoint::{self, Checkpoint, CheckpointMeta};
-use crate::config::TrainConfig;
-use crate::diffusion::DdpmSchedule;
+use crate::checkpoint::{self, Checkpoint, CheckpointMeta, FirstViewInfo};
+use crate::config::{DatasetSpec, TrainConfig};
 use crate::error::{tensor_vec, Result, SeekerError};
+use crate::extract::first_view_contexts;
+use crate::optim::{adamw, apply, ema_update};
 use crate::readout::ReadoutOutput;
 use crate::roi::{self, RoiConfig};
-use crate::samples::TrainingSet;
-use crate::seeker::Seeker;
+use crate::run::RunDir;
+use crate::samples::{FirstViewSource, TrainingSet};
+use crate::scheduler::{DdpmScheduler, NoiseSchedule};
+use crate::seeker::{Batch, Seeker};
 use crate::trim::{self, Stage};
-
-/// Learning rate at optimizer step `step` (0-based) of `total`: linear warm-up from 0 over
-/// `warmup` steps, then half a cosine down to 0 at `total`.
-pub fn cosine_with_warmup(step: usize, warmup: usize, total: usize, base: f64) -> f64 {
-    if step < warmup {
-        return base * step as f64 / warmup.max(1) as f64;
-    }
-    let progress = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
-    base * 0.5 * (1.0 + (std::f64::consts::PI * progress.min(1.0)).cos())
-}
-
-/// EMA decay after `step` optimizer steps: `1 − (1 + k)^(−power)`, `k = step − 1`,
-/// clamped to `[0, max]` (0 for the first step), as DP's `EMAModel.get_decay` with
-/// `update_after_step = 0`, `inv_gamma = 1`, `min_value = 0`.
-pub fn ema_decay(step: usize, power: f64, max: f64) -> f64 {
-    let k = step as f64 - 1.0;
-    if k <= 0.0 {
-        return 0.0;
-    }
-    (1.0 - (1.0 + k).powf(-power)).clamp(0.0, max)
-}
-
-/// Training hyper-parameters; the defaults are Diffusion Policy's.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OptimConfig {
-    pub lr: f64,
-    pub betas: [f64; 2],
-    pub weight_decay: f64,
-    pub warmup_steps: usize,
-    pub batch_size: usize,
-    pub ema_power: f64,
-    pub ema_max_decay: f64,
-}
-
-impl Default for OptimConfig {
-    fn default() -> Self {
-        OptimConfig {
-            lr: 1e-4,
-            betas: [0.95, 0.999],
-            weight_decay: 1e-6,
-            warmup_steps: 500,
-            batch_size: 64,
-            ema_power: 0.75,
-            ema_max_decay: 0.9999,
-        }
-    }
-}
-
-/// DP's AdamW from the config.
-pub fn adamw(cfg: &OptimConfig) -> ModuleOptimizer {
-    AdamWConfig::new()
-        .with_beta_1(cfg.betas[0] as f32)
-        .with_beta_2(cfg.betas[1] as f32)
-        .with_weight_decay(cfg.weight_decay as f32)
-        .init()
-}
-
-/// `ema ← d·ema + (1 − d)·model`, parameter by parameter (matched by ParamId: the EMA starts
-/// as a clone of the model, so they share ids).
-pub fn ema_update(ema: Seeker, model: &Seeker, decay: f64) -> Seeker {
-    struct Collect(HashMap<ParamId, Tensor<1>>);
-    impl ModuleVisitor for Collect {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let t = param.val();
-            let n = t.shape().num_elements();
-            self.0.insert(param.id, t.detach().reshape([n]));
-        }
-    }
-    struct Blend {
-        current: HashMap<ParamId, Tensor<1>>,
-        decay: f32,
-    }
-    impl ModuleMapper for Blend {
-        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let id = param.id;
-            let Some(cur) = self.current.remove(&id) else {
-                return param;
-            };
-            let d = self.decay;
-            param.map(|t| {
-                let shape = t.shape();
-                (t.detach() * d + cur.reshape(shape) * (1.0 - d)).detach()
-            })
-        }
-    }
-    let mut c = Collect(HashMap::new());
-    model.visit(&mut c);
-    ema.map(&mut Blend {
-        current: c.0,
-        decay: decay as f32,
-    })
-}
+use seeker_data::Dataset;
 
 /// One logged step.
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
@@ -170,9 +82,28 @@ pub struct Trainer {
     ema: Seeker,
     fine: Option<Seeker>,
     optim: ModuleOptimizer,
-    schedule: DdpmSchedule,
+    scheduler: DdpmScheduler,
     device: Device,
     pub step: usize,
+}
+
+/// The frozen first-view Seeker of sequential multi-view training, run once per frame.
+struct FrozenFirstView {
+    ckpt: Checkpoint,
+    info: FirstViewInfo,
+}
+
+impl FirstViewSource for FrozenFirstView {
+    fn info(&self) -> &FirstViewInfo {
+        &self.info
+    }
+
+    fn contexts(&mut self, spec: &DatasetSpec, ds: &Dataset) -> Result<Vec<Vec<f32>>> {
+        let dir = spec.first_view_features.as_ref().ok_or_else(|| {
+            SeekerError::file(&spec.path, "no first_view_features for [first_view]")
+        })?;
+        first_view_contexts(&self.ckpt, dir, &spec.task, ds)
+    }
 }
 
 impl Trainer {
@@ -183,22 +114,10 @@ impl Trainer {
         resume: bool,
         embed: &mut dyn FnMut(&str) -> Result<Vec<f32>>,
     ) -> Result<Self> {
-        let device = Device::flex().autodiff();
-        let run = cfg.run_dir.clone();
-        let previous = checkpoint::latest(&run)?;
-        let ckpt = match (resume, previous) {
-            (true, Some(p)) => Some(Checkpoint::open(&p)?),
-            (true, None) => None,
-            (false, Some(p)) => {
-                return Err(SeekerError::file(
-                    &run,
-                    format!(
-                        "already holds a run (latest {}); pass --resume to continue it or choose another run_dir",
-                        p.display()
-                    ),
-                ))
-            }
-            (false, None) => None,
+        let device = crate::device::training();
+        let ckpt = match RunDir::new(&cfg.run_dir).start(resume)? {
+            Some(dir) => Some(Checkpoint::open(&dir.dir)?),
+            None => None,
         };
         if let Some(c) = &ckpt {
             let mut saved = c.config.clone();
@@ -210,7 +129,27 @@ impl Trainer {
                 ));
             }
         }
-        let data = TrainingSet::load(&cfg, ckpt.as_ref().map(|c| c.normalizers.clone()), embed)?;
+        let mut first = match &cfg.first_view.checkpoint {
+            Some(p) => {
+                let c = Checkpoint::open(p)?;
+                Some(FrozenFirstView {
+                    info: FirstViewInfo {
+                        checkpoint: c.dir.clone(),
+                        step: c.meta.step,
+                        camera: c.meta.tokens.camera.clone(),
+                        context_dim: c.config.model.dim,
+                    },
+                    ckpt: c,
+                })
+            }
+            None => None,
+        };
+        let data = TrainingSet::load(
+            &cfg,
+            ckpt.as_ref().map(|c| c.normalizers.clone()),
+            embed,
+            first.as_mut().map(|f| f as &mut dyn FirstViewSource),
+        )?;
         if let Some(c) = &ckpt {
             if c.meta.first_view != data.first_view {
                 return Err(SeekerError::file(
@@ -252,10 +191,13 @@ impl Trainer {
         }
         let mut tasks = Vec::new();
         for (i, (spec, env_name)) in cfg.datasets.iter().zip(&data.env_names).enumerate() {
+            let embedding = data.task_embedding(i).ok_or_else(|| {
+                SeekerError::Invalid(format!("no task embedding for dataset {i}"))
+            })?;
             tasks.push(checkpoint::TaskEntry {
                 task: spec.task.clone(),
                 env_name: env_name.clone(),
-                embedding: data.task_embedding(i).unwrap_or_default().to_vec(),
+                embedding: embedding.to_vec(),
             });
         }
         let meta = CheckpointMeta {
@@ -276,7 +218,7 @@ impl Trainer {
             ema,
             fine,
             optim,
-            schedule: DdpmSchedule::diffusion_policy(),
+            scheduler: DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100),
             device,
             step,
         })
@@ -287,42 +229,17 @@ impl Trainer {
         (self.coarse.readout.num_params(), self.coarse.num_params())
     }
 
+    fn grid(&self) -> (usize, usize) {
+        (self.meta.tokens.grid[0], self.meta.tokens.grid[1])
+    }
+
     /// One optimizer step; returns the losses and the ROI diagnostics of the batch.
     pub fn step(&mut self) -> Result<StepLog> {
-        let cfg = &self.cfg;
         let step = self.step;
-        let seed = cfg.schedule.seed;
-        let lr = cosine_with_warmup(
-            step,
-            cfg.optim.warmup_steps,
-            cfg.schedule.steps,
-            cfg.optim.lr,
-        );
-        // Noise and timesteps depend on (seed, step) only, so a resumed run repeats them.
-        self.device
-            .seed(seed.wrapping_add(1 + step as u64).wrapping_mul(0x9E37_79B9));
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407));
-        let batch = self.data.batch(
-            step,
-            cfg.optim.batch_size,
-            cfg.schedule.augmented_views,
-            &self.device,
-        )?;
-        let m = &cfg.model;
-        let (loss, out) = self.coarse.loss(
-            m.objective,
-            &batch,
-            None,
-            &self.schedule,
-            m.imle_samples,
-            &mut rng,
-        );
-        let grid = (self.meta.tokens.grid[0], self.meta.tokens.grid[1]);
-        let roi_cfg = cfg.roi.config();
-        let (_, coarse_cells) = box_masks(&out, grid, &roi_cfg, 0)?;
-        let np = grid.0 * grid.1;
-        let mut total = loss.clone();
+        let lr = self.cfg.optim.lr_at(step, self.cfg.schedule.steps);
+        let (batch, mut rng) = self.batch(step)?;
+        let (loss, out) = self.coarse_loss(&batch, &mut rng)?;
+        let (_, coarse_cells) = box_masks(&out, self.grid(), &self.cfg.roi.config(), 0)?;
         let mut log = StepLog {
             step,
             lr,
@@ -330,61 +247,136 @@ impl Trainer {
             stage: "coarse".into(),
             ..StepLog::default()
         };
+        let total = match self.trimming(&batch, &out, &coarse_cells, &mut rng, &mut log)? {
+            Some(extra) => loss + extra,
+            None => loss,
+        };
+        self.diagnostics(&out, &coarse_cells, &mut log)?;
+        if !log.loss.is_finite() {
+            return Err(SeekerError::Invalid(format!(
+                "loss is {} at step {step}; lower optim.lr",
+                log.loss
+            )));
+        }
+        self.update(total, lr);
+        Ok(log)
+    }
+
+    /// Batch `step` and the generator of its timesteps. Noise and timesteps depend on
+    /// (seed, step) only, so a resumed run repeats them.
+    fn batch(&self, step: usize) -> Result<(Batch, ChaCha8Rng)> {
+        let seed = self.cfg.schedule.seed;
+        self.device
+            .seed(seed.wrapping_add(1 + step as u64).wrapping_mul(0x9E37_79B9));
+        let rng =
+            ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+        let batch = self.data.batch(
+            step,
+            self.cfg.optim.batch_size,
+            self.cfg.schedule.augmented_views,
+            &self.device,
+        )?;
+        Ok((batch, rng))
+    }
+
+    /// The coarse Seeker's action loss on the batch → (loss `[1]`, its readout outputs).
+    pub fn coarse_loss(
+        &self,
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Tensor<1>, ReadoutOutput)> {
+        let m = &self.cfg.model;
+        self.coarse.loss(
+            m.objective,
+            batch,
+            None,
+            &self.scheduler,
+            m.imle_samples,
+            rng,
+        )
+    }
+
+    /// Coarse-to-fine trimming (App. A.2): from τ the fine branch learns on the tokens inside
+    /// the coarse box; from 2τ `L_trim` pulls the coarse maps into the fine box. Returns the
+    /// loss terms it adds (`None` before τ or with trimming off) and logs them.
+    pub fn trimming(
+        &self,
+        batch: &Batch,
+        coarse_out: &ReadoutOutput,
+        coarse_cells: &[bool],
+        rng: &mut ChaCha8Rng,
+        log: &mut StepLog,
+    ) -> Result<Option<Tensor<1>>> {
+        let cfg = &self.cfg;
         let tau = cfg.trim.tau_steps;
         let stage = if tau == 0 {
             Stage::Coarse
         } else {
-            trim::stage(step, tau)
+            trim::stage(self.step, tau)
         };
-        if let (Some(fine), Stage::CoarseAndFine | Stage::Trimming) = (&self.fine, stage) {
-            let n = coarse_cells.len() / np;
-            let key: Vec<f32> = coarse_cells
-                .iter()
-                .map(|&v| if v { 1.0 } else { 0.0 })
-                .collect();
-            let key = Tensor::<1>::from_floats(key.as_slice(), &self.device).reshape([n, np]);
-            let (fine_loss, fine_out) = fine.loss(
-                m.objective,
-                &batch,
-                Some(key),
-                &self.schedule,
-                m.imle_samples,
-                &mut rng,
-            );
-            log.fine_loss = Some(fine_loss.clone().into_scalar::<f32>());
-            log.stage = "coarse+fine".into();
-            total = total + fine_loss;
-            if stage == Stage::Trimming {
-                let (fine_box, fine_cells) =
-                    box_masks(&fine_out, grid, &roi_cfg, cfg.trim.min_box_cells)?;
-                let fine_box =
-                    Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
-                let rows = trim::active_rows(
-                    &coarse_cells,
-                    &fine_cells,
-                    np,
-                    cfg.trim.stop_when_inside,
-                    cfg.trim.stop_below_cells,
-                )
-                .map(|keep| {
-                    log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
-                    Tensor::<1>::from_floats(keep.as_slice(), &self.device)
-                });
-                let trim = trim::trim_loss(
-                    out.head_maps.clone(),
-                    out.head_weights.clone(),
-                    fine_box,
-                    rows,
-                );
-                let weight = cfg.trim.weight_at(step);
-                log.trim_loss = Some(trim.clone().into_scalar::<f32>());
-                log.trim_weight = Some(weight as f32);
-                log.stage = "trimming".into();
-                total = total + trim * weight as f32;
-            }
+        let (Some(fine), Stage::CoarseAndFine | Stage::Trimming) = (&self.fine, stage) else {
+            return Ok(None);
+        };
+        let m = &cfg.model;
+        let grid = self.grid();
+        let np = grid.0 * grid.1;
+        let n = coarse_cells.len() / np;
+        let key: Vec<f32> = coarse_cells
+            .iter()
+            .map(|&v| if v { 1.0 } else { 0.0 })
+            .collect();
+        let key = Tensor::<1>::from_floats(key.as_slice(), &self.device).reshape([n, np]);
+        let (fine_loss, fine_out) = fine.loss(
+            m.objective,
+            batch,
+            Some(key),
+            &self.scheduler,
+            m.imle_samples,
+            rng,
+        )?;
+        log.fine_loss = Some(fine_loss.clone().into_scalar::<f32>());
+        log.stage = "coarse+fine".into();
+        if stage != Stage::Trimming {
+            return Ok(Some(fine_loss));
         }
-        // Diagnostics on the current frames (last observation step).
-        let to = m.n_obs;
+        let (fine_box, fine_cells) =
+            box_masks(&fine_out, grid, &cfg.roi.config(), cfg.trim.min_box_cells)?;
+        let fine_box = Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
+        let rows = trim::active_rows(
+            coarse_cells,
+            &fine_cells,
+            np,
+            cfg.trim.stop_when_inside,
+            cfg.trim.stop_below_cells,
+        )
+        .map(|keep| {
+            log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
+            Tensor::<1>::from_floats(keep.as_slice(), &self.device)
+        });
+        let trim = trim::trim_loss(
+            coarse_out.head_maps.clone(),
+            coarse_out.head_weights.clone(),
+            fine_box,
+            rows,
+        );
+        let weight = cfg.trim.weight_at(self.step);
+        log.trim_loss = Some(trim.clone().into_scalar::<f32>());
+        log.trim_weight = Some(weight as f32);
+        log.stage = "trimming".into();
+        Ok(Some(fine_loss + trim * weight as f32))
+    }
+
+    /// ROI diagnostics of the coarse maps on the batch's current frames (the last
+    /// observation step): mean box size (fraction of the grid) and mean peak mass.
+    pub fn diagnostics(
+        &self,
+        out: &ReadoutOutput,
+        coarse_cells: &[bool],
+        log: &mut StepLog,
+    ) -> Result<()> {
+        let to = self.cfg.model.n_obs;
+        let (gh, gw) = self.grid();
+        let np = gh * gw;
         let n = coarse_cells.len() / np;
         let fused = tensor_vec(out.fused.clone())?;
         let (mut cells, mut peak) = (0.0f32, 0.0f32);
@@ -402,38 +394,29 @@ impl Trainer {
         let frames = (n / to).max(1) as f32;
         log.box_cells = cells / frames;
         log.peak_mass = peak / frames;
-        if !log.loss.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {} at step {step}; lower optim.lr",
-                log.loss
-            )));
-        }
+        Ok(())
+    }
+
+    /// Backward through `total`, one AdamW step of each branch at `lr`, the EMA of the coarse
+    /// Seeker with DP's decay.
+    pub fn update(&mut self, total: Tensor<1>, lr: f64) {
         let mut grads = total.backward();
-        let gc = GradientsParams::from_module(&mut grads, &self.coarse);
         let coarse = self.coarse.clone();
-        self.coarse = self.optim.step(lr, coarse, gc);
+        self.coarse = apply(&mut self.optim, lr, coarse, &mut grads);
         if let Some(fine) = self.fine.take() {
-            let gf = GradientsParams::from_module(&mut grads, &fine);
-            self.fine = Some(if gf.is_empty() {
-                fine
-            } else {
-                self.optim.step(lr, fine, gf)
-            });
+            self.fine = Some(apply(&mut self.optim, lr, fine, &mut grads));
         }
-        let decay = ema_decay(step + 1, cfg.optim.ema_power, cfg.optim.ema_max_decay);
+        let decay = self.cfg.optim.ema_decay_after(self.step);
         let ema = self.ema.clone();
         self.ema = ema_update(ema, &self.coarse, decay);
         self.step += 1;
-        Ok(log)
     }
 
     /// Writes a checkpoint of the current step.
     pub fn save(&mut self) -> Result<std::path::PathBuf> {
         self.meta.step = self.step;
-        std::fs::create_dir_all(&self.cfg.run_dir)
-            .map_err(|e| SeekerError::file(&self.cfg.run_dir, e.to_string()))?;
         checkpoint::write(
-            &self.cfg.run_dir,
+            &RunDir::new(&self.cfg.run_dir),
             &self.meta,
             &self.cfg,
             &self.data.normalizers,
@@ -449,96 +432,5 @@ impl Trainer {
     /// The EMA model (what is saved for extraction).
     pub fn ema(&self) -> &Seeker {
         &self.ema
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn cosine_schedule_warms_up_then_decays_to_zero() {
-        assert_eq!(cosine_with_warmup(0, 500, 10_500, 1e-4), 0.0);
-        assert!((cosine_with_warmup(250, 500, 10_500, 1e-4) - 5e-5).abs() < 1e-15);
-        assert!((cosine_with_warmup(500, 500, 10_500, 1e-4) - 1e-4).abs() < 1e-15);
-        assert!(
-            (cosine_with_warmup(5_500, 500, 10_500, 1e-4) - 5e-5).abs() < 1e-12,
-            "half-way: half the rate"
-        );
-        assert!(cosine_with_warmup(10_500, 500, 10_500, 1e-4).abs() < 1e-15);
-        assert!(cosine_with_warmup(20_000, 500, 10_500, 1e-4).abs() < 1e-15);
-    }
-
-    #[test]
-    fn ema_decay_follows_dp() {
-        assert_eq!(ema_decay(0, 0.75, 0.9999), 0.0);
-        assert_eq!(ema_decay(1, 0.75, 0.9999), 0.0);
-        // step 2: k = 1, 1 − 2^−0.75
-        assert!((ema_decay(2, 0.75, 0.9999) - (1.0 - 2f64.powf(-0.75))).abs() < 1e-15);
-        assert!((ema_decay(1001, 0.75, 0.9999) - (1.0 - 1001f64.powf(-0.75))).abs() < 1e-15);
-        assert_eq!(ema_decay(100_000_000, 0.75, 0.9999), 0.9999);
-    }
-
-    #[test]
-    fn defaults_are_diffusion_policys_and_toml_round_trips() {
-        let d = OptimConfig::default();
-        assert_eq!(
-            (d.lr, d.betas, d.weight_decay, d.warmup_steps, d.batch_size),
-            (1e-4, [0.95, 0.999], 1e-6, 500, 64)
-        );
-        let text = toml::to_string(&d).unwrap();
-        let back: OptimConfig = toml::from_str(&text).unwrap();
-        assert_eq!(back, d);
-        let partial: OptimConfig = toml::from_str("lr = 3e-4").unwrap();
-        assert_eq!(partial.lr, 3e-4);
-        assert_eq!(partial.warmup_steps, 500);
-        assert!(
-            toml::from_str::<OptimConfig>("learning_rate = 1").is_err(),
-            "unknown keys are refused"
-        );
-    }
-    #[test]
-    fn ema_blends_parameter_by_parameter() {
-        use crate::readout::ReadoutConfig;
-        use crate::seeker::SeekerConfig;
-        let device = Device::flex();
-        let cfg = SeekerConfig::new(
-            ReadoutConfig::new(4, 2, 2, 3, 4)
-                .with_film_hidden(8)
-                .with_dim(8)
-                .with_heads(4),
-            2,
-        )
-        .with_horizon(4)
-        .with_down_dims(vec![8, 16])
-        .with_task_proj_dim(4);
-        let model = cfg.init(&device);
-        let ema = model.clone();
-        // Move the model: every parameter + 1.
-        struct Shift;
-        impl ModuleMapper for Shift {
-            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
-                p.map(|t| t + 1.0)
-            }
-        }
-        let moved = model.clone().map(&mut Shift);
-        let flat = |m: &Seeker| -> Vec<f32> {
-            struct All(Vec<f32>);
-            impl ModuleVisitor for All {
-                fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-                    self.0
-                        .extend(p.val().into_data().try_to_vec::<f32>().unwrap());
-                }
-            }
-            let mut a = All(Vec::new());
-            m.visit(&mut a);
-            a.0
-        };
-        let (before, after) = (flat(&model), flat(&moved));
-        let half = flat(&ema_update(ema.clone(), &moved, 0.25));
-        for ((b, a), h) in before.iter().zip(&after).zip(&half) {
-            assert!((h - (0.25 * b + 0.75 * a)).abs() < 1e-5, "{h} vs {b}, {a}");
-        }
-        assert_eq!(flat(&ema_update(ema, &moved, 0.0)), after);
     }
 }

@@ -12,23 +12,13 @@
 //! Block = Conv1d(k = 5, same padding) → GroupNorm(8) → Mish
 //! ```
 //! Activations are kept channels last, `[B, T, C]`; the convolutions run as one GEMM over
-//! batch × time (`conv1d.rs`).
+//! batch × time (`nn/conv1d.rs`).
 
 use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
 use burn::prelude::*;
 
-use crate::conv1d::{conv1d, conv_transpose1d, group_norm};
-
-/// Mish, `x · tanh(softplus(x))`, with one exponential: `tanh(ln(1 + e^x)) = n / (n + 2)` for
-/// `n = e^x (e^x + 2)`. Above x = 20 it equals x to f32 precision, so the exponent is clamped
-/// there. Same values as `burn::tensor::activation::mish` (within 1e-6), without the scalar
-/// `expm1f`/`log1pf`/`tanhf` calls that took about 10 % of a training step.
-pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let e = x.clone().clamp_max(20.0).exp();
-    let n = e.clone() * (e + 2.0);
-    x * (n.clone() / (n + 2.0))
-}
+use crate::nn::{conv1d, conv_transpose1d, group_norm, mish};
 
 /// U-Net shape; the defaults are Diffusion Policy's.
 #[derive(Config, Debug)]
@@ -229,31 +219,5 @@ impl ConditionalUnet1d {
             }
         }
         conv1d(&self.final_conv, self.final_block.forward(x))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use burn::prelude::*;
-
-    #[test]
-    fn one_exponential_mish_matches_burns() {
-        let device = Device::flex();
-        let xs: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.1).collect();
-        let x = Tensor::<1>::from_floats(xs.as_slice(), &device);
-        let ours: Vec<f32> = super::mish(x.clone())
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap();
-        let theirs: Vec<f32> = burn::tensor::activation::mish(x)
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap();
-        for ((a, b), x) in ours.iter().zip(&theirs).zip(&xs) {
-            assert!(
-                (a - b).abs() <= 1e-6 * x.abs().max(1.0),
-                "mish({x}): {a} vs {b}"
-            );
-        }
     }
 }

@@ -101,8 +101,8 @@ fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
     cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
 
     let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
-    let cached = TrainingSet::load(&config(&data, Some(feats)), None, &mut embed).unwrap();
-    let pixels = TrainingSet::load(&config(&data, None), None, &mut embed).unwrap();
+    let cached = TrainingSet::load(&config(&data, Some(feats)), None, &mut embed, None).unwrap();
+    let pixels = TrainingSet::load(&config(&data, None), None, &mut embed, None).unwrap();
     assert!(pixels.from_pixels() && !cached.from_pixels());
     assert_eq!(pixels.tokens.backbone, cached.tokens.backbone);
     assert_eq!(pixels.tokens.weights_sha256, cached.tokens.weights_sha256);

@@ -36,7 +36,9 @@ fn outputs_have_their_shapes_and_sum_to_one() {
         burn::tensor::Distribution::Normal(0.0, 1.0),
         &device,
     );
-    let out = r.forward(tokens.clone(), task.clone(), state.clone(), None);
+    let out = r
+        .forward(tokens.clone(), task.clone(), state.clone(), None)
+        .unwrap();
     assert_eq!(out.context.dims(), [2, 16]);
     assert_eq!(out.fused.dims(), [2, 9]);
     assert_eq!(out.head_maps.dims(), [2, 4, 9]);
@@ -55,7 +57,7 @@ fn outputs_have_their_shapes_and_sum_to_one() {
         ],
         &device,
     );
-    let out = r.forward(tokens, task, state, Some(mask));
+    let out = r.forward(tokens, task, state, Some(mask)).unwrap();
     let f = values(out.fused);
     assert!(f[2] < 1e-6 && f[4] < 1e-6 && f[5] < 1e-6);
     assert!(
@@ -79,7 +81,9 @@ fn autodiff_gradient_matches_finite_differences() {
         if grad {
             t = t.require_grad();
         }
-        let out = r.forward(t.clone(), task.clone(), state.clone(), None);
+        let out = r
+            .forward(t.clone(), task.clone(), state.clone(), None)
+            .unwrap();
         let loss = (out.context
             * Tensor::<1>::from_floats(probe_c.as_slice(), &device).reshape([1, 16]))
         .sum()
@@ -139,8 +143,10 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
             );
             let out = if fast {
                 r.forward(t.clone(), z.clone(), s.clone(), mask.clone())
+                    .unwrap()
             } else {
                 r.forward_direct(t.clone(), z.clone(), s.clone(), mask.clone())
+                    .unwrap()
             };
             let loss = (out.context.clone() * probe_c.clone()).sum()
                 + (out.fused.clone() * probe_a.clone()).sum() * 3.0
@@ -209,7 +215,9 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     };
     let task = Tensor::<2>::from_floats([[0.9, -0.4, 0.5, 0.1, -0.8, 0.2]], &device);
     let state = Tensor::<2>::from_floats([[0.1, 0.7, -0.3]], &device);
-    let plain = r.forward(tokens(false), task.clone(), state.clone(), None);
+    let plain = r
+        .forward(tokens(false), task.clone(), state.clone(), None)
+        .unwrap();
     let bn = RoiConfig {
         top_p: 0.2,
         drop_heads: 0,
@@ -227,10 +235,14 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
 
     r.set_bottleneck(Some(bn));
     let t_bn = tokens(true);
-    let out = r.forward(t_bn.clone(), task.clone(), state.clone(), None);
+    let out = r
+        .forward(t_bn.clone(), task.clone(), state.clone(), None)
+        .unwrap();
     r.set_bottleneck(None);
     let t_key = tokens(true);
-    let keyed = r.forward(t_key.clone(), task.clone(), state.clone(), Some(key));
+    let keyed = r
+        .forward(t_key.clone(), task.clone(), state.clone(), Some(key))
+        .unwrap();
     let (c, k) = (values(out.context.clone()), values(keyed.context.clone()));
     for (a, b) in c.iter().zip(&k) {
         assert!((a - b).abs() < 1e-5, "context {a} vs key-masked {b}");

@@ -7,9 +7,10 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use seeker_model::diffusion::DdpmSchedule;
+use seeker_model::diffusion_head::Objective;
 use seeker_model::readout::ReadoutConfig;
 use seeker_model::roi::{self, CellGeometry, RoiConfig, ViewCrop};
+use seeker_model::scheduler::{DdpmScheduler, NoiseSchedule};
 use seeker_model::seeker::{Batch, SeekerConfig};
 
 /// Tokens on a 4×4 grid: noise everywhere, a bright "square" token at one cell.
@@ -80,7 +81,9 @@ struct Stats {
 /// ROI figures on 64 fresh samples (current frame).
 fn roi_stats(model: &seeker_model::seeker::Seeker, rng: &mut ChaCha8Rng, device: &Device) -> Stats {
     let (batch, cells) = synthetic_batch(64, rng, device);
-    let (out, _) = model.observe(batch.tokens, batch.task, batch.state, None);
+    let (out, _) = model
+        .observe(batch.tokens, batch.task, batch.state, None, None)
+        .unwrap();
     let fused: Vec<f32> = out.fused.into_data().try_to_vec::<f32>().unwrap();
     let maps: Vec<f32> = out.head_maps.into_data().try_to_vec::<f32>().unwrap();
     let weights: Vec<f32> = out.head_weights.into_data().try_to_vec::<f32>().unwrap();
@@ -142,13 +145,15 @@ fn train(seed: u64) -> (f32, f32, Stats, Stats) {
         .with_beta_2(0.999)
         .with_weight_decay(1e-6)
         .init();
-    let schedule = DdpmSchedule::diffusion_policy();
+    let schedule = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100);
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 6);
     let untrained = roi_stats(&model, &mut rng.clone(), &device);
     let mut losses = Vec::new();
     for step in 0..1200 {
         let (batch, _) = synthetic_batch(16, &mut rng, &device);
-        let (loss, _) = model.diffusion_loss(&batch, None, &schedule, &mut rng);
+        let (loss, _) = model
+            .loss(Objective::Diffusion, &batch, None, &schedule, 1, &mut rng)
+            .unwrap();
         losses.push(loss.clone().into_scalar::<f32>());
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let lr = 1e-3 * ((step + 1) as f64 / 200.0).min(1.0);
