@@ -26,7 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::atomic::TempPath;
 use seeker_data::image::{ops, Image, RandomOverlay, TextureBank};
-use seeker_data::Dataset;
+use seeker_data::{Dataset, DemoInfo, StoredArray};
 use serde::{Deserialize, Serialize};
 
 use crate::backbone::Backbone;
@@ -266,6 +266,11 @@ pub struct BuildReport {
 /// Build (or resume) the cache for `dataset` in `dir`. `progress` is called after every
 /// batch; `interrupted` is polled between batches and stops the build cleanly (finished
 /// demos stay, the partial one is removed).
+///
+/// The steps: check the settings, read the frame shape, describe the cache (`CacheMeta`),
+/// create or extend `meta.json`, then per demo either count it as cached or compute it
+/// (render the views of each batch of frames, embed them, append the half-precision tokens
+/// to a temporary file, and commit the demo's two files when complete).
 pub fn build(
     dataset: &Dataset,
     backbone: &Backbone,
@@ -274,7 +279,45 @@ pub fn build(
     progress: &mut dyn FnMut(&Progress),
     interrupted: &dyn Fn() -> bool,
 ) -> Result<BuildReport> {
-    // Refuse bad overlay settings up front (frame_views relies on them being valid).
+    check_augment(cfg, dir)?;
+    let key = image_key(&cfg.camera);
+    let shape = frame_shape(dataset, &key)?;
+    let meta = describe(dataset, backbone, cfg, [shape[1], shape[2]]);
+    open_meta(dir, &meta)?;
+
+    let mut tracker = ProgressTracker {
+        done: 0,
+        total: dataset.total_frames(),
+        report: progress,
+    };
+    let mut report = BuildReport {
+        demos_computed: 0,
+        frames_computed: 0,
+    };
+    for (di, demo) in dataset.demos().iter().enumerate() {
+        if is_cached(dir, demo, &meta) {
+            tracker.advance(demo.len, &demo.name);
+            continue;
+        }
+        let images = dataset.array(di, &key)?;
+        check_demo_frames(dataset, demo, &key, &images, &shape)?;
+        let job = DemoJob {
+            backbone,
+            cfg,
+            meta: &meta,
+            demo,
+            images: &images,
+        };
+        job.compute(dir, &mut tracker, interrupted)?;
+        report.demos_computed += 1;
+        report.frames_computed += demo.len;
+    }
+    Ok(report)
+}
+
+/// Refuse bad overlay settings up front (`frame_views` relies on them being valid), and
+/// augmented views without a texture to overlay.
+fn check_augment(cfg: &BuildConfig<'_>, dir: &Path) -> Result<()> {
     RandomOverlay::new(cfg.augment.overlay_alpha, cfg.augment.overlay_prob)?;
     if cfg.augment.count > 0 && cfg.textures.is_empty() {
         return Err(cache_err(
@@ -282,8 +325,12 @@ pub fn build(
             "augmented views need at least one overlay texture",
         ));
     }
-    let key = image_key(&cfg.camera);
-    let first = dataset.array(0, &key)?;
+    Ok(())
+}
+
+/// The shape `[T, H, W, 3]` of the first demo's `key`, which every demo must share.
+fn frame_shape(dataset: &Dataset, key: &str) -> Result<Vec<usize>> {
+    let first = dataset.array(0, key)?;
     let shape = first.shape().to_vec();
     if shape.len() != 4 || shape[3] != 3 {
         return Err(cache_err(
@@ -291,9 +338,18 @@ pub fn build(
             format!("{key}: expected uint8 [T, H, W, 3], found {shape:?}"),
         ));
     }
-    let frame_px = [shape[1], shape[2]];
+    Ok(shape)
+}
+
+/// What the cache for `dataset` made with these settings holds.
+fn describe(
+    dataset: &Dataset,
+    backbone: &Backbone,
+    cfg: &BuildConfig<'_>,
+    frame_px: [usize; 2],
+) -> CacheMeta {
     let kind = backbone.kind();
-    let meta = CacheMeta {
+    CacheMeta {
         format: FORMAT,
         backbone: kind.name().to_string(),
         weights_sha256: backbone.weights_sha256().to_string(),
@@ -314,12 +370,17 @@ pub fn build(
                 frames: d.len,
             })
             .collect(),
-    };
+    }
+}
+
+/// Create `dir` and its `meta.json`, or check that an existing cache has the same settings
+/// and add the demos it does not list yet.
+fn open_meta(dir: &Path, meta: &CacheMeta) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| VisionError::io(dir, e))?;
     let mp = meta_path(dir);
     if mp.exists() {
         let old = read_meta(dir)?;
-        old.same_settings(&meta)
+        old.same_settings(meta)
             .map_err(|why| cache_err(&mp, format!("refusing to mix caches: {why}")))?;
         let mut merged = old.clone();
         for d in &meta.demos {
@@ -331,105 +392,176 @@ pub fn build(
             write_meta(dir, &merged)?;
         }
     } else {
-        write_meta(dir, &meta)?;
+        write_meta(dir, meta)?;
     }
+    Ok(())
+}
 
-    let frames_total = dataset.total_frames();
-    let mut frames_done = 0usize;
-    let mut report = BuildReport {
-        demos_computed: 0,
-        frames_computed: 0,
-    };
-    for (di, demo) in dataset.demos().iter().enumerate() {
-        let tp = tokens_path(dir, &demo.name);
-        let vp = views_path(dir, &demo.name);
-        let expected = meta.demo_bytes(demo.len);
-        if tp.exists()
-            && vp.exists()
-            && std::fs::metadata(&tp).map(|m| m.len()).unwrap_or(0) == expected
-        {
-            frames_done += demo.len;
-            progress(&Progress {
-                frames_done,
-                frames_total,
-                demo: demo.name.clone(),
-            });
-            continue;
-        }
-        let images = dataset.array(di, &key)?;
-        if images.shape()[1..] != shape[1..] {
-            return Err(cache_err(
-                dataset.path(),
-                format!(
-                    "{}/{key}: frames {:?} differ from the first demo's {:?}",
-                    demo.name,
-                    &images.shape()[1..],
-                    &shape[1..]
-                ),
-            ));
-        }
-        let tmp_tokens = TempPath::new(&tp)?;
-        let file =
-            File::create(tmp_tokens.path()).map_err(|e| VisionError::io(tmp_tokens.path(), e))?;
-        let mut out = BufWriter::with_capacity(1 << 20, file);
-        let mut all_views: Vec<Vec<ViewSpec>> = Vec::with_capacity(demo.len);
-        let step = cfg.batch_frames.max(1);
+/// Whether `demo` is already cached: both files exist and the tokens have the full length.
+fn is_cached(dir: &Path, demo: &DemoInfo, meta: &CacheMeta) -> bool {
+    let tp = tokens_path(dir, &demo.name);
+    let vp = views_path(dir, &demo.name);
+    tp.exists()
+        && vp.exists()
+        && std::fs::metadata(&tp).map(|m| m.len()).unwrap_or(0) == meta.demo_bytes(demo.len)
+}
+
+/// Every demo's frames must have the first demo's size.
+fn check_demo_frames(
+    dataset: &Dataset,
+    demo: &DemoInfo,
+    key: &str,
+    images: &StoredArray,
+    shape: &[usize],
+) -> Result<()> {
+    if images.shape()[1..] != shape[1..] {
+        return Err(cache_err(
+            dataset.path(),
+            format!(
+                "{}/{key}: frames {:?} differ from the first demo's {:?}",
+                demo.name,
+                &images.shape()[1..],
+                &shape[1..]
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Frames done so far, reported to the caller's callback.
+struct ProgressTracker<'p> {
+    done: usize,
+    total: usize,
+    report: &'p mut dyn FnMut(&Progress),
+}
+
+impl ProgressTracker<'_> {
+    fn advance(&mut self, frames: usize, demo: &str) {
+        self.done += frames;
+        (self.report)(&Progress {
+            frames_done: self.done,
+            frames_total: self.total,
+            demo: demo.to_string(),
+        });
+    }
+}
+
+/// Computing one demo that is not cached yet.
+struct DemoJob<'a> {
+    backbone: &'a Backbone,
+    cfg: &'a BuildConfig<'a>,
+    meta: &'a CacheMeta,
+    demo: &'a DemoInfo,
+    images: &'a StoredArray,
+}
+
+impl DemoJob<'_> {
+    /// Render, embed and write the demo batch by batch, then commit its files. On an
+    /// interrupt or an error the partial token file is removed.
+    fn compute(
+        &self,
+        dir: &Path,
+        tracker: &mut ProgressTracker<'_>,
+        interrupted: &dyn Fn() -> bool,
+    ) -> Result<()> {
+        let mut writer = TokenWriter::create(&tokens_path(dir, &self.demo.name))?;
+        let mut all_views: Vec<Vec<ViewSpec>> = Vec::with_capacity(self.demo.len);
+        let step = self.cfg.batch_frames.max(1);
         let mut t0 = 0;
-        while t0 < demo.len {
+        while t0 < self.demo.len {
             if interrupted() {
                 return Err(cache_err(
                     dir,
                     "interrupted; finished demos are kept, rerun to resume",
                 ));
             }
-            let t1 = (t0 + step).min(demo.len);
-            let pixels: Vec<u8> = images.read_rows(t0, t1)?;
-            let per = frame_px[0] * frame_px[1] * 3;
-            let mut batch = Vec::with_capacity((t1 - t0) * meta.views);
-            for t in t0..t1 {
-                let frame = Image::new(
-                    frame_px[0],
-                    frame_px[1],
-                    3,
-                    pixels[(t - t0) * per..(t - t0 + 1) * per].to_vec(),
-                )?;
-                let views = frame_views(&cfg.augment, frame_px, demo.number, t, cfg.textures);
-                for v in &views {
-                    batch.push(render_view(
-                        &frame,
-                        v,
-                        cfg.augment.overlay_alpha,
-                        cfg.textures,
-                    )?);
-                }
-                all_views.push(views);
-            }
-            let tokens = backbone.embed(&batch)?;
-            let mut bytes = Vec::with_capacity(tokens.patches.len() * 2);
-            for v in &tokens.patches {
-                bytes.extend_from_slice(&f16::from_f32(*v).to_le_bytes());
-            }
-            out.write_all(&bytes)
-                .map_err(|e| VisionError::io(tmp_tokens.path(), e))?;
-            frames_done += t1 - t0;
-            progress(&Progress {
-                frames_done,
-                frames_total,
-                demo: demo.name.clone(),
-            });
+            let t1 = (t0 + step).min(self.demo.len);
+            let batch = self.render(t0, t1, &mut all_views)?;
+            let tokens = self.backbone.embed(&batch)?;
+            writer.append(&tokens.patches)?;
+            tracker.advance(t1 - t0, &self.demo.name);
             t0 = t1;
         }
-        out.flush()
-            .map_err(|e| VisionError::io(tmp_tokens.path(), e))?;
+        writer.commit(&views_path(dir, &self.demo.name), &all_views)
+    }
+
+    /// The backbone inputs of frames `t0..t1`, every view of a frame in turn; the views are
+    /// appended to `all_views`.
+    fn render(
+        &self,
+        t0: usize,
+        t1: usize,
+        all_views: &mut Vec<Vec<ViewSpec>>,
+    ) -> Result<Vec<Image<u8>>> {
+        let frame_px = self.meta.frame_px;
+        let cfg = self.cfg;
+        let pixels: Vec<u8> = self.images.read_rows(t0, t1)?;
+        let per = frame_px[0] * frame_px[1] * 3;
+        let mut batch = Vec::with_capacity((t1 - t0) * self.meta.views);
+        for t in t0..t1 {
+            let frame = Image::new(
+                frame_px[0],
+                frame_px[1],
+                3,
+                pixels[(t - t0) * per..(t - t0 + 1) * per].to_vec(),
+            )?;
+            let views = frame_views(&cfg.augment, frame_px, self.demo.number, t, cfg.textures);
+            for v in &views {
+                batch.push(render_view(
+                    &frame,
+                    v,
+                    cfg.augment.overlay_alpha,
+                    cfg.textures,
+                )?);
+            }
+            all_views.push(views);
+        }
+        Ok(batch)
+    }
+}
+
+/// A demo's token file, written as little-endian half floats under a temporary name.
+/// Dropped without `commit`, the temporary file is removed.
+struct TokenWriter {
+    // Declared before `tmp` so that it is dropped (and flushed) before the file is removed.
+    out: BufWriter<File>,
+    tmp: TempPath,
+}
+
+impl TokenWriter {
+    fn create(target: &Path) -> Result<Self> {
+        let tmp = TempPath::new(target)?;
+        let file = File::create(tmp.path()).map_err(|e| VisionError::io(tmp.path(), e))?;
+        Ok(Self {
+            out: BufWriter::with_capacity(1 << 20, file),
+            tmp,
+        })
+    }
+
+    fn append(&mut self, patches: &[f32]) -> Result<()> {
+        let mut bytes = Vec::with_capacity(patches.len() * 2);
+        for v in patches {
+            bytes.extend_from_slice(&f16::from_f32(*v).to_le_bytes());
+        }
+        self.out
+            .write_all(&bytes)
+            .map_err(|e| VisionError::io(self.tmp.path(), e))
+    }
+
+    /// Flush the tokens, write the views file (atomically), then rename the tokens into place:
+    /// a demo counts as cached only once both exist.
+    fn commit(self, views: &Path, all_views: &[Vec<ViewSpec>]) -> Result<()> {
+        // `out` is bound last so that, on an error, it is dropped before `tmp` removes the file.
+        let tmp = self.tmp;
+        let mut out = self.out;
+        out.flush().map_err(|e| VisionError::io(tmp.path(), e))?;
         drop(out);
         let views_json =
-            serde_json::to_vec(&all_views).map_err(|e| cache_err(&vp, e.to_string()))?;
-        seeker_data::atomic::write_bytes(&vp, &views_json)?;
-        tmp_tokens.commit()?;
-        report.demos_computed += 1;
-        report.frames_computed += demo.len;
+            serde_json::to_vec(all_views).map_err(|e| cache_err(views, e.to_string()))?;
+        seeker_data::atomic::write_bytes(views, &views_json)?;
+        tmp.commit()?;
+        Ok(())
     }
-    Ok(report)
 }
 
 fn write_meta(dir: &Path, meta: &CacheMeta) -> Result<()> {
