@@ -1,26 +1,34 @@
 //! Seeker's data layer: robomimic HDF5 datasets, training windows, normalizers and the
-//! image operations the paper uses (crops, resizes, ImageNet normalisation, Random Overlay).
+//! image operations the paper uses (crops, resizes, ImageNet normalisation, Random Overlay),
+//! the camera geometry and episode stages the datasets record, and the ROI file format.
 //!
 //! Data flows one way through the project (dataset → features → Seeker → ROI → policy →
 //! simulator); this crate is the first step and depends on no other Seeker crate.
 
 pub mod array;
 pub mod atomic;
+pub mod camera;
 pub mod error;
 mod h5;
 pub mod image;
 pub mod inspect;
 pub mod loader;
 pub mod normalize;
+pub mod reference;
 pub mod robomimic;
+pub mod roi_file;
+pub mod stage;
 pub mod window;
 pub mod writer;
 
 pub use array::{Dtype, Element, ReadPath, StoredArray};
+pub use camera::Camera;
 pub use error::{DataError, Result};
 pub use inspect::{inspect, Inspection};
 pub use loader::{Window, WindowReader};
 pub use normalize::{MinMaxNormalizer, Normalizers};
 pub use robomimic::{Dataset, DemoInfo, KeyKind};
+pub use roi_file::{Provenance, RoiDemo, RoiFile, RoiWriter};
+pub use stage::Stage;
 pub use window::{WindowConfig, WindowIndex, WindowSampler};
 pub use writer::{Compression, DatasetWriter, KeyTarget, KeyWriter, WriteOptions};

@@ -320,6 +320,14 @@ impl Dataset {
         )
     }
 
+    /// Whether demo `demo` has an array at `key` (a path inside the demo group).
+    pub fn has(&self, demo: usize, key: &str) -> bool {
+        self.inner.demos.get(demo).is_some_and(|info| {
+            let full = format!("data/{}/{key}", info.name);
+            self.inner.file.link_exists(&full) && self.inner.file.dataset(&full).is_ok()
+        })
+    }
+
     /// Keys (`obs/…`, `actions`, …) present in a demo, sorted, with their arrays.
     pub fn arrays(&self, demo: usize) -> Result<Vec<StoredArray>> {
         let info = self

@@ -487,6 +487,21 @@ impl KeyWriter {
         write_array(&path, &group, &group_key, key, shape, data, &self.opts)
     }
 
+    /// Removes `key` of demo `demo` if it exists (a key an earlier writer left that the new
+    /// content does not have); returns whether there was one.
+    pub fn remove(&mut self, demo: usize, key: &str) -> Result<bool> {
+        let path = self.temp.path().to_path_buf();
+        let info = self.demo_info(demo)?.clone();
+        let full = format!("data/{}/{key}", info.name);
+        if !self.file.link_exists(&full) {
+            return Ok(false);
+        }
+        self.file
+            .unlink(&full)
+            .map_err(|e| DataError::hdf5(&path, &full, e))?;
+        Ok(true)
+    }
+
     fn demo_info(&self, demo: usize) -> Result<&DemoInfo> {
         self.demos.get(demo).ok_or_else(|| {
             DataError::Invalid(format!(
