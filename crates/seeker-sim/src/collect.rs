@@ -28,13 +28,15 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use seeker_data::image::BoxPx;
+use seeker_data::stage::oracle_box;
+use seeker_data::writer::DemoWriter;
 use seeker_data::{Dataset, DatasetWriter, WriteOptions};
 
-use crate::camera::{union, Camera, NO_BOX};
+use crate::camera::{Camera, NO_BOX};
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
 use crate::expert::Expert;
-use crate::protocol::{EnvInfo, Observation};
+use crate::protocol::{CameraFrame, EnvInfo, ObjectState, Observation};
 use crate::rollout::{rollout, Episode};
 use crate::task::{Stage, Task};
 use crate::workers::{run_workers, Restarting};
@@ -156,6 +158,37 @@ pub fn collect(
     std::fs::create_dir_all(&parts)
         .map_err(|e| SimError::Invalid(format!("{}: {e}", parts.display())))?;
     let existing = seeds_in(&config.out)?;
+    check_manifests(config, &parts, &existing)?;
+    let have = seeds_in_parts(&parts, &existing)?;
+    let already = have.len();
+    let run = run_episodes(config, server, progress, &parts, have)?;
+    let new_seeds = merge_new_parts(config, &parts, &existing, &run)?;
+    let total = existing.len() + new_seeds.len();
+    let bytes = std::fs::metadata(&config.out).map(|m| m.len()).unwrap_or(0);
+    let seconds = start.elapsed().as_secs_f64();
+    let new = total.saturating_sub(already.min(total));
+    Ok(CollectReport {
+        task: config.task.name().into(),
+        demos: total,
+        attempts: run.attempts,
+        failures: run.failures,
+        retries: run.retries,
+        already_there: already,
+        seconds,
+        demos_per_hour: if seconds > 0.0 {
+            new as f64 * 3600.0 / seconds
+        } else {
+            0.0
+        },
+        bytes,
+        bytes_per_demo: bytes as f64 / total.max(1) as f64,
+        out: config.out.display().to_string(),
+    })
+}
+
+/// Refuses to resume an output or a parts folder collected with other settings; a new
+/// parts folder gets this run's manifest.
+fn check_manifests(config: &CollectConfig, parts: &Path, existing: &[u64]) -> Result<()> {
     if !existing.is_empty() {
         let ds = Dataset::open(&config.out)?;
         let found = ds
@@ -169,12 +202,17 @@ pub fn collect(
     if manifest_path.exists() {
         let text = std::fs::read_to_string(&manifest_path).map_err(SimError::Io)?;
         let found: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        check_manifest(config, &parts, &found)?;
+        check_manifest(config, parts, &found)?;
     } else {
         seeker_data::atomic::write_bytes(&manifest_path, manifest(config).to_string().as_bytes())?;
     }
-    let mut have: Vec<u64> = existing.clone();
-    for entry in std::fs::read_dir(&parts)
+    Ok(())
+}
+
+/// The seeds already collected: those of the existing output, then those of the part files.
+fn seeds_in_parts(parts: &Path, existing: &[u64]) -> Result<Vec<u64>> {
+    let mut have: Vec<u64> = existing.to_vec();
+    for entry in std::fs::read_dir(parts)
         .map_err(|e| SimError::Invalid(format!("{}: {e}", parts.display())))?
     {
         let name = entry
@@ -192,7 +230,27 @@ pub fn collect(
             }
         }
     }
-    let already = have.len();
+    Ok(have)
+}
+
+/// What the workers did.
+struct EpisodesRun {
+    /// Every seed collected, old and new.
+    have: Vec<u64>,
+    attempts: usize,
+    failures: usize,
+    retries: usize,
+    env_info: Option<EnvInfo>,
+}
+
+/// Runs the workers until `config.episodes` seeds are collected (each success a part file).
+fn run_episodes(
+    config: &CollectConfig,
+    server: &ServerConfig,
+    progress: &dyn Progress,
+    parts: &Path,
+    have: Vec<u64>,
+) -> Result<EpisodesRun> {
     let have = Mutex::new(have);
     let next_seed = AtomicU64::new(config.seed);
     let attempts = AtomicUsize::new(0);
@@ -241,7 +299,7 @@ pub fn collect(
                 continue;
             }
             attempts.fetch_add(1, Ordering::SeqCst);
-            let (written, tries) = sim.run(|c| collect_one(c, config, seed, &parts, &env_info))?;
+            let (written, tries) = sim.run(|c| collect_one(c, config, seed, parts, &env_info))?;
             retries.fetch_add(tries, Ordering::SeqCst);
             if written {
                 let n = {
@@ -260,24 +318,42 @@ pub fn collect(
         Ok(())
     };
     run_workers(config.workers, "collection", worker)?;
+    Ok(EpisodesRun {
+        have: have
+            .into_inner()
+            .map_err(|_| SimError::Invalid("lock poisoned".into()))?,
+        attempts: attempts.into_inner(),
+        failures: failures.into_inner(),
+        retries: retries.into_inner(),
+        env_info: env_info.into_inner().ok().flatten(),
+    })
+}
 
-    // Existing demos stay where they are (sidecars and added keys refer to them by name);
-    // the missing ones are appended from the parts, in seed order.
-    let have = have
-        .into_inner()
-        .map_err(|_| SimError::Invalid("lock poisoned".into()))?;
-    let mut new_seeds: Vec<u64> = have.into_iter().filter(|s| !existing.contains(s)).collect();
+/// Appends the missing episodes from the parts to OUT, in seed order, and tidies the parts
+/// folder; returns the seeds added. Existing demos stay where they are (sidecars and added
+/// keys refer to them by name).
+fn merge_new_parts(
+    config: &CollectConfig,
+    parts: &Path,
+    existing: &[u64],
+    run: &EpisodesRun,
+) -> Result<Vec<u64>> {
+    let mut new_seeds: Vec<u64> = run
+        .have
+        .iter()
+        .copied()
+        .filter(|s| !existing.contains(s))
+        .collect();
     new_seeds.sort_unstable();
     new_seeds.truncate(config.episodes.saturating_sub(existing.len()));
-    let env_info = env_info.into_inner().ok().flatten();
     if !new_seeds.is_empty() {
-        merge(config, &parts, &existing, &new_seeds, env_info.as_ref())?;
+        merge(config, parts, existing, &new_seeds, run.env_info.as_ref())?;
     }
     for seed in &new_seeds {
-        let _ = std::fs::remove_file(part_path(&parts, *seed));
+        let _ = std::fs::remove_file(part_path(parts, *seed));
     }
     // The folder goes once no unmerged episode is left in it.
-    let leftovers = std::fs::read_dir(&parts)
+    let leftovers = std::fs::read_dir(parts)
         .map(|d| {
             d.filter_map(|e| e.ok())
                 .filter(|e| e.file_name() != "manifest.json")
@@ -285,29 +361,9 @@ pub fn collect(
         })
         .unwrap_or(0);
     if leftovers == 0 {
-        let _ = std::fs::remove_dir_all(&parts);
+        let _ = std::fs::remove_dir_all(parts);
     }
-    let total = existing.len() + new_seeds.len();
-    let bytes = std::fs::metadata(&config.out).map(|m| m.len()).unwrap_or(0);
-    let seconds = start.elapsed().as_secs_f64();
-    let new = total.saturating_sub(already.min(total));
-    Ok(CollectReport {
-        task: config.task.name().into(),
-        demos: total,
-        attempts: attempts.into_inner(),
-        failures: failures.into_inner(),
-        retries: retries.into_inner(),
-        already_there: already,
-        seconds,
-        demos_per_hour: if seconds > 0.0 {
-            new as f64 * 3600.0 / seconds
-        } else {
-            0.0
-        },
-        bytes,
-        bytes_per_demo: bytes as f64 / total.max(1) as f64,
-        out: config.out.display().to_string(),
-    })
+    Ok(new_seeds)
 }
 
 /// Rolls out one seed without pictures; a success is re-rendered and written as a part.
@@ -385,21 +441,47 @@ fn write_part(
     frames: &[Observation],
     info: Option<&EnvInfo>,
 ) -> Result<()> {
-    let t = episode.steps.len();
     let first = frames
         .first()
         .ok_or_else(|| SimError::Invalid("empty episode".into()))?;
     let objects: Vec<String> = first.objects.keys().cloned().collect();
     let mut w = DatasetWriter::create(path, &env_args(config, info), WriteOptions::default())?;
     let mut d = w.demo()?;
-    let flat = |f: &dyn Fn(usize) -> Vec<f64>| -> Vec<f64> { (0..t).flat_map(f).collect() };
-    let actions = flat(&|i| episode.steps[i].action.to_vec());
-    d.write("actions", &[t, 7], &actions)?;
-    let state_dim = first.state.len();
+    write_robot(&mut d, episode, frames)?;
+    write_object_poses(&mut d, frames, &objects)?;
+    let stages = write_stages(&mut d, config.task, episode, &objects)?;
+    for cam in &config.cameras {
+        let track = CameraTrack::gather(cam, config.depth, frames, &objects, &stages)?;
+        track.write(&mut d, &objects)?;
+    }
+    d.int_attr("seed", episode.seed as i64)?;
+    d.string_attr("objects", &objects.join(","))?;
+    d.finish()?;
+    w.finish()?;
+    Ok(())
+}
+
+/// `[T, …]` values of every frame, flattened.
+fn per_frame(t: usize, f: impl Fn(usize) -> Vec<f64>) -> Vec<f64> {
+    (0..t).flat_map(f).collect()
+}
+
+/// `actions`, `states`, `rewards`, `dones` (a success at the last step) and the
+/// proprioception.
+fn write_robot(d: &mut DemoWriter<'_>, episode: &Episode, frames: &[Observation]) -> Result<()> {
+    let t = episode.steps.len();
+    let first = frames
+        .first()
+        .ok_or_else(|| SimError::Invalid("empty episode".into()))?;
+    d.write(
+        "actions",
+        &[t, 7],
+        &per_frame(t, |i| episode.steps[i].action.to_vec()),
+    )?;
     d.write(
         "states",
-        &[t, state_dim],
-        &flat(&|i| frames[i].state.clone()),
+        &[t, first.state.len()],
+        &per_frame(t, |i| frames[i].state.clone()),
     )?;
     let mut rewards = vec![0.0f64; t];
     let mut dones = vec![0i64; t];
@@ -412,67 +494,131 @@ fn write_part(
     d.write(
         "obs/robot0_eef_pos",
         &[t, 3],
-        &flat(&|i| frames[i].eef_pos.to_vec()),
+        &per_frame(t, |i| frames[i].eef_pos.to_vec()),
     )?;
     d.write(
         "obs/robot0_eef_quat",
         &[t, 4],
-        &flat(&|i| frames[i].eef_quat.to_vec()),
+        &per_frame(t, |i| frames[i].eef_quat.to_vec()),
     )?;
-    let gq = first.gripper_qpos.len();
     d.write(
         "obs/robot0_gripper_qpos",
-        &[t, gq],
-        &flat(&|i| frames[i].gripper_qpos.clone()),
+        &[t, first.gripper_qpos.len()],
+        &per_frame(t, |i| frames[i].gripper_qpos.clone()),
     )?;
-    for name in &objects {
-        let pos = flat(&|i| {
-            frames[i]
-                .objects
-                .get(name)
-                .map(|o| o.pos.to_vec())
-                .unwrap_or(vec![f64::NAN; 3])
-        });
-        let quat = flat(&|i| {
-            frames[i]
-                .objects
-                .get(name)
-                .map(|o| o.quat.to_vec())
-                .unwrap_or(vec![f64::NAN; 4])
-        });
-        d.write(&format!("obs/{name}_pos"), &[t, 3], &pos)?;
-        d.write(&format!("obs/{name}_quat"), &[t, 4], &quat)?;
+    Ok(())
+}
+
+/// `obs/<object>_pos` and `obs/<object>_quat` (NaN where a frame lacks the object).
+fn write_object_poses(
+    d: &mut DemoWriter<'_>,
+    frames: &[Observation],
+    objects: &[String],
+) -> Result<()> {
+    let t = frames.len();
+    for name in objects {
+        let pose = |f: fn(&ObjectState) -> Vec<f64>, n: usize| {
+            per_frame(t, |i| {
+                frames[i]
+                    .objects
+                    .get(name)
+                    .map(f)
+                    .unwrap_or(vec![f64::NAN; n])
+            })
+        };
+        d.write(
+            &format!("obs/{name}_pos"),
+            &[t, 3],
+            &pose(|o| o.pos.to_vec(), 3),
+        )?;
+        d.write(
+            &format!("obs/{name}_quat"),
+            &[t, 4],
+            &pose(|o| o.quat.to_vec(), 4),
+        )?;
     }
-    let stages: Vec<Stage> = episode
+    Ok(())
+}
+
+/// The stage of every frame and the objects the oracle looks at.
+struct Stages {
+    per_frame: Vec<Stage>,
+    /// Index into `objects` of the picked object, and of its target.
+    picked: Option<usize>,
+    target: Option<usize>,
+}
+
+/// `obs/stage`, `obs/stage_object` and `obs/stage_target` (the target only once carrying).
+fn write_stages(
+    d: &mut DemoWriter<'_>,
+    task: Task,
+    episode: &Episode,
+    objects: &[String],
+) -> Result<Stages> {
+    let t = episode.steps.len();
+    let per_frame: Vec<Stage> = episode
         .steps
         .iter()
         .map(|s| s.stage.unwrap_or(Stage::Reach))
         .collect();
-    let picked = objects
-        .iter()
-        .position(|o| o == config.task.picked())
-        .map_or(-1, |i| i as i64);
-    let target = config
-        .task
+    let picked = objects.iter().position(|o| o == task.picked());
+    let target = task
         .target()
-        .and_then(|tg| objects.iter().position(|o| o == tg))
-        .map_or(-1, |i| i as i64);
+        .and_then(|tg| objects.iter().position(|o| o == tg));
+    let code = |i: Option<usize>| i.map_or(-1, |i| i as i64);
     d.write(
         "obs/stage",
         &[t],
-        &stages.iter().map(|s| *s as i64).collect::<Vec<_>>(),
+        &per_frame.iter().map(|s| *s as i64).collect::<Vec<_>>(),
     )?;
-    d.write("obs/stage_object", &[t], &vec![picked; t])?;
+    d.write("obs/stage_object", &[t], &vec![code(picked); t])?;
     d.write(
         "obs/stage_target",
         &[t],
-        &stages
+        &per_frame
             .iter()
-            .map(|s| if s.looks_at_object_only() { -1 } else { target })
+            .map(|s| {
+                if s.looks_at_object_only() {
+                    -1
+                } else {
+                    code(target)
+                }
+            })
             .collect::<Vec<_>>(),
     )?;
+    Ok(Stages {
+        per_frame,
+        picked,
+        target,
+    })
+}
 
-    for cam in &config.cameras {
+/// One camera's keys over an episode, gathered frame by frame.
+struct CameraTrack<'a> {
+    cam: &'a str,
+    height: usize,
+    width: usize,
+    images: Vec<u8>,
+    /// Only when depth was asked for.
+    depth_mm: Option<Vec<u16>>,
+    intrinsics: Vec<f64>,
+    world_from_camera: Vec<f64>,
+    /// Per object: `[T·4]` boxes and `[T]` visibility.
+    boxes: Vec<Vec<f32>>,
+    visible: Vec<Vec<u8>>,
+    /// `[T·4]`, agentview only.
+    oracle: Option<Vec<f32>>,
+}
+
+impl<'a> CameraTrack<'a> {
+    fn gather(
+        cam: &'a str,
+        depth: bool,
+        frames: &[Observation],
+        objects: &[String],
+        stages: &Stages,
+    ) -> Result<Self> {
+        let t = frames.len();
         let frame_of = |i: usize| {
             frames[i]
                 .cameras
@@ -481,92 +627,111 @@ fn write_part(
         };
         let c0 = frame_of(0)?;
         let (h, wd) = (c0.height, c0.width);
-        let mut images = Vec::with_capacity(t * h * wd * 3);
-        let mut depth: Vec<u16> = Vec::new();
-        let mut intr = Vec::with_capacity(t * 9);
-        let mut extr = Vec::with_capacity(t * 16);
-        let mut boxes: Vec<Vec<f32>> = vec![Vec::with_capacity(t * 4); objects.len()];
-        let mut visible: Vec<Vec<u8>> = vec![Vec::with_capacity(t); objects.len()];
-        let mut oracle = Vec::with_capacity(t * 4);
-        for i in 0..t {
+        let mut track = CameraTrack {
+            cam,
+            height: h,
+            width: wd,
+            images: Vec::with_capacity(t * h * wd * 3),
+            depth_mm: depth.then(Vec::new),
+            intrinsics: Vec::with_capacity(t * 9),
+            world_from_camera: Vec::with_capacity(t * 16),
+            boxes: vec![Vec::with_capacity(t * 4); objects.len()],
+            visible: vec![Vec::with_capacity(t); objects.len()],
+            oracle: (cam == "agentview").then(|| Vec::with_capacity(t * 4)),
+        };
+        for (i, obs) in frames.iter().enumerate() {
             let f = frame_of(i)?;
-            if f.image.len() != h * wd * 3 {
-                return Err(SimError::Protocol(format!(
-                    "camera {cam} frame {i}: {} image bytes, expected {}",
-                    f.image.len(),
-                    h * wd * 3
-                )));
-            }
-            images.extend_from_slice(&f.image);
-            if config.depth {
-                let raw = f.depth_mm.as_ref().ok_or_else(|| {
-                    SimError::Protocol(format!("camera {cam} frame {i}: no depth"))
-                })?;
-                if raw.len() != h * wd * 2 {
-                    return Err(SimError::Protocol(format!(
-                        "camera {cam} frame {i}: depth has {} bytes",
-                        raw.len()
-                    )));
-                }
-                depth.extend(
-                    raw.chunks_exact(2)
-                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
+            track.add_pixels(i, f)?;
+            track.intrinsics.extend_from_slice(&f.intrinsics);
+            track
+                .world_from_camera
+                .extend_from_slice(&f.world_from_camera);
+            let camera = Camera::from(f);
+            let per_obj: Vec<BoxPx> = objects
+                .iter()
+                .enumerate()
+                .map(|(k, name)| {
+                    let (b, vis) = obs
+                        .objects
+                        .get(name)
+                        .map(|o| camera.box_of(&o.points))
+                        .unwrap_or((NO_BOX, false));
+                    track.boxes[k].extend_from_slice(&[b.x_min, b.y_min, b.x_max, b.y_max]);
+                    track.visible[k].push(vis as u8);
+                    b
+                })
+                .collect();
+            if let Some(oracle) = &mut track.oracle {
+                // An out-of-view target (an empty box) adds nothing; see `oracle_box`.
+                let o = oracle_box(
+                    stages.per_frame[i],
+                    stages.picked.and_then(|k| per_obj.get(k).copied()),
+                    stages.target.and_then(|k| per_obj.get(k).copied()),
+                    wd,
+                    h,
                 );
-            }
-            intr.extend_from_slice(&f.intrinsics);
-            extr.extend_from_slice(&f.world_from_camera);
-            let camera = Camera::of(f);
-            let mut per_obj: Vec<BoxPx> = Vec::with_capacity(objects.len());
-            for (k, name) in objects.iter().enumerate() {
-                let (b, vis) = frames[i]
-                    .objects
-                    .get(name)
-                    .map(|o| camera.box_of(&o.points))
-                    .unwrap_or((NO_BOX, false));
-                boxes[k].extend_from_slice(&[b.x_min, b.y_min, b.x_max, b.y_max]);
-                visible[k].push(vis as u8);
-                per_obj.push(b);
-            }
-            if cam == "agentview" {
-                let o = if picked < 0 {
-                    BoxPx {
-                        x_min: 0.0,
-                        y_min: 0.0,
-                        x_max: wd as f32,
-                        y_max: h as f32,
-                    }
-                } else {
-                    let held = per_obj[picked as usize];
-                    // An out-of-view target adds nothing (its empty box sits at a border).
-                    let target_seen = target >= 0 && visible[target as usize][i] == 1;
-                    if stages[i].looks_at_object_only() || !target_seen {
-                        held
-                    } else {
-                        union(&held, &per_obj[target as usize])
-                    }
-                };
                 oracle.extend_from_slice(&[o.x_min, o.y_min, o.x_max, o.y_max]);
             }
         }
-        d.write(&format!("obs/{cam}_image"), &[t, h, wd, 3], &images)?;
-        if config.depth {
-            d.write(&format!("obs/{cam}_depth"), &[t, h, wd, 1], &depth)?;
-        }
-        d.write(&format!("obs/{cam}_intrinsics"), &[t, 9], &intr)?;
-        d.write(&format!("obs/{cam}_world_from_camera"), &[t, 16], &extr)?;
-        for (k, name) in objects.iter().enumerate() {
-            d.write(&format!("obs/{cam}_bbox_{name}"), &[t, 4], &boxes[k])?;
-            d.write(&format!("obs/{cam}_bbox_{name}_visible"), &[t], &visible[k])?;
-        }
-        if cam == "agentview" {
-            d.write("obs/oracle_bbox_agentview", &[t, 4], &oracle)?;
-        }
+        Ok(track)
     }
-    d.int_attr("seed", episode.seed as i64)?;
-    d.string_attr("objects", &objects.join(","))?;
-    d.finish()?;
-    w.finish()?;
-    Ok(())
+
+    /// Frame `i`'s image (and depth), checked against the first frame's size.
+    fn add_pixels(&mut self, i: usize, f: &CameraFrame) -> Result<()> {
+        let (cam, h, wd) = (self.cam, self.height, self.width);
+        if f.image.len() != h * wd * 3 {
+            return Err(SimError::Protocol(format!(
+                "camera {cam} frame {i}: {} image bytes, expected {}",
+                f.image.len(),
+                h * wd * 3
+            )));
+        }
+        self.images.extend_from_slice(&f.image);
+        if let Some(depth) = &mut self.depth_mm {
+            let raw = f
+                .depth_mm
+                .as_ref()
+                .ok_or_else(|| SimError::Protocol(format!("camera {cam} frame {i}: no depth")))?;
+            if raw.len() != h * wd * 2 {
+                return Err(SimError::Protocol(format!(
+                    "camera {cam} frame {i}: depth has {} bytes",
+                    raw.len()
+                )));
+            }
+            depth.extend(
+                raw.chunks_exact(2)
+                    .map(|b| u16::from_le_bytes([b[0], b[1]])),
+            );
+        }
+        Ok(())
+    }
+
+    fn write(&self, d: &mut DemoWriter<'_>, objects: &[String]) -> Result<()> {
+        let (cam, h, wd) = (self.cam, self.height, self.width);
+        let t = self.intrinsics.len() / 9;
+        d.write(&format!("obs/{cam}_image"), &[t, h, wd, 3], &self.images)?;
+        if let Some(depth) = &self.depth_mm {
+            d.write(&format!("obs/{cam}_depth"), &[t, h, wd, 1], depth)?;
+        }
+        d.write(&format!("obs/{cam}_intrinsics"), &[t, 9], &self.intrinsics)?;
+        d.write(
+            &format!("obs/{cam}_world_from_camera"),
+            &[t, 16],
+            &self.world_from_camera,
+        )?;
+        for (k, name) in objects.iter().enumerate() {
+            d.write(&format!("obs/{cam}_bbox_{name}"), &[t, 4], &self.boxes[k])?;
+            d.write(
+                &format!("obs/{cam}_bbox_{name}_visible"),
+                &[t],
+                &self.visible[k],
+            )?;
+        }
+        if let Some(oracle) = &self.oracle {
+            d.write("obs/oracle_bbox_agentview", &[t, 4], oracle)?;
+        }
+        Ok(())
+    }
 }
 
 /// Writes OUT from the existing file's demos and the part files, for the given seeds.
@@ -615,4 +780,136 @@ fn merge(
     }
     w.finish()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use super::*;
+    use crate::rollout::StepRecord;
+
+    /// A square of side 0.1 m centred on (x, y) on the floor.
+    fn square(x: f64, y: f64) -> ObjectState {
+        ObjectState {
+            pos: [x, y, 0.0],
+            quat: [0.0, 0.0, 0.0, 1.0],
+            points: vec![[x - 0.05, y - 0.05, 0.0], [x + 0.05, y + 0.05, 0.0]],
+            sites: BTreeMap::new(),
+        }
+    }
+
+    /// Frame `i`: a 1 m high camera looking down (f = 100 px, 100×80), cubeA moving right,
+    /// cubeB fixed; with `depth`, 1 m everywhere.
+    fn frame(i: usize, depth: bool) -> Observation {
+        let mut objects = BTreeMap::new();
+        objects.insert("cubeA".to_string(), square(-0.2 + 0.1 * i as f64, 0.0));
+        objects.insert("cubeB".to_string(), square(0.2, 0.1));
+        let mut cameras = BTreeMap::new();
+        cameras.insert(
+            "agentview".to_string(),
+            CameraFrame {
+                height: 80,
+                width: 100,
+                image: vec![i as u8; 80 * 100 * 3],
+                depth_mm: depth.then(|| [1000u16.to_le_bytes(); 8000].concat()),
+                intrinsics: [100.0, 0.0, 50.0, 0.0, 100.0, 40.0, 0.0, 0.0, 1.0],
+                world_from_camera: [
+                    1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0,
+                    1.0,
+                ],
+            },
+        );
+        Observation {
+            eef_pos: [0.0, 0.0, 0.5 - 0.1 * i as f64],
+            eef_quat: [0.0, 0.0, 0.0, 1.0],
+            gripper_qpos: vec![0.04, -0.04],
+            state: vec![i as f64; 5],
+            success: i == 2,
+            objects,
+            cameras,
+            reward: None,
+        }
+    }
+
+    #[test]
+    fn a_part_holds_every_key_and_the_stage_aware_oracle() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("part.hdf5");
+        let mut config = CollectConfig::new(Task::Stack, 1, dir.path().join("out.hdf5"));
+        config.cameras = vec!["agentview".into()];
+        config.depth = true;
+        let frames: Vec<Observation> = (0..3).map(|i| frame(i, true)).collect();
+        let stages = [Stage::Reach, Stage::Carry, Stage::Release];
+        let episode = Episode {
+            task: Task::Stack,
+            seed: 7,
+            steps: (0..3)
+                .map(|i| StepRecord {
+                    obs: frames[i].clone(),
+                    action: [i as f64; 7],
+                    stage: Some(stages[i]),
+                    roi_box: None,
+                })
+                .collect(),
+            success: true,
+        };
+        write_part(&path, &config, &episode, &frames, None).unwrap();
+        let ds = Dataset::open(&path).unwrap();
+        let f = |key: &str| ds.array(0, key).unwrap().read_all_f32().unwrap();
+        assert_eq!(f("actions")[7..14], [1.0; 7]);
+        assert_eq!(f("rewards"), [0.0, 0.0, 1.0]);
+        assert_eq!(f("dones"), [0.0, 0.0, 1.0]);
+        assert_eq!(f("obs/robot0_eef_pos")[6..9], [0.0, 0.0, 0.3]);
+        assert_eq!(
+            f("obs/cubeA_pos")[3..6],
+            [-0.1, 0.0, 0.0].map(|x: f64| x as f32)
+        );
+        assert_eq!(f("obs/stage"), [0.0, 2.0, 4.0]);
+        assert_eq!(f("obs/stage_object"), [0.0; 3]);
+        assert_eq!(f("obs/stage_target"), [-1.0, 1.0, 1.0]);
+        assert_eq!(
+            ds.array(0, "obs/agentview_image").unwrap().shape(),
+            [3, 80, 100, 3]
+        );
+        assert_eq!(f("obs/agentview_depth"), vec![1000.0; 3 * 8000]);
+        assert_eq!(f("obs/agentview_intrinsics").len(), 27);
+        // cubeA at frame 0: x −0.25..−0.15 m → u 25..35; y −0.05..0.05 → v 35..45.
+        let a = f("obs/agentview_bbox_cubeA");
+        assert!(
+            a[..4]
+                .iter()
+                .zip([25.0, 35.0, 35.0, 45.0])
+                .all(|(x, y)| (x - y).abs() < 1e-4),
+            "{a:?}"
+        );
+        let b = f("obs/agentview_bbox_cubeB");
+        assert_eq!(f("obs/agentview_bbox_cubeB_visible"), [1.0; 3]);
+        let o = f("obs/oracle_bbox_agentview");
+        // Reaching: cubeA alone; carrying and releasing: cubeA ∪ cubeB.
+        assert_eq!(o[..4], a[..4]);
+        for i in 1..3 {
+            let (a, b) = (&a[i * 4..i * 4 + 4], &b[i * 4..i * 4 + 4]);
+            let u = [
+                a[0].min(b[0]),
+                a[1].min(b[1]),
+                a[2].max(b[2]),
+                a[3].max(b[3]),
+            ];
+            assert_eq!(o[i * 4..i * 4 + 4], u);
+        }
+        assert_eq!(
+            ds.demo_string_attr(0, "objects").as_deref(),
+            Some("cubeA,cubeB")
+        );
+        assert_eq!(ds.demo_int_attr(0, "seed"), Some(7));
+
+        // A frame without the camera is a protocol error naming it.
+        let mut broken = frames.clone();
+        broken[1].cameras.clear();
+        let err = write_part(&dir.path().join("b.hdf5"), &config, &episode, &broken, None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("frame 1 has no camera `agentview`"), "{err}");
+    }
 }

@@ -3,6 +3,10 @@
 
 use crate::error::{Result, SimError};
 
+/// The stages (and the oracle rule built on them) live in the data layer, beside the
+/// datasets that store them.
+pub use seeker_data::stage::Stage;
+
 /// A manipulation task (Panda arm, robosuite).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub enum Task {
@@ -78,47 +82,5 @@ impl Task {
             Task::PickPlaceCan => "pick the can and place it in its bin",
             Task::NutAssemblySquare => "put the square nut on the square peg",
         }
-    }
-}
-
-/// Where an episode is, from the expert's phase.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[repr(i64)]
-pub enum Stage {
-    /// Moving to the object to pick.
-    Reach = 0,
-    /// Closing on it.
-    Grasp = 1,
-    /// Holding it, moving it to the target (or lifting it).
-    Carry = 2,
-    /// Lowering it onto the target.
-    Place = 3,
-    /// Letting go and backing off.
-    Release = 4,
-}
-
-impl Stage {
-    pub fn name(self) -> &'static str {
-        match self {
-            Stage::Reach => "reach",
-            Stage::Grasp => "grasp",
-            Stage::Carry => "carry",
-            Stage::Place => "place",
-            Stage::Release => "release",
-        }
-    }
-
-    pub const ALL: [Stage; 5] = [
-        Stage::Reach,
-        Stage::Grasp,
-        Stage::Carry,
-        Stage::Place,
-        Stage::Release,
-    ];
-
-    /// Whether the oracle ROI is the picked object alone (reaching, grasping) rather than
-    /// the union of the held object and its target (carrying, placing, releasing).
-    pub fn looks_at_object_only(self) -> bool {
-        matches!(self, Stage::Reach | Stage::Grasp)
     }
 }
