@@ -7,33 +7,40 @@
 //! releasing: the object the stage acts on.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use seeker_data::camera::{image_size, read_cameras_sized};
 use seeker_data::image::BoxPx;
-use seeker_data::Dataset;
+use seeker_data::roi_file::{check_boxes, ImageSize, TokenGrid};
+use seeker_data::stage::{acted_on, read_boxes, read_object_boxes, DemoStages, Stage};
+use seeker_data::{Dataset, Provenance, RoiFile};
 use seeker_model::roi::{CellGeometry, ViewCrop};
 use seeker_model::roi_metrics::{self, FrameRoi, RoiScorer, RoiScores};
-use seeker_sim::camera::Camera;
-use seeker_sim::Stage;
 use serde::Serialize;
 
 #[derive(Args, Debug)]
 pub struct EvalRoiArgs {
-    /// The dataset with the oracle boxes (`obs/oracle_bbox_<camera>`, per-object boxes, stages).
+    /// The dataset with the oracle boxes (`obs/oracle_bbox_<camera>`, per-object boxes, stages,
+    /// `obs/robot0_eef_pos` and the camera's calibration).
     #[arg(long)]
     pub dataset: PathBuf,
-    /// ROIs from `seeker extract` (a sidecar, or the dataset itself when extracted in place).
+    /// An ROI file: from `seeker extract`, `seeker roi oracle` or `seeker roi fixed` (a
+    /// sidecar, or the dataset itself when extracted in place). Box-only files are scored on
+    /// hit rate, IoU and area; the peak rate and the grid ceiling need a fused map and a
+    /// token grid.
     #[arg(long)]
     pub rois: PathBuf,
-    /// A second ROI file: report the mean box IoU between the two (how the paper compares
-    /// training objectives).
+    /// A second ROI file (any source): report the mean box IoU between the two (how the paper
+    /// compares training objectives).
     #[arg(long)]
     pub compare: Option<PathBuf>,
-    #[arg(long, default_value = "agentview")]
-    pub camera: String,
+    /// The camera of the oracle boxes [default: the camera the ROI file records; agentview for
+    /// version-1 files, which record none].
+    #[arg(long)]
+    pub camera: Option<String>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -42,14 +49,14 @@ pub struct EvalRoiArgs {
 /// Everything about one frame that the figures need.
 struct Frame {
     group: String,
-    stage: String,
+    stage: Stage,
     roi: BoxPx,
-    fused: Vec<f32>,
-    view: ViewCrop,
+    /// The fused map and the crop its tokens saw, when the file has them.
+    fused: Option<(Vec<f32>, ViewCrop)>,
     oracle: BoxPx,
     target: BoxPx,
     eef_px: Option<[f32; 2]>,
-    ceiling: f32,
+    ceiling: Option<f32>,
 }
 
 /// One row of the report: a task (or all) and a stage (or all).
@@ -57,214 +64,173 @@ struct Frame {
 pub struct Row {
     pub task: String,
     pub stage: String,
+    /// The boxes of `--rois` (named `seeker` since the first reports; the source is the
+    /// report's `source`).
     pub seeker: RoiScores,
     pub whole_frame: RoiScores,
-    /// A fixed centred box of the median Seeker area.
+    /// A fixed centred box of the median area of `--rois`.
     pub centred_box: RoiScores,
     /// A box of the oracle's median size centred on the projected end-effector.
     pub eef_box_oracle_size: RoiScores,
-    /// A box of Seeker's median size centred on the projected end-effector.
+    /// A box of the median size of `--rois` centred on the projected end-effector.
     pub eef_box_seeker_size: RoiScores,
-    /// Mean best IoU a box of whole token cells can reach.
-    pub grid_ceiling: f64,
+    /// Mean best IoU a box of whole token cells can reach (ROI files with a token grid and
+    /// views only).
+    pub grid_ceiling: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
 pub struct Report {
     pub dataset: String,
     pub rois: String,
+    /// What made `--rois`: seeker, oracle, fixed or heatmap.
+    pub source: String,
+    pub camera: String,
     pub frames: usize,
     pub rows: Vec<Row>,
     /// Mean IoU between the boxes of `--rois` and `--compare`, frame by frame.
     pub compare_iou: Option<f64>,
 }
 
-fn read_f32(ds: &Dataset, demo: usize, key: &str) -> Result<Vec<f32>> {
-    Ok(ds.array(demo, key)?.read_all_f32()?)
+/// The model's cell geometry from the plain numbers an ROI file stores.
+pub fn cell_geometry(g: &TokenGrid) -> CellGeometry {
+    CellGeometry {
+        grid: (g.grid[0], g.grid[1]),
+        stride_px: g.stride_px,
+        offset_px: g.offset_px,
+        input_px: g.input_px,
+    }
 }
 
-fn boxes(v: &[f32]) -> Vec<BoxPx> {
-    v.chunks_exact(4)
-        .map(|b| BoxPx::new(b[0], b[1], b[2], b[3]))
-        .collect()
+/// The camera to score on: `--camera`, which must match the file's, or the file's.
+pub fn camera_of(asked: Option<&str>, rois: &RoiFile) -> Result<String> {
+    match (asked, rois.provenance().camera.as_deref()) {
+        (Some(a), Some(f)) if a != f => bail!(
+            "{}: holds ROIs of camera {f}, --camera asks for {a}",
+            rois.path().display()
+        ),
+        (Some(a), _) => Ok(a.to_string()),
+        (None, Some(f)) => Ok(f.to_string()),
+        (None, None) => Ok("agentview".into()),
+    }
 }
 
-/// The token-cell geometry `seeker extract` records in each demo's `seeker_roi` attribute.
-pub fn geometry_of(attr: &str, path: &Path) -> Result<CellGeometry> {
-    let v: serde_json::Value = serde_json::from_str(attr)
-        .with_context(|| format!("{}: attribute seeker_roi is not JSON", path.display()))?;
-    let grid = v["grid"]
-        .as_array()
-        .and_then(|g| Some((g.first()?.as_u64()? as usize, g.get(1)?.as_u64()? as usize)))
-        .with_context(|| format!("{}: seeker_roi has no grid", path.display()))?;
-    let num = |k: &str| v[k].as_f64().map(|x| x as f32);
-    Ok(CellGeometry {
-        grid,
-        stride_px: num("stride_px").unwrap_or(16.0),
-        offset_px: num("offset_px").unwrap_or(0.0),
-        input_px: num("input_px").unwrap_or(224.0),
-    })
+/// The ROI demo matching dataset demo `i` (same name, same length), and the image size the
+/// boxes must fit: the file's own, which must be the dataset's, or the dataset's for
+/// version-1 files.
+pub fn matching_demo(ds: &Dataset, i: usize, rois: &RoiFile, camera: &str) -> Result<usize> {
+    let d = &ds.demos()[i];
+    let j = rois.demo_index(&d.name).with_context(|| {
+        format!(
+            "{}: has no {} of the dataset",
+            rois.path().display(),
+            d.name
+        )
+    })?;
+    if rois.demos()[j].len != d.len {
+        bail!(
+            "{}: {} has {} frames, the dataset {} (ROIs of another dataset?)",
+            rois.path().display(),
+            d.name,
+            rois.demos()[j].len,
+            d.len
+        );
+    }
+    let (h, w) = image_size(ds, i, camera)?;
+    let size = ImageSize {
+        width: w,
+        height: h,
+    };
+    match rois.provenance().image_size {
+        Some(s) if s != size => bail!(
+            "{}: boxes are in {}×{} images, the dataset's {camera} images are {w}×{h}",
+            rois.path().display(),
+            s.width,
+            s.height
+        ),
+        Some(_) => {}
+        None => check_boxes(&rois.boxes(j)?, Some(size)).map_err(|m| {
+            anyhow::anyhow!("{}: data/{}/roi/box: {m}", rois.path().display(), d.name)
+        })?,
+    }
+    Ok(j)
 }
 
-/// Opens an ROI file: a sidecar, or a dataset with `roi/*` keys.
-pub fn open_rois(path: &Path) -> Result<Dataset> {
-    Dataset::open(path)
-        .or_else(|_| Dataset::open_sidecar(path))
-        .with_context(|| format!("opening ROI file {}", path.display()))
-}
-
-fn load_frames(
-    args: &EvalRoiArgs,
-    ds: &Dataset,
-    rois: &Dataset,
-) -> Result<(Vec<Frame>, CellGeometry)> {
-    let cam = &args.camera;
+fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
     let group = ds.env_name().unwrap_or("dataset").to_string();
+    let geometry = rois.provenance().grid.as_ref().map(cell_geometry);
     let mut frames = Vec::new();
-    let mut geometry = None;
     for (i, d) in ds.demos().iter().enumerate() {
-        let j = rois
-            .demos()
-            .iter()
-            .position(|r| r.name == d.name)
-            .with_context(|| {
-                format!(
-                    "{}: has no {} of the dataset",
-                    rois.path().display(),
-                    d.name
-                )
-            })?;
-        if rois.demos()[j].len != d.len {
+        let j = matching_demo(ds, i, rois, cam)?;
+        let r = rois.demo(j)?;
+        let (h, w) = image_size(ds, i, cam)?;
+        let oracle = read_boxes(ds, i, &format!("obs/oracle_bbox_{cam}"))?;
+        let stages = DemoStages::read(ds, i)?;
+        let object_boxes = read_object_boxes(ds, i, cam, &stages)?;
+        let eef = ds.array(i, "obs/robot0_eef_pos")?;
+        if eef.shape() != [d.len, 3] {
             bail!(
-                "{}: {} has {} frames, the dataset {} (ROIs of another dataset?)",
-                rois.path().display(),
+                "{}: data/{}/obs/robot0_eef_pos: expected [{}, 3], found {:?}",
+                ds.path().display(),
                 d.name,
-                rois.demos()[j].len,
-                d.len
+                d.len,
+                eef.shape()
             );
         }
-        let attr = rois.demo_string_attr(j, "seeker_roi").with_context(|| {
-            format!(
-                "{}: {} has no seeker_roi attribute (not made by seeker extract)",
-                rois.path().display(),
-                d.name
-            )
-        })?;
-        let g = geometry_of(&attr, rois.path())?;
-        let geometry = *geometry.get_or_insert(g);
-        let np = geometry.grid.0 * geometry.grid.1;
-        let roi = boxes(&read_f32(rois, j, "roi/box")?);
-        let fused = read_f32(rois, j, "roi/fused")?;
-        let view = read_f32(rois, j, "roi/view")?;
-        let oracle = boxes(&read_f32(ds, i, &format!("obs/oracle_bbox_{cam}"))?);
-        let stage = ds.array(i, "obs/stage")?.read_all_f32()?;
-        let picked = ds.array(i, "obs/stage_object")?.read_all_f32()?;
-        let target = ds.array(i, "obs/stage_target")?.read_all_f32()?;
-        let objects: Vec<String> = ds
-            .demo_string_attr(i, "objects")
-            .with_context(|| {
-                format!(
-                    "{}: {} has no `objects` attribute",
-                    ds.path().display(),
-                    d.name
-                )
-            })?
-            .split(',')
-            .map(str::to_string)
-            .collect();
-        let mut object_boxes = Vec::with_capacity(objects.len());
-        for o in &objects {
-            object_boxes.push(boxes(&read_f32(ds, i, &format!("obs/{cam}_bbox_{o}"))?));
-        }
-        let eef = read_f32(ds, i, "obs/robot0_eef_pos")?;
-        let k = read_f32(ds, i, &format!("obs/{cam}_intrinsics"))?;
-        let wfc = read_f32(ds, i, &format!("obs/{cam}_world_from_camera"))?;
-        let (h, w) = frame_size(ds, i, cam)?;
-        let n = d.len;
-        if roi.len() != n || fused.len() != n * np || view.len() != n * 3 || oracle.len() != n {
-            bail!(
-                "{}: {} has ROI keys of the wrong length",
-                rois.path().display(),
-                d.name
-            );
-        }
-        for t in 0..n {
-            let st = stage.get(t).copied().unwrap_or(0.0) as i64;
-            let obj = if st <= 1 {
-                picked[t]
-            } else if target[t] >= 0.0 {
-                target[t]
-            } else {
-                picked[t]
-            };
-            let tgt = usize::try_from(obj as i64)
-                .ok()
-                .and_then(|o| object_boxes.get(o))
-                .and_then(|b| b.get(t).copied())
+        let eef = eef.read_all_f32()?;
+        let cameras = read_cameras_sized(ds, i, cam, w, h)?;
+        for t in 0..d.len {
+            let stage = stages.stages[t];
+            let tgt = acted_on(stage, stages.picked[t], stages.target[t])
+                .and_then(|o| object_boxes.get(o)?.get(t).copied())
                 .unwrap_or(oracle[t]);
-            let camera = Camera {
-                k: std::array::from_fn(|q| k[t * 9 + q] as f64),
-                world_from_camera: std::array::from_fn(|q| wfc[t * 16 + q] as f64),
-                width: w,
-                height: h,
-            };
             let p = [
                 eef[3 * t] as f64,
                 eef[3 * t + 1] as f64,
                 eef[3 * t + 2] as f64,
             ];
-            let vc = ViewCrop {
-                top: view[3 * t],
-                left: view[3 * t + 1],
-                side: view[3 * t + 2],
-            };
+            let view = r.view.as_ref().map(|v| ViewCrop {
+                top: v[t][0],
+                left: v[t][1],
+                side: v[t][2],
+            });
             frames.push(Frame {
                 group: group.clone(),
-                stage: Stage::ALL
-                    .get(st.clamp(0, 4) as usize)
-                    .map(|s| s.name().to_string())
-                    .unwrap_or_default(),
-                roi: roi[t],
-                fused: fused[t * np..(t + 1) * np].to_vec(),
-                view: vc,
+                stage,
+                roi: r.boxes[t],
+                fused: match (&r.fused, view) {
+                    (Some(f), Some(v)) => Some((f.frame(t).to_vec(), v)),
+                    _ => None,
+                },
                 oracle: oracle[t],
                 target: tgt,
-                eef_px: camera.project(p).map(|uv| [uv[0] as f32, uv[1] as f32]),
-                ceiling: roi_metrics::grid_ceiling(&oracle[t], &geometry, &vc),
+                eef_px: cameras[t].project(p).map(|uv| [uv[0] as f32, uv[1] as f32]),
+                ceiling: match (&geometry, view) {
+                    (Some(g), Some(v)) => Some(roi_metrics::grid_ceiling(&oracle[t], g, &v)),
+                    _ => None,
+                },
             });
         }
     }
-    let geometry = geometry.context("no demos")?;
-    Ok((frames, geometry))
-}
-
-fn frame_size(ds: &Dataset, demo: usize, cam: &str) -> Result<(usize, usize)> {
-    let key = format!("obs/{cam}_image");
-    let a = ds.array(demo, &key)?;
-    match a.shape() {
-        [_, h, w, _] => Ok((*h, *w)),
-        s => bail!(
-            "{}: {key} has shape {s:?}, expected [T, H, W, 3]",
-            ds.path().display()
-        ),
+    if frames.is_empty() {
+        bail!("{}: holds no frames", ds.path().display());
     }
+    Ok(frames)
 }
 
-fn score_rows(frames: &[Frame], geometry: &CellGeometry, fw: f32, fh: f32) -> Vec<Row> {
+fn score_rows(frames: &[Frame], geometry: Option<&CellGeometry>, fw: f32, fh: f32) -> Vec<Row> {
     let mut areas: Vec<f32> = frames.iter().map(|f| f.roi.area() / (fw * fh)).collect();
     let median_area = roi_metrics::median(&mut areas);
-    let mut ow: Vec<f32> = frames.iter().map(|f| f.oracle.width()).collect();
-    let mut oh: Vec<f32> = frames.iter().map(|f| f.oracle.height()).collect();
-    let (ow, oh) = (roi_metrics::median(&mut ow), roi_metrics::median(&mut oh));
-    let mut sw: Vec<f32> = frames.iter().map(|f| f.roi.width()).collect();
-    let mut sh: Vec<f32> = frames.iter().map(|f| f.roi.height()).collect();
-    let (sw, sh) = (roi_metrics::median(&mut sw), roi_metrics::median(&mut sh));
+    let oracle: Vec<BoxPx> = frames.iter().map(|f| f.oracle).collect();
+    let (ow, oh) = roi_metrics::median_size(&oracle);
+    let boxes: Vec<BoxPx> = frames.iter().map(|f| f.roi).collect();
+    let (sw, sh) = roi_metrics::median_size(&boxes);
     let centred = roi_metrics::centred_box(median_area, fw, fh);
     let mut keys: Vec<(String, String)> = vec![("all".into(), "all".into())];
     let mut seen = BTreeMap::new();
     for f in frames {
         seen.insert((f.group.clone(), "all".to_string()), ());
-        seen.insert((f.group.clone(), f.stage.clone()), ());
+        seen.insert((f.group.clone(), f.stage.name().to_string()), ());
     }
     let order = |s: &str| {
         Stage::ALL
@@ -278,13 +244,14 @@ fn score_rows(frames: &[Frame], geometry: &CellGeometry, fw: f32, fh: f32) -> Ve
     keys.into_iter()
         .map(|(task, stage)| {
             let mut s = [(); 5].map(|_| RoiScorer::default());
-            let mut ceiling = 0.0f64;
-            let mut n = 0usize;
+            let (mut ceiling, mut with_grid) = (0.0f64, 0usize);
             for f in frames.iter().filter(|f| {
-                (task == "all" || f.group == task) && (stage == "all" || f.stage == stage)
+                (task == "all" || f.group == task) && (stage == "all" || f.stage.name() == stage)
             }) {
-                n += 1;
-                ceiling += f.ceiling as f64;
+                if let Some(c) = f.ceiling {
+                    ceiling += c as f64;
+                    with_grid += 1;
+                }
                 let at = |w: f32, h: f32| match f.eef_px {
                     Some([x, y]) => roi_metrics::box_at(x, y, w, h, fw, fh),
                     None => roi_metrics::whole_frame(fw, fh),
@@ -300,7 +267,10 @@ fn score_rows(frames: &[Frame], geometry: &CellGeometry, fw: f32, fh: f32) -> Ve
                     s[k].add(
                         &FrameRoi {
                             roi: b,
-                            fused: learned.then_some((&f.fused[..], geometry, &f.view)),
+                            fused: match (learned, &f.fused, geometry) {
+                                (true, Some((map, view)), Some(g)) => Some((&map[..], g, view)),
+                                _ => None,
+                            },
                             oracle: f.oracle,
                             target: f.target,
                         },
@@ -318,22 +288,21 @@ fn score_rows(frames: &[Frame], geometry: &CellGeometry, fw: f32, fh: f32) -> Ve
                 centred_box: c,
                 eef_box_oracle_size: d,
                 eef_box_seeker_size: e,
-                grid_ceiling: ceiling / n.max(1) as f64,
+                grid_ceiling: (with_grid > 0).then(|| ceiling / with_grid as f64),
             }
         })
         .collect()
 }
 
-fn compare_iou(a: &Dataset, b: &Dataset) -> Result<f64> {
+/// Mean box IoU between two ROI files over the demos of `a`.
+fn compare_iou(a: &RoiFile, b: &RoiFile) -> Result<f64> {
     let (mut sum, mut n) = (0.0f64, 0usize);
     for (i, d) in a.demos().iter().enumerate() {
         let j = b
-            .demos()
-            .iter()
-            .position(|x| x.name == d.name)
+            .demo_index(&d.name)
             .with_context(|| format!("{}: has no {}", b.path().display(), d.name))?;
-        let x = boxes(&read_f32(a, i, "roi/box")?);
-        let y = boxes(&read_f32(b, j, "roi/box")?);
+        let x = a.boxes(i)?;
+        let y = b.boxes(j)?;
         if x.len() != y.len() {
             bail!(
                 "{}: {} has {} frames, the other file {}",
@@ -353,21 +322,29 @@ fn compare_iou(a: &Dataset, b: &Dataset) -> Result<f64> {
 
 pub fn evaluate(args: &EvalRoiArgs) -> Result<Report> {
     let ds = Dataset::open(&args.dataset)?;
-    let rois = open_rois(&args.rois)?;
-    let (frames, geometry) = load_frames(args, &ds, &rois)?;
-    let (h, w) = frame_size(&ds, 0, &args.camera)?;
-    let rows = score_rows(&frames, &geometry, w as f32, h as f32);
+    let rois = RoiFile::open(&args.rois)?;
+    let cam = camera_of(args.camera.as_deref(), &rois)?;
+    let frames = load_frames(&ds, &rois, &cam)?;
+    let (h, w) = image_size(&ds, 0, &cam)?;
+    let geometry = rois.provenance().grid.as_ref().map(cell_geometry);
+    let rows = score_rows(&frames, geometry.as_ref(), w as f32, h as f32);
     let compare_iou = match &args.compare {
-        Some(p) => Some(compare_iou(&rois, &open_rois(p)?)?),
+        Some(p) => Some(compare_iou(&rois, &RoiFile::open(p)?)?),
         None => None,
     };
     Ok(Report {
         dataset: args.dataset.display().to_string(),
         rois: args.rois.display().to_string(),
+        source: source_name(rois.provenance()),
+        camera: cam,
         frames: frames.len(),
         rows,
         compare_iou,
     })
+}
+
+fn source_name(p: &Provenance) -> String {
+    p.source.kind().to_string()
 }
 
 fn pct(x: f64) -> String {
@@ -376,8 +353,8 @@ fn pct(x: f64) -> String {
 
 pub fn print_table(r: &Report) {
     println!(
-        "ROIs {} vs oracle boxes of {} ({} frames)",
-        r.rois, r.dataset, r.frames
+        "ROIs {} ({}) vs {} oracle boxes of {} ({} frames)",
+        r.rois, r.source, r.camera, r.dataset, r.frames
     );
     println!(
         "{:<22} {:<8} {:>6} | {:>5} {:>5} {:>5} {:>5} | {:>5} {:>5} | {:>5} {:>5} | {:>5} {:>5} | {:>5}",
@@ -386,7 +363,7 @@ pub fn print_table(r: &Report) {
     for row in &r.rows {
         let s = &row.seeker;
         println!(
-            "{:<22} {:<8} {:>6} | {} {:>5.3} {} {} | {:>5.3} {} | {:>5.3} {} | {:>5.3} {} | {:>5.3}",
+            "{:<22} {:<8} {:>6} | {} {:>5.3} {} {} | {:>5.3} {} | {:>5.3} {} | {:>5.3} {} | {}",
             row.task,
             row.stage,
             s.frames,
@@ -401,9 +378,11 @@ pub fn print_table(r: &Report) {
             row.eef_box_seeker_size.mean_iou,
             pct(row.eef_box_seeker_size.hit_rate),
             row.grid_ceiling
+                .map(|c| format!("{c:5.3}"))
+                .unwrap_or_else(|| "    -".into())
         );
     }
-    println!("c: centred box of the median Seeker area; e: end-effector box of the oracle's median size; s: end-effector box of Seeker's median size; ceil: best IoU of whole-cell boxes. Whole frame: in --json.");
+    println!("c: centred box of the ROIs' median area; e: end-effector box of the oracle's median size; s: end-effector box of the ROIs' median size; ceil: best IoU of whole-cell boxes; -: needs a fused map or a token grid, which the file has not. Whole frame: in --json.");
     if let Some(c) = r.compare_iou {
         println!("box IoU with the compared ROI file: {c:.3}");
     }

@@ -1,6 +1,7 @@
 //! `seeker extract --checkpoint RUN --dataset F.hdf5 [--features DIR | --weights W] [--out R.hdf5]`:
 //! the ROI of every frame, written next to the data (new `roi/*` keys per demo) or to a
-//! sidecar file with the same demo structure.
+//! sidecar file with the same demo structure, as an ROI file (`seeker_data::roi_file`) of
+//! source `seeker`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -10,7 +11,8 @@ use anyhow::{bail, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_data::image::{Image, TextureBank};
-use seeker_data::{Dataset, KeyTarget, KeyWriter, WriteOptions};
+use seeker_data::roi_file::{ImageSize, Rows, Source as RoiSource, TokenGrid};
+use seeker_data::{Dataset, KeyTarget, Provenance, RoiDemo, RoiWriter};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::SeekerError;
 use seeker_model::extract::{DemoRois, Extractor};
@@ -32,10 +34,10 @@ pub struct ExtractArgs {
     /// Without --features: the backbone weights, to embed the frames here (centre crop).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Sidecar file to write; default: add the keys to the dataset itself.
+    /// Sidecar file to write [default: add the keys to the dataset itself].
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Task string (default: the checkpoint's task for the dataset's env_name).
+    /// Task string [default: the checkpoint's task for the dataset's env_name].
     #[arg(long)]
     pub task: Option<String>,
     /// Replace `roi/*` keys that already exist.
@@ -82,7 +84,30 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
         Some(p) => KeyTarget::Sidecar(p.clone()),
         None => KeyTarget::InPlace,
     };
-    let mut writer = KeyWriter::new(&ds, target, args.overwrite, WriteOptions::default())?;
+    let (h, w) = seeker_data::camera::image_size(&ds, 0, &t.camera)?;
+    let g = &extractor.geometry;
+    let provenance = Provenance::new(
+        RoiSource::Seeker {
+            checkpoint: ckpt.dir.display().to_string(),
+            step: ckpt.meta.step as u64,
+            backbone: t.backbone.clone(),
+            task: entry.task.clone(),
+            top_p: ckpt.config.roi.top_p,
+            drop_heads: ckpt.config.roi.drop_heads,
+        },
+        &t.camera,
+        ImageSize {
+            width: w,
+            height: h,
+        },
+        Some(TokenGrid {
+            grid: [g.grid.0, g.grid.1],
+            stride_px: g.stride_px,
+            offset_px: g.offset_px,
+            input_px: g.input_px,
+        }),
+    );
+    let mut writer = RoiWriter::new(&ds, target, args.overwrite, provenance)?;
     let total: usize = ds.total_frames();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -92,19 +117,6 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     bar.set_message("extract");
     let start = Instant::now();
     let no_textures = TextureBank::procedural(1, 8, 0)?;
-    let attr = serde_json::json!({
-        "checkpoint": ckpt.dir.display().to_string(),
-        "step": ckpt.meta.step,
-        "backbone": t.backbone,
-        "grid": extractor.geometry.grid,
-        "stride_px": extractor.geometry.stride_px,
-        "offset_px": extractor.geometry.offset_px,
-        "input_px": extractor.geometry.input_px,
-        "top_p": ckpt.config.roi.top_p,
-        "drop_heads": ckpt.config.roi.drop_heads,
-        "task": entry.task,
-    })
-    .to_string();
     for (i, demo) in ds.demos().iter().enumerate() {
         seeker_data::atomic::check_interrupt()?;
         let state = proprioception(&ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
@@ -150,8 +162,7 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
                 )?
             }
         };
-        write_demo(&mut writer, i, &rois)?;
-        writer.string_attr(i, "seeker_roi", &attr)?;
+        writer.write(i, &roi_demo(&rois))?;
         bar.inc(demo.len as u64);
     }
     bar.finish_and_clear();
@@ -175,15 +186,17 @@ fn crop(v: &ViewSpec) -> ViewCrop {
     }
 }
 
-fn write_demo(w: &mut KeyWriter, demo: usize, r: &DemoRois) -> Result<()> {
-    let (t, np, h, d) = (r.frames, r.patches, r.heads, r.dim);
-    w.write(demo, "roi/mask", &[t, np], &r.mask)?;
-    w.write(demo, "roi/box", &[t, 4], &r.box_px)?;
-    w.write(demo, "roi/view", &[t, 3], &r.view)?;
-    w.write(demo, "roi/fused", &[t, np], &r.fused)?;
-    w.write(demo, "roi/head_maps", &[t, h, np], &r.head_maps)?;
-    w.write(demo, "roi/head_weights", &[t, h], &r.head_weights)?;
-    w.write(demo, "roi/context", &[t, d], &r.context)?;
-    w.write(demo, "roi/keyframe", &[t], &r.keyframe)?;
-    Ok(())
+/// The extractor's arrays as the ROI file's per-demo record.
+fn roi_demo(r: &DemoRois) -> RoiDemo {
+    let (np, h, d) = (r.patches, r.heads, r.dim);
+    RoiDemo {
+        boxes: (0..r.frames).map(|t| r.box_at(t)).collect(),
+        view: Some(r.view.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect()),
+        mask: Some(Rows::new(vec![np], r.mask.clone())),
+        fused: Some(Rows::new(vec![np], r.fused.clone())),
+        head_maps: Some(Rows::new(vec![h, np], r.head_maps.clone())),
+        head_weights: Some(Rows::new(vec![h], r.head_weights.clone())),
+        context: Some(Rows::new(vec![d], r.context.clone())),
+        keyframe: Some(r.keyframe.clone()),
+    }
 }

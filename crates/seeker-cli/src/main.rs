@@ -8,6 +8,7 @@ mod eval_roi;
 mod extract;
 mod features;
 mod inspect;
+mod roi;
 mod sim;
 mod train;
 mod viz;
@@ -38,6 +39,10 @@ enum Command {
     Extract(extract::ExtractArgs),
     /// ROI quality against the simulator's oracle boxes, beside no-learning reference boxes.
     EvalRoi(eval_roi::EvalRoiArgs),
+    /// ROI files that need no learning: the oracle's boxes, or a fixed box (whole image,
+    /// centred, on the end-effector).
+    #[command(subcommand)]
+    Roi(roi::RoiCommand),
     /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
     Viz(viz::VizArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
@@ -81,6 +86,7 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(args),
         Command::Extract(args) => extract::run(args),
         Command::EvalRoi(args) => eval_roi::run(args),
+        Command::Roi(cmd) => roi::run(cmd),
         Command::Viz(args) => viz::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),

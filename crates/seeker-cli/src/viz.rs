@@ -16,26 +16,33 @@ use clap::Args;
 use image::codecs::gif::{GifEncoder, Repeat};
 use image::{Delay, Frame, RgbaImage};
 use seeker_data::image::{BoxPx, Image};
-use seeker_data::Dataset;
+use seeker_data::roi_file::{Rows, Source};
+use seeker_data::stage::{read_boxes, DemoStages, Stage};
+use seeker_data::{Dataset, RoiFile};
 use seeker_model::keyframes;
 use seeker_model::roi::{CellGeometry, ViewCrop};
-use seeker_sim::Stage;
 
-use crate::eval_roi::{geometry_of, open_rois};
+use crate::eval_roi::{camera_of, cell_geometry, matching_demo};
 
 #[derive(Args, Debug)]
 pub struct VizArgs {
+    /// The dataset whose frames (and oracle boxes, and stages, when it has them) to draw.
     #[arg(long)]
     pub dataset: PathBuf,
+    /// An ROI file of any source (`seeker extract`, `seeker roi`); what it lacks (maps, heads,
+    /// keyframe scores) is left out of the pictures.
     #[arg(long)]
     pub rois: PathBuf,
     /// Demo index (position in the file, 0-based) or name (`demo_3`).
     #[arg(long, default_value = "0")]
     pub demo: String,
+    /// Folder for the pictures and the page (created).
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value = "agentview")]
-    pub camera: String,
+    /// The camera whose frames to draw [default: the camera the ROI file records; agentview
+    /// for version-1 files].
+    #[arg(long)]
+    pub camera: Option<String>,
     /// Frames in the strip.
     #[arg(long, default_value_t = 8)]
     pub frames: usize,
@@ -47,26 +54,39 @@ pub struct VizArgs {
     pub title: String,
 }
 
+/// The token maps of a demo, when its ROI file has them.
+struct Maps {
+    geometry: CellGeometry,
+    views: Vec<ViewCrop>,
+    fused: Rows<f32>,
+    mask: Option<Rows<u8>>,
+}
+
+/// Per-head maps and weights, when the file has both.
+struct Heads {
+    count: usize,
+    maps: Rows<f32>,
+    weights: Rows<f32>,
+    drop_heads: usize,
+}
+
 struct DemoView {
     name: String,
+    /// What made the ROIs (the provenance's source kind).
+    source: &'static str,
     frames: Vec<Image<u8>>,
     boxes: Vec<BoxPx>,
     oracle: Option<Vec<BoxPx>>,
-    mask: Vec<u8>,
-    fused: Vec<f32>,
-    head_maps: Vec<f32>,
-    head_weights: Vec<f32>,
-    keyframe: Vec<f32>,
-    views: Vec<ViewCrop>,
+    maps: Option<Maps>,
+    heads: Option<Heads>,
+    keyframe: Option<Vec<f32>>,
     stages: Option<Vec<i64>>,
-    heads: usize,
-    geometry: CellGeometry,
-    drop_heads: usize,
 }
 
 fn load(args: &VizArgs) -> Result<DemoView> {
     let ds = Dataset::open(&args.dataset)?;
-    let rois = open_rois(&args.rois)?;
+    let rois = RoiFile::open(&args.rois)?;
+    let camera = camera_of(args.camera.as_deref(), &rois)?;
     let i = match args.demo.parse::<usize>() {
         Ok(i) if i < ds.demos().len() => i,
         Ok(i) => bail!(
@@ -82,20 +102,9 @@ fn load(args: &VizArgs) -> Result<DemoView> {
     };
     let name = ds.demos()[i].name.clone();
     let n = ds.demos()[i].len;
-    let j = rois
-        .demos()
-        .iter()
-        .position(|d| d.name == name)
-        .with_context(|| format!("{}: no {name}", args.rois.display()))?;
-    let attr = rois.demo_string_attr(j, "seeker_roi").with_context(|| {
-        format!(
-            "{}: {name} has no seeker_roi attribute",
-            args.rois.display()
-        )
-    })?;
-    let geometry = geometry_of(&attr, &args.rois)?;
-    let meta: serde_json::Value = serde_json::from_str(&attr)?;
-    let key = format!("obs/{}_image", args.camera);
+    let j = matching_demo(&ds, i, &rois, &camera)?;
+    let r = rois.demo(j)?;
+    let key = format!("obs/{camera}_image");
     let images = ds.array(i, &key)?;
     let [_, h, w, 3] = images.shape()[..] else {
         bail!(
@@ -109,44 +118,48 @@ fn load(args: &VizArgs) -> Result<DemoView> {
         .chunks_exact(h * w * 3)
         .map(|c| Image::new(h, w, 3, c.to_vec()))
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let f32s = |d: &Dataset, k: usize, key: &str| -> Result<Vec<f32>> {
-        Ok(d.array(k, key)?.read_all_f32()?)
+    let p = rois.provenance();
+    let maps = match (p.grid.as_ref(), &r.view, r.fused) {
+        (Some(g), Some(views), Some(fused)) => Some(Maps {
+            geometry: cell_geometry(g),
+            views: views
+                .iter()
+                .map(|v| ViewCrop {
+                    top: v[0],
+                    left: v[1],
+                    side: v[2],
+                })
+                .collect(),
+            fused,
+            mask: r.mask,
+        }),
+        _ => None,
     };
-    let boxes = |v: Vec<f32>| -> Vec<BoxPx> {
-        v.chunks_exact(4)
-            .map(|b| BoxPx::new(b[0], b[1], b[2], b[3]))
-            .collect()
+    let drop_heads = match &p.source {
+        Source::Seeker { drop_heads, .. } => *drop_heads,
+        _ => 0,
     };
-    let head_weights = f32s(&rois, j, "roi/head_weights")?;
-    let heads = head_weights.len() / n.max(1);
-    let view = f32s(&rois, j, "roi/view")?;
-    let mask: Vec<u8> = rois.array(j, "roi/mask")?.read_rows(0, n)?;
+    let heads = match (r.head_maps, r.head_weights, &maps) {
+        (Some(hm), Some(hw), Some(_)) => Some(Heads {
+            count: hw.row.first().copied().unwrap_or(0),
+            maps: hm,
+            weights: hw,
+            drop_heads,
+        }),
+        _ => None,
+    };
     Ok(DemoView {
         name,
+        source: p.source.kind(),
         frames,
-        boxes: boxes(f32s(&rois, j, "roi/box")?),
-        oracle: f32s(&ds, i, &format!("obs/oracle_bbox_{}", args.camera))
+        boxes: r.boxes,
+        oracle: read_boxes(&ds, i, &format!("obs/oracle_bbox_{camera}")).ok(),
+        maps,
+        heads: heads.filter(|h| h.count > 0),
+        keyframe: r.keyframe,
+        stages: DemoStages::read(&ds, i)
             .ok()
-            .map(boxes),
-        mask,
-        fused: f32s(&rois, j, "roi/fused")?,
-        head_maps: f32s(&rois, j, "roi/head_maps")?,
-        head_weights,
-        keyframe: f32s(&rois, j, "roi/keyframe")?,
-        views: view
-            .chunks_exact(3)
-            .map(|v| ViewCrop {
-                top: v[0],
-                left: v[1],
-                side: v[2],
-            })
-            .collect(),
-        stages: f32s(&ds, i, "obs/stage")
-            .ok()
-            .map(|v| v.iter().map(|x| *x as i64).collect()),
-        heads,
-        geometry,
-        drop_heads: meta["drop_heads"].as_u64().unwrap_or(2) as usize,
+            .map(|s| s.stages.iter().map(|x| *x as i64).collect()),
     })
 }
 
@@ -197,57 +210,71 @@ fn draw_box(img: &mut Image<u8>, b: &BoxPx, rgb: [u8; 3], thick: i64) {
     }
 }
 
-/// Frame t with heat overlay, dimmed outside the mask, ROI box (yellow) and oracle (cyan).
+/// Frame t with heat overlay and dimmed outside the mask (when the file has maps), ROI box
+/// (yellow) and oracle (cyan).
 fn overlay(d: &DemoView, t: usize) -> Image<u8> {
-    let np = d.geometry.grid.0 * d.geometry.grid.1;
-    let fused = &d.fused[t * np..(t + 1) * np];
-    let mask = &d.mask[t * np..(t + 1) * np];
-    let peak = fused.iter().cloned().fold(f32::MIN_POSITIVE, f32::max);
     let mut img = d.frames[t].clone();
-    let (w, h) = (img.width(), img.height());
-    for y in 0..h {
-        for x in 0..w {
-            let i = (y * w + x) * 3;
-            let (v, dim) = match cell_at(&d.geometry, &d.views[t], x as f32 + 0.5, y as f32 + 0.5) {
-                Some(c) => (fused[c] / peak, if mask[c] > 0 { 1.0 } else { 0.45 }),
-                None => (0.0, 0.45),
-            };
-            let a = 0.6 * v.powi(2);
-            let hc = heat(v);
-            for (ch, h) in hc.iter().enumerate() {
-                let v = img.data()[i + ch] as f32 * dim;
-                img.data_mut()[i + ch] = (v * (1.0 - a) + h * a).round().clamp(0.0, 255.0) as u8;
+    if let Some(m) = &d.maps {
+        let fused = m.fused.frame(t);
+        let mask = m.mask.as_ref().map(|k| k.frame(t));
+        let peak = fused.iter().cloned().fold(f32::MIN_POSITIVE, f32::max);
+        let (w, h) = (img.width(), img.height());
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y * w + x) * 3;
+                let cell = cell_at(&m.geometry, &m.views[t], x as f32 + 0.5, y as f32 + 0.5);
+                let (v, dim) = match cell {
+                    Some(c) => (
+                        fused.get(c).copied().unwrap_or(0.0) / peak,
+                        match mask {
+                            Some(k) if k.get(c).copied().unwrap_or(0) == 0 => 0.45,
+                            _ => 1.0,
+                        },
+                    ),
+                    None => (0.0, 0.45),
+                };
+                let a = 0.6 * v.powi(2);
+                let hc = heat(v);
+                for (ch, h) in hc.iter().enumerate() {
+                    let v = img.data()[i + ch] as f32 * dim;
+                    img.data_mut()[i + ch] =
+                        (v * (1.0 - a) + h * a).round().clamp(0.0, 255.0) as u8;
+                }
             }
         }
     }
-    if let Some(o) = &d.oracle {
-        draw_box(&mut img, &o[t], [0, 230, 255], 1);
+    if let Some(o) = d.oracle.as_ref().and_then(|o| o.get(t)) {
+        draw_box(&mut img, o, [0, 230, 255], 1);
     }
     draw_box(&mut img, &d.boxes[t], [255, 230, 0], 2);
     img
 }
 
 /// Head `k`'s map at frame t as a `side × side` tile (nearest cell), white frame if kept.
-fn head_tile(d: &DemoView, t: usize, k: usize, side: usize) -> Image<u8> {
-    let (gh, gw) = d.geometry.grid;
+fn head_tile(d: &DemoView, hd: &Heads, t: usize, k: usize, side: usize) -> Image<u8> {
+    let Some(m) = &d.maps else {
+        return d.frames[t].clone();
+    };
+    let (gh, gw) = m.geometry.grid;
     let np = gh * gw;
-    let map = &d.head_maps[(t * d.heads + k) * np..(t * d.heads + k + 1) * np];
+    let all = hd.maps.frame(t);
+    let map = all.get(k * np..(k + 1) * np).unwrap_or(&[]);
     let peak = map.iter().cloned().fold(f32::MIN_POSITIVE, f32::max);
     let mut img = Image::filled(side, side, 3, 0u8).unwrap_or_else(|_| d.frames[t].clone());
     for y in 0..side {
         for x in 0..side {
             let c = (y * gh / side) * gw + x * gw / side;
-            let hc = heat(map[c] / peak);
+            let hc = heat(map.get(c).copied().unwrap_or(0.0) / peak);
             let i = (y * side + x) * 3;
             for (ch, h) in hc.iter().enumerate() {
                 img.data_mut()[i + ch] = *h as u8;
             }
         }
     }
-    let w = &d.head_weights[t * d.heads..(t + 1) * d.heads];
-    let mut order: Vec<usize> = (0..d.heads).collect();
+    let w = hd.weights.frame(t);
+    let mut order: Vec<usize> = (0..w.len()).collect();
     order.sort_by(|&a, &b| w[a].total_cmp(&w[b]).then(b.cmp(&a)));
-    if !order[..d.drop_heads.min(d.heads)].contains(&k) {
+    if !order[..hd.drop_heads.min(order.len())].contains(&k) {
         draw_box(
             &mut img,
             &BoxPx::new(0.0, 0.0, side as f32, side as f32),
@@ -288,14 +315,16 @@ fn write_strip(d: &DemoView, ts: &[usize], path: &Path) -> Result<()> {
     let (h, w) = (d.frames[0].height(), d.frames[0].width());
     let per_row = 3usize;
     let tile = w / per_row;
-    let rows = d.heads.div_ceil(per_row);
+    let heads = d.heads.as_ref().map_or(0, |hd| hd.count);
+    let rows = heads.div_ceil(per_row);
     let col_h = h + rows * tile + 4;
     let mut out = Image::filled(col_h, ts.len() * (w + 4), 3, 24u8)?;
     for (k, &t) in ts.iter().enumerate() {
         let x0 = k * (w + 4);
         blit(&mut out, &overlay(d, t), x0, 0);
-        for head in 0..d.heads {
-            let tl = head_tile(d, t, head, tile);
+        for head in 0..heads {
+            let Some(hd) = &d.heads else { break };
+            let tl = head_tile(d, hd, t, head, tile);
             blit(
                 &mut out,
                 &tl,
@@ -373,9 +402,14 @@ fn chart(d: &DemoView) -> String {
             }
         }
     }
-    for k in 0..d.heads {
+    let heads = d.heads.as_ref().map_or(0, |hd| hd.count);
+    for k in 0..heads {
+        let Some(hd) = &d.heads else { break };
         let pts: Vec<String> = (0..d.frames.len())
-            .map(|t| format!("{:.1},{:.1}", x(t), y(d.head_weights[t * d.heads + k])))
+            .map(|t| {
+                let v = hd.weights.frame(t).get(k).copied().unwrap_or(0.0);
+                format!("{:.1},{:.1}", x(t), y(v))
+            })
             .collect();
         let _ = write!(
             s,
@@ -391,18 +425,20 @@ fn chart(d: &DemoView) -> String {
             COLOURS[k % 8]
         );
     }
-    let kmax = d.keyframe.iter().cloned().fold(1e-9, f32::max);
-    let pts: Vec<String> = d
-        .keyframe
+    let keyframe = d.keyframe.as_deref().unwrap_or(&[]);
+    let kmax = keyframe.iter().cloned().fold(1e-9, f32::max);
+    let pts: Vec<String> = keyframe
         .iter()
         .enumerate()
         .map(|(t, v)| format!("{:.1},{:.1}", x(t), y(v / kmax)))
         .collect();
-    let _ = write!(
-        s,
-        r##"<polyline fill="none" stroke="#000" stroke-dasharray="4 3" stroke-width="1.2" points="{}"/>"##,
-        pts.join(" ")
-    );
+    if !pts.is_empty() {
+        let _ = write!(
+            s,
+            r##"<polyline fill="none" stroke="#000" stroke-dasharray="4 3" stroke-width="1.2" points="{}"/>"##,
+            pts.join(" ")
+        );
+    }
     let _ = write!(
         s,
         r##"<line x1="{pad}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="#000"/><line x1="{pad}" y1="{pad}" x2="{pad}" y2="{:.1}" stroke="#000"/>"##,
@@ -460,17 +496,16 @@ fn eval_table(path: &Path) -> Result<String> {
 
 pub fn run(args: VizArgs) -> Result<ExitCode> {
     let d = load(&args)?;
-    if d.frames.is_empty() || d.heads == 0 {
-        bail!(
-            "{}: demo {} has no frames or no heads",
-            args.rois.display(),
-            d.name
-        );
+    if d.frames.is_empty() {
+        bail!("{}: demo {} has no frames", args.rois.display(), d.name);
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let ts = strip_frames(&d, args.frames);
-    let peaks = keyframes::peaks(&d.keyframe, 0.0, (d.frames.len() / 8).max(3));
+    let peaks = match &d.keyframe {
+        Some(k) => keyframes::peaks(k, 0.0, (d.frames.len() / 8).max(3)),
+        None => Vec::new(),
+    };
     let mut key: Vec<usize> = peaks.into_iter().take(args.frames).collect();
     key.sort();
     write_strip(&d, &ts, &args.out.join("strip.png"))?;
@@ -478,8 +513,14 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
         write_strip(&d, &key, &args.out.join("keyframes.png"))?;
     }
     write_gif(&d, &args.out.join("rois.gif"))?;
-    let svg = chart(&d);
-    seeker_data::atomic::write_bytes(&args.out.join("heads.svg"), svg.as_bytes())?;
+    // The chart needs head weights or keyframe scores; the stages alone say nothing new.
+    let svg = if d.heads.is_some() || d.keyframe.is_some() {
+        let svg = chart(&d);
+        seeker_data::atomic::write_bytes(&args.out.join("heads.svg"), svg.as_bytes())?;
+        format!("{svg}")
+    } else {
+        String::new()
+    };
     let table = match &args.eval_json {
         Some(p) => eval_table(p)?,
         None => String::new(),
@@ -488,11 +529,11 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
         r#"<!doctype html><html><head><meta charset="utf-8"><title>{title}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}}img{{max-width:100%}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 6px;text-align:right}}</style></head><body>
 <h1>{title}</h1>
-<p>{dataset}, {demo} ({n} frames); ROIs from {rois}. Yellow: Seeker's top-p ROI box; cyan: the stage-aware oracle box; heat: the fused attention map; dimmed: patches outside the top-p mask. Under each frame: the per-head maps (white frame: the heads kept at extraction).</p>
+<p>{dataset}, {demo} ({n} frames); ROIs ({source}) from {rois}. Yellow: the ROI box; cyan: the stage-aware oracle box{maps}</p>
 {table}
 <h2>Frames {frames:?}</h2><img src="strip.png">
 {keys}
-<h2>Head weights and keyframe score</h2>{svg}
+{svg}
 <h2>The whole demo</h2><img src="rois.gif">
 </body></html>"#,
         title = args.title,
@@ -500,6 +541,12 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
         demo = d.name,
         n = d.frames.len(),
         rois = args.rois.display(),
+        source = d.source,
+        maps = if d.maps.is_some() {
+            "; heat: the fused attention map; dimmed: patches outside the top-p mask. Under each frame: the per-head maps (white frame: the heads kept at extraction)."
+        } else {
+            "."
+        },
         frames = ts,
         keys = if key.is_empty() {
             String::new()

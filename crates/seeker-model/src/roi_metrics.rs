@@ -4,9 +4,10 @@
 //! - **hit**: the current target object's box centre lies inside the ROI box;
 //! - **IoU** with the stage-aware oracle box;
 //! - **area**: the ROI box as a fraction of the frame;
-//! - **peak**: the single strongest patch of the fused map lies inside the oracle box;
+//! - **peak**: the single strongest patch of the fused map lies inside the oracle box (only
+//!   for ROIs with a fused map; a box-only ROI file, from the oracle or a fixed rule, has none);
 //! - **grid ceiling**: the best IoU any box made of whole token cells can reach against the
-//!   oracle box, the bound that patch-level ROIs cannot pass.
+//!   oracle box, the bound that patch-level ROIs cannot pass (only for ROIs with a token grid).
 //!
 //! Reference boxes that need no learning give every figure a comparison: the whole frame,
 //! a fixed centred box of a given area, and a fixed-size box centred on a given point (the
@@ -106,47 +107,9 @@ pub fn grid_ceiling(oracle: &BoxPx, geometry: &CellGeometry, view: &ViewCrop) ->
     best
 }
 
-/// The whole frame.
-pub fn whole_frame(frame_w: f32, frame_h: f32) -> BoxPx {
-    BoxPx::new(0.0, 0.0, frame_w, frame_h)
-}
-
-/// A centred square box covering `area_fraction` of the frame.
-pub fn centred_box(area_fraction: f32, frame_w: f32, frame_h: f32) -> BoxPx {
-    let side = (area_fraction.clamp(0.0, 1.0) * frame_w * frame_h).sqrt();
-    let (hw, hh) = (
-        (side / 2.0).min(frame_w / 2.0),
-        (side / 2.0).min(frame_h / 2.0),
-    );
-    BoxPx::new(
-        frame_w / 2.0 - hw,
-        frame_h / 2.0 - hh,
-        frame_w / 2.0 + hw,
-        frame_h / 2.0 + hh,
-    )
-}
-
-/// A `width × height` box centred on (`x`, `y`), shifted (not shrunk) to stay inside the frame.
-pub fn box_at(x: f32, y: f32, width: f32, height: f32, frame_w: f32, frame_h: f32) -> BoxPx {
-    let (width, height) = (width.min(frame_w), height.min(frame_h));
-    let x0 = (x - width / 2.0).clamp(0.0, frame_w - width);
-    let y0 = (y - height / 2.0).clamp(0.0, frame_h - height);
-    BoxPx::new(x0, y0, x0 + width, y0 + height)
-}
-
-/// The median of `values` (the mean of the two middle ones for an even count); 0 if empty.
-pub fn median(values: &mut [f32]) -> f32 {
-    if values.is_empty() {
-        return 0.0;
-    }
-    values.sort_by(f32::total_cmp);
-    let n = values.len();
-    if n % 2 == 1 {
-        values[n / 2]
-    } else {
-        (values[n / 2 - 1] + values[n / 2]) / 2.0
-    }
-}
+// The reference boxes live in the data layer, where `seeker roi fixed` writes them as ROI
+// files; eval-roi scores the same boxes.
+pub use seeker_data::reference::{box_at, centred, centred_box, median, median_size, whole_frame};
 
 #[cfg(test)]
 mod tests {

@@ -1,0 +1,213 @@
+//! `seeker roi oracle | fixed`: ROI files that need no learning, in the format `seeker
+//! extract` writes (`seeker_data::roi_file`), so `eval-roi`, `viz` and `--compare` treat them
+//! like any other.
+//!
+//! - `oracle`: the simulator's stage-aware oracle boxes (`obs/oracle_bbox_<camera>`), the
+//!   upper bound a learned ROI is judged against.
+//! - `fixed --rule whole | centre | eef`: the whole image; a box centred in the image; a box
+//!   centred on the end-effector projected through the per-frame calibration. Without
+//!   `--side` the box has the oracle's median width and median height over the dataset, the
+//!   same box `eval-roi` reports as "end-effector box of the oracle's median size": a fixed
+//!   box that could be tuned on the oracle without learning anything, so the learned ROI
+//!   has to beat a box of the right size, not a guess.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand, ValueEnum};
+use seeker_data::camera::{image_size, read_cameras_sized};
+use seeker_data::image::BoxPx;
+use seeker_data::reference::{self, FixedRule};
+use seeker_data::roi_file::{ImageSize, Source};
+use seeker_data::stage::read_boxes;
+use seeker_data::{Dataset, KeyTarget, Provenance, RoiDemo, RoiWriter};
+
+#[derive(Subcommand, Debug)]
+pub enum RoiCommand {
+    /// The simulator's oracle boxes (`obs/oracle_bbox_<camera>`) as an ROI file.
+    Oracle(OracleArgs),
+    /// A box that needs no learning: the whole image, a centred box, or a box on the
+    /// projected end-effector.
+    Fixed(FixedArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct OracleArgs {
+    /// The dataset (made by `seeker sim collect`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The ROI file to write (a sidecar with the dataset's demo groups; replaced atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The camera whose oracle boxes to copy.
+    #[arg(long, default_value = "agentview")]
+    pub camera: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Rule {
+    /// A box centred on the projected `obs/robot0_eef_pos` (the whole image when it is behind
+    /// the camera).
+    Eef,
+    /// A box centred in the image.
+    Centre,
+    /// The whole image.
+    Whole,
+}
+
+impl From<Rule> for FixedRule {
+    fn from(r: Rule) -> FixedRule {
+        match r {
+            Rule::Eef => FixedRule::Eef,
+            Rule::Centre => FixedRule::Centre,
+            Rule::Whole => FixedRule::Whole,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct FixedArgs {
+    #[arg(long, value_enum)]
+    pub rule: Rule,
+    /// The dataset (images for the size, `obs/robot0_eef_pos` and the camera's calibration
+    /// for `eef`, `obs/oracle_bbox_<camera>` for the default size).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The ROI file to write (a sidecar with the dataset's demo groups; replaced atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value = "agentview")]
+    pub camera: String,
+    /// Side of a square box in stored-image pixels [default: the oracle's median width and
+    /// median height over the dataset, the box eval-roi reports as the end-effector box of
+    /// the oracle's median size]. Not used by `whole`.
+    #[arg(long)]
+    pub side: Option<f32>,
+}
+
+pub fn run(cmd: RoiCommand) -> Result<ExitCode> {
+    let out = match cmd {
+        RoiCommand::Oracle(a) => oracle(&a)?,
+        RoiCommand::Fixed(a) => fixed(&a)?,
+    };
+    eprintln!("roi: -> {}", out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn open(dataset: &Path) -> Result<Dataset> {
+    let ds = Dataset::open(dataset)?;
+    if ds.demos().is_empty() {
+        bail!("{}: holds no demos", dataset.display());
+    }
+    Ok(ds)
+}
+
+/// The stored image size of `camera`, the same in every demo.
+fn frame_size(ds: &Dataset, camera: &str) -> Result<ImageSize> {
+    let (h, w) = image_size(ds, 0, camera)?;
+    for i in 1..ds.demos().len() {
+        if image_size(ds, i, camera)? != (h, w) {
+            bail!(
+                "{}: {} has {camera} images of another size than {}'s ({w}×{h})",
+                ds.path().display(),
+                ds.demos()[i].name,
+                ds.demos()[0].name
+            );
+        }
+    }
+    Ok(ImageSize {
+        width: w,
+        height: h,
+    })
+}
+
+fn oracle(a: &OracleArgs) -> Result<PathBuf> {
+    let ds = open(&a.dataset)?;
+    let size = frame_size(&ds, &a.camera)?;
+    let key = format!("obs/oracle_bbox_{}", a.camera);
+    let provenance = Provenance::new(Source::Oracle { key: key.clone() }, &a.camera, size, None);
+    let mut w = RoiWriter::new(&ds, KeyTarget::Sidecar(a.out.clone()), false, provenance)?;
+    for i in 0..ds.demos().len() {
+        seeker_data::atomic::check_interrupt()?;
+        w.write(i, &RoiDemo::boxes(read_boxes(&ds, i, &key)?))
+            .with_context(|| format!("copying {} of {}", key, a.dataset.display()))?;
+    }
+    Ok(w.commit()?)
+}
+
+/// The oracle's median width and height over every frame of the dataset.
+fn oracle_median_size(ds: &Dataset, camera: &str) -> Result<(f32, f32)> {
+    let key = format!("obs/oracle_bbox_{camera}");
+    let mut all: Vec<BoxPx> = Vec::new();
+    for i in 0..ds.demos().len() {
+        all.extend(read_boxes(ds, i, &key).with_context(|| {
+            "the default box size is the oracle's median; give --side PX for a dataset without oracle boxes"
+        })?);
+    }
+    Ok(reference::median_size(&all))
+}
+
+fn fixed(a: &FixedArgs) -> Result<PathBuf> {
+    let ds = open(&a.dataset)?;
+    let size = frame_size(&ds, &a.camera)?;
+    let (fw, fh) = (size.width as f32, size.height as f32);
+    let rule = FixedRule::from(a.rule);
+    let (bw, bh) = match (rule, a.side) {
+        (FixedRule::Whole, _) => (fw, fh),
+        (_, Some(side)) if side.is_finite() && side > 0.0 => (side, side),
+        (_, Some(side)) => bail!("--side {side}: expected a positive number of pixels"),
+        (_, None) => oracle_median_size(&ds, &a.camera)?,
+    };
+    let provenance = Provenance::new(
+        Source::Fixed {
+            rule,
+            width_px: bw.min(fw),
+            height_px: bh.min(fh),
+        },
+        &a.camera,
+        size,
+        None,
+    );
+    let mut w = RoiWriter::new(&ds, KeyTarget::Sidecar(a.out.clone()), false, provenance)?;
+    for (i, d) in ds.demos().iter().enumerate() {
+        seeker_data::atomic::check_interrupt()?;
+        let boxes = match rule {
+            FixedRule::Whole => vec![reference::whole_frame(fw, fh); d.len],
+            FixedRule::Centre => vec![reference::centred(bw, bh, fw, fh); d.len],
+            FixedRule::Eef => eef_boxes(&ds, i, &a.camera, size, bw, bh)?,
+        };
+        w.write(i, &RoiDemo::boxes(boxes))?;
+    }
+    Ok(w.commit()?)
+}
+
+/// A `bw × bh` box on the projected end-effector at every frame of demo `i`.
+fn eef_boxes(
+    ds: &Dataset,
+    i: usize,
+    camera: &str,
+    size: ImageSize,
+    bw: f32,
+    bh: f32,
+) -> Result<Vec<BoxPx>> {
+    let d = &ds.demos()[i];
+    let cameras = read_cameras_sized(ds, i, camera, size.width, size.height)?;
+    let key = "obs/robot0_eef_pos";
+    let eef = ds.array(i, key)?;
+    if eef.shape() != [d.len, 3] {
+        bail!(
+            "{}: data/{}/{key}: expected [{}, 3] (world metres per frame), found {:?}",
+            ds.path().display(),
+            d.name,
+            d.len,
+            eef.shape()
+        );
+    }
+    let eef = eef.read_all_f32()?;
+    Ok(cameras
+        .iter()
+        .zip(eef.chunks_exact(3))
+        .map(|(c, p)| reference::eef_box(c, [p[0] as f64, p[1] as f64, p[2] as f64], bw, bh))
+        .collect())
+}
