@@ -68,6 +68,8 @@ impl From<Rule> for FixedRule {
 
 #[derive(Args, Debug)]
 pub struct FixedArgs {
+    /// Which box: `eef` (on the projected end-effector), `centre` (centred in the image) or
+    /// `whole` (the whole image).
     #[arg(long, value_enum)]
     pub rule: Rule,
     /// The dataset (images for the size, `obs/robot0_eef_pos` and the camera's calibration
@@ -77,6 +79,7 @@ pub struct FixedArgs {
     /// The ROI file to write (a sidecar with the dataset's demo groups; replaced atomically).
     #[arg(long)]
     pub out: PathBuf,
+    /// The camera whose images (size), calibration and oracle boxes to use.
     #[arg(long, default_value = "agentview")]
     pub camera: String,
     /// Side of a square box in stored-image pixels [default: the oracle's median width and
