@@ -1,5 +1,5 @@
 //! `seeker bench …`: speed measurements, each next to its reference in the same run.
-//! Never run as a test; the figures go into the README and the closing notes.
+//! Never run as a test; the figures go into the README's Benchmarks section and docs/experiments.md.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};

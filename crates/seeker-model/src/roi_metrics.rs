@@ -1,4 +1,4 @@
-//! How good an ROI is, against the simulator's oracle boxes (issue 5, `seeker eval-roi`).
+//! How good an ROI is, against the simulator's oracle boxes (`seeker eval-roi`).
 //!
 //! Per frame, with boxes in stored-frame pixels:
 //! - **hit**: the current target object's box centre lies inside the ROI box;
