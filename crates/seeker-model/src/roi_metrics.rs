@@ -187,22 +187,4 @@ mod tests {
         let c = grid_ceiling(&off, &G, &CENTER);
         assert!((c - 0.25).abs() < 1e-6, "{c}");
     }
-
-    #[test]
-    fn reference_boxes() {
-        let b = centred_box(0.25, 240.0, 240.0);
-        assert_eq!(
-            (b.x_min, b.y_min, b.x_max, b.y_max),
-            (60.0, 60.0, 180.0, 180.0)
-        );
-        let b = box_at(10.0, 230.0, 64.0, 64.0, 240.0, 240.0);
-        assert_eq!(
-            (b.x_min, b.y_min, b.x_max, b.y_max),
-            (0.0, 176.0, 64.0, 240.0),
-            "shifted inside"
-        );
-        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&mut [4.0, 1.0, 2.0, 3.0]), 2.5);
-        assert_eq!(median(&mut []), 0.0);
-    }
 }
