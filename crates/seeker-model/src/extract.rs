@@ -20,18 +20,6 @@ use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
 /// Frames per readout call.
 const CHUNK: usize = 64;
 
-/// Keys written per demo (under `roi/`), with their per-frame shapes.
-pub const KEYS: [&str; 8] = [
-    "roi/mask",
-    "roi/view",
-    "roi/box",
-    "roi/fused",
-    "roi/head_maps",
-    "roi/head_weights",
-    "roi/context",
-    "roi/keyframe",
-];
-
 /// A demo's ROIs, frame-major.
 #[derive(Debug, Clone, Default)]
 pub struct DemoRois {
