@@ -517,7 +517,7 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
     let svg = if d.heads.is_some() || d.keyframe.is_some() {
         let svg = chart(&d);
         seeker_data::atomic::write_bytes(&args.out.join("heads.svg"), svg.as_bytes())?;
-        format!("{svg}")
+        svg
     } else {
         String::new()
     };

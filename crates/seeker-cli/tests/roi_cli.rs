@@ -324,7 +324,7 @@ fn version_1_file(data: &Path, out: &Path) {
         let t = d.len;
         let boxes: Vec<f32> = (0..t).flat_map(|_| [40.0f32, 90.0, 120.0, 140.0]).collect();
         w.write(i, "roi/box", &[t, 4], &boxes).unwrap();
-        w.write(i, "roi/view", &[t, 3], &vec![8.0f32, 8.0, 224.0].repeat(t))
+        w.write(i, "roi/view", &[t, 3], &[8.0f32, 8.0, 224.0].repeat(t))
             .unwrap();
         let mut fused = vec![0.0f32; t * 49];
         for f in 0..t {

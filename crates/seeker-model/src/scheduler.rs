@@ -552,7 +552,7 @@ mod tests {
         // x̂₀ outside [-1, 1] is clipped.
         let far = Tensor::<3>::full([B, H, A], 5.0, &device);
         let clipped = host(p.step_with_noise(zeros.clone(), 0, far, None));
-        assert!(max_diff(&clipped, &vec![1.0; B * H * A]) < 1e-6);
+        assert!(max_diff(&clipped, &[1.0; B * H * A]) < 1e-6);
 
         // DDIM, η = 0: x_{t'} = √ᾱ_{t'}·x₀ + √(1 − ᾱ_{t'})·ε exactly, ᾱ_{t'} = 1 after t = 0.
         let q = ddim(8, 0.0);
