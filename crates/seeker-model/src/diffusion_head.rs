@@ -18,7 +18,7 @@ use burn::tensor::Distribution;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::scheduler::Scheduler;
+use crate::scheduler::{denoise, Scheduler};
 use crate::unet::{ConditionalUnet1d, UnetConfig};
 
 /// What the action head is trained with (paper §6 compares the ROIs of all four).
@@ -177,18 +177,14 @@ impl DiffusionHead {
     pub fn conditional_sample(&self, cond: Tensor<2>, scheduler: &dyn Scheduler) -> Tensor<3> {
         let b = cond.dims()[0];
         let device = cond.device();
-        let mut x = Tensor::<3>::random(
+        let x_t = Tensor::<3>::random(
             [b, self.horizon, self.action_dim],
             Distribution::Normal(0.0, 1.0),
             &device,
         );
-        for k in scheduler.timesteps() {
-            let eps = self
-                .unet
-                .forward(x.clone(), &vec![k as f32; b], cond.clone());
-            x = scheduler.step(eps, k, x);
-        }
-        x
+        denoise(scheduler, x_t, |x, k| {
+            self.unet.forward(x, &vec![k as f32; b], cond.clone())
+        })
     }
 
     /// An action chunk for the objective the head was trained with: cond `[B, C]` →

@@ -161,12 +161,17 @@ pub trait Scheduler: std::fmt::Debug + Send + Sync {
     ) -> Tensor<3>;
 }
 
-/// `z` for a step of standard deviation `std > 0`: the given one, else drawn on the device.
-/// like: `[B, horizon, A]` → `[B, horizon, A]`.
-fn noise_or_draw(noise: Option<Tensor<3>>, like: &Tensor<3>) -> Tensor<3> {
-    noise.unwrap_or_else(|| {
-        Tensor::<3>::random(like.dims(), Distribution::Normal(0.0, 1.0), &like.device())
-    })
+/// `mean + std · z` for a step of standard deviation `std`: `z` is the given noise, else drawn
+/// on the device; with `std = 0` the mean itself, and nothing is drawn.
+/// mean, noise `[B, horizon, A]` → `[B, horizon, A]`.
+fn with_noise(mean: Tensor<3>, std: f64, noise: Option<Tensor<3>>) -> Tensor<3> {
+    if std <= 0.0 {
+        return mean;
+    }
+    let z = noise.unwrap_or_else(|| {
+        Tensor::<3>::random(mean.dims(), Distribution::Normal(0.0, 1.0), &mean.device())
+    });
+    mean + z.mul_scalar(std)
 }
 
 /// DDPM ancestral sampling (diffusers' `DDPMScheduler` as DP configures it: ε-prediction,
@@ -228,13 +233,7 @@ impl Scheduler for DdpmScheduler {
     ) -> Tensor<3> {
         let (c_x0, c_xt, std) = self.coeffs(t);
         let x0 = self.schedule.predict_x0(model_output, t, sample.clone());
-        let mean = x0.mul_scalar(c_x0) + sample.mul_scalar(c_xt);
-        if std > 0.0 {
-            let z = noise_or_draw(noise, &mean);
-            mean + z.mul_scalar(std)
-        } else {
-            mean
-        }
+        with_noise(x0.mul_scalar(c_x0) + sample.mul_scalar(c_xt), std, noise)
     }
 }
 
@@ -294,13 +293,11 @@ impl Scheduler for DdimScheduler {
     ) -> Tensor<3> {
         let (c_x0, c_eps, std) = self.coeffs(t);
         let x0 = self.schedule.predict_x0(model_output.clone(), t, sample);
-        let prev = x0.mul_scalar(c_x0) + model_output.mul_scalar(c_eps);
-        if std > 0.0 {
-            let z = noise_or_draw(noise, &prev);
-            prev + z.mul_scalar(std)
-        } else {
-            prev
-        }
+        with_noise(
+            x0.mul_scalar(c_x0) + model_output.mul_scalar(c_eps),
+            std,
+            noise,
+        )
     }
 }
 
