@@ -14,6 +14,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use seeker_data::camera::{image_size, read_cameras_sized};
 use seeker_data::image::BoxPx;
+use seeker_data::reference;
 use seeker_data::roi_file::{check_boxes, ImageSize, TokenGrid};
 use seeker_data::stage::{acted_on, read_boxes, read_object_boxes, DemoStages, Stage};
 use seeker_data::{Dataset, Provenance, RoiFile};
@@ -167,28 +168,14 @@ fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
         let oracle = read_boxes(ds, i, &format!("obs/oracle_bbox_{cam}"))?;
         let stages = DemoStages::read(ds, i)?;
         let object_boxes = read_object_boxes(ds, i, cam, &stages)?;
-        let eef = ds.array(i, "obs/robot0_eef_pos")?;
-        if eef.shape() != [d.len, 3] {
-            bail!(
-                "{}: data/{}/obs/robot0_eef_pos: expected [{}, 3], found {:?}",
-                ds.path().display(),
-                d.name,
-                d.len,
-                eef.shape()
-            );
-        }
-        let eef = eef.read_all_f32()?;
+        let eef = reference::read_eef_positions(ds, i)?;
         let cameras = read_cameras_sized(ds, i, cam, w, h)?;
         for t in 0..d.len {
             let stage = stages.stages[t];
             let tgt = acted_on(stage, stages.picked[t], stages.target[t])
                 .and_then(|o| object_boxes.get(o)?.get(t).copied())
                 .unwrap_or(oracle[t]);
-            let p = [
-                eef[3 * t] as f64,
-                eef[3 * t + 1] as f64,
-                eef[3 * t + 2] as f64,
-            ];
+            let p = eef[t];
             let view = r.view.as_ref().map(|v| ViewCrop {
                 top: v[t][0],
                 left: v[t][1],

@@ -194,23 +194,11 @@ fn eef_boxes(
     bw: f32,
     bh: f32,
 ) -> Result<Vec<BoxPx>> {
-    let d = &ds.demos()[i];
     let cameras = read_cameras_sized(ds, i, camera, size.width, size.height)?;
-    let key = "obs/robot0_eef_pos";
-    let eef = ds.array(i, key)?;
-    if eef.shape() != [d.len, 3] {
-        bail!(
-            "{}: data/{}/{key}: expected [{}, 3] (world metres per frame), found {:?}",
-            ds.path().display(),
-            d.name,
-            d.len,
-            eef.shape()
-        );
-    }
-    let eef = eef.read_all_f32()?;
+    let eef = reference::read_eef_positions(ds, i)?;
     Ok(cameras
         .iter()
-        .zip(eef.chunks_exact(3))
-        .map(|(c, p)| reference::eef_box(c, [p[0] as f64, p[1] as f64, p[2] as f64], bw, bh))
+        .zip(eef)
+        .map(|(c, p)| reference::eef_box(c, p, bw, bh))
         .collect())
 }

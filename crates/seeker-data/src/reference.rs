@@ -4,7 +4,9 @@
 //! these functions, so a fixed ROI file and eval-roi's reference column agree exactly.
 
 use crate::camera::Camera;
+use crate::error::{DataError, Result};
 use crate::image::BoxPx;
+use crate::robomimic::Dataset;
 
 /// Which fixed box `seeker roi fixed` writes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -68,6 +70,35 @@ pub fn eef_box(camera: &Camera, eef_pos_m: [f64; 3], width: f32, height: f32) ->
         Some([u, v]) => box_at(u as f32, v as f32, width, height, fw, fh),
         None => whole_frame(fw, fh),
     }
+}
+
+/// The key of the end-effector position (world frame, metres) in a robomimic demo.
+pub const EEF_POS: &str = "obs/robot0_eef_pos";
+
+/// The end-effector position of every frame of demo `demo`, `[T]` of world metres; a key of
+/// another shape is an error naming the file, the demo and the key.
+pub fn read_eef_positions(ds: &Dataset, demo: usize) -> Result<Vec<[f64; 3]>> {
+    let d = ds
+        .demos()
+        .get(demo)
+        .ok_or_else(|| DataError::Invalid(format!("{}: no demo {demo}", ds.path().display())))?;
+    let eef = ds.array(demo, EEF_POS)?;
+    if eef.shape() != [d.len, 3] {
+        return Err(DataError::Layout {
+            path: ds.path().to_path_buf(),
+            key: format!("data/{}/{EEF_POS}", d.name),
+            message: format!(
+                "expected [{}, 3] (world metres per frame), found {:?}",
+                d.len,
+                eef.shape()
+            ),
+        });
+    }
+    Ok(eef
+        .read_all_f32()?
+        .chunks_exact(3)
+        .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+        .collect())
 }
 
 /// The median of `values` (the mean of the two middle ones for an even count); 0 if empty.
