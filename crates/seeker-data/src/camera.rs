@@ -198,16 +198,6 @@ impl Camera {
     }
 }
 
-/// The smallest box holding both (the union of a held object and its target).
-pub fn union(a: &BoxPx, b: &BoxPx) -> BoxPx {
-    BoxPx {
-        x_min: a.x_min.min(b.x_min),
-        y_min: a.y_min.min(b.y_min),
-        x_max: a.x_max.max(b.x_max),
-        y_max: a.y_max.max(b.y_max),
-    }
-}
-
 /// The stored image size `(height, width)` of a camera: from `obs/<cam>_image [T,H,W,3]`, or
 /// `obs/<cam>_depth [T,H,W,1]` when the file has depth only.
 pub fn image_size(ds: &Dataset, demo: usize, camera: &str) -> Result<(usize, usize)> {
@@ -435,10 +425,7 @@ mod tests {
         let (b, vis) = c.box_of(&[[0.45, 0.0, 0.0], [0.6, 0.1, 0.0]]);
         assert!(vis && b.x_max == 100.0 && b.x_min == 95.0);
         assert_eq!(c.box_of(&[[0.0, 0.0, 3.0]]), (NO_BOX, false), "behind");
-        let u = union(
-            &BoxPx::new(1.0, 5.0, 3.0, 6.0),
-            &BoxPx::new(2.0, 0.0, 9.0, 1.0),
-        );
+        let u = BoxPx::new(1.0, 5.0, 3.0, 6.0).union(&BoxPx::new(2.0, 0.0, 9.0, 1.0));
         assert_eq!((u.x_min, u.y_min, u.x_max, u.y_max), (1.0, 0.0, 9.0, 6.0));
     }
 

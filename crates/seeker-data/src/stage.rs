@@ -6,7 +6,6 @@
 //! demo attribute `objects` (comma-separated names; -1 for none; the target is -1 while
 //! reaching and grasping), and `obs/<cam>_bbox_<object> [T,4]` per object.
 
-use crate::camera::union;
 use crate::error::{DataError, Result};
 use crate::image::BoxPx;
 use crate::robomimic::Dataset;
@@ -77,7 +76,7 @@ pub fn oracle_box(
         return BoxPx::full(frame_w, frame_h);
     };
     match target {
-        Some(t) if !stage.looks_at_object_only() && t.area() > 0.0 => union(&held, &t),
+        Some(t) if !stage.looks_at_object_only() && t.area() > 0.0 => held.union(&t),
         _ => held,
     }
 }

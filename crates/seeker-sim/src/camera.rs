@@ -2,7 +2,7 @@
 //! `seeker_data::camera`, shared with everything that reads the datasets; this module only
 //! turns the protocol's [`CameraFrame`] into a [`Camera`].
 
-pub use seeker_data::camera::{union, Camera, NO_BOX};
+pub use seeker_data::camera::{Camera, NO_BOX};
 
 use crate::protocol::CameraFrame;
 

@@ -176,6 +176,16 @@ impl BoxPx {
         self.width().max(0.0) * self.height().max(0.0)
     }
 
+    /// The smallest box holding both (e.g. a held object and its target).
+    pub fn union(&self, other: &BoxPx) -> BoxPx {
+        BoxPx::new(
+            self.x_min.min(other.x_min),
+            self.y_min.min(other.y_min),
+            self.x_max.max(other.x_max),
+            self.y_max.max(other.y_max),
+        )
+    }
+
     /// Intersection over union with `other`, in [0, 1]; 0 when the union is empty.
     pub fn iou(&self, other: &BoxPx) -> f32 {
         let inter = BoxPx::new(
