@@ -1,6 +1,7 @@
 //! `seeker features`: frozen-backbone tokens for every frame of a dataset, cached in
 //! half precision and memory-mapped, with K augmented views per frame.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -8,9 +9,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use seeker_data::image::TextureBank;
-use seeker_data::Dataset;
-use seeker_vision::cache::{self, AugmentSpec, BuildConfig};
+use seeker_data::image::{BoxPx, PolicyView, TextureBank, ViewMode};
+use seeker_data::{Dataset, RoiFile};
+use seeker_vision::cache::{self, AugmentSpec, BuildConfig, PolicySpec};
 use seeker_vision::{Backbone, BackboneKind};
 
 #[derive(Args, Debug)]
@@ -53,6 +54,68 @@ pub struct FeaturesArgs {
     /// Threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Cache a policy's view instead of Seeker's: whole | crop | low-res-crop (the authors'
+    /// 224 → 84 → 76 whole image, or the square ROI + 8 px cut from the 224 image to 76;
+    /// `--augment` training draws, their second half with Random Overlay).
+    #[arg(long)]
+    pub view: Option<String>,
+    /// The ROI file of the dataset's boxes (`seeker extract`, `seeker roi oracle|fixed`):
+    /// required by the crop views; with `--view whole` it records the box for box FiLM.
+    #[arg(long)]
+    pub rois: Option<PathBuf>,
+    /// Side of the backbone's input for a policy view (the 76 px view is resized to it).
+    #[arg(long, default_value_t = 112)]
+    pub encoder_px: usize,
+}
+
+/// The policy view's settings and every demo's boxes, from the flags.
+fn policy_spec(
+    args: &FeaturesArgs,
+    dataset: &Dataset,
+) -> Result<Option<(PolicySpec, Option<BTreeMap<String, Vec<BoxPx>>>)>> {
+    let Some(mode) = &args.view else {
+        if args.rois.is_some() {
+            anyhow::bail!("--rois is for a policy cache: give --view whole|crop|low-res-crop");
+        }
+        return Ok(None);
+    };
+    let mode: ViewMode = mode.parse().map_err(anyhow::Error::msg)?;
+    let (rois, boxes) = match &args.rois {
+        Some(path) => {
+            let file = RoiFile::open(path)?;
+            let p = file.provenance();
+            if let Some(cam) = &p.camera {
+                if *cam != args.camera {
+                    anyhow::bail!(
+                        "{}: its boxes are of camera {cam}, not --camera {}",
+                        path.display(),
+                        args.camera
+                    );
+                }
+            }
+            let mut boxes = BTreeMap::new();
+            for d in dataset.demos() {
+                let i = file.demo_index(&d.name).with_context(|| {
+                    format!("{}: no ROIs for {} of {}", path.display(), d.name, dataset.path().display())
+                })?;
+                boxes.insert(d.name.clone(), file.boxes(i)?);
+            }
+            (Some(format!("{} ({})", path.display(), p.source.kind())), Some(boxes))
+        }
+        None if mode.crops() => anyhow::bail!(
+            "--view {} needs --rois: make them with `seeker extract` (Seeker), `seeker roi oracle` or `seeker roi fixed`",
+            mode.name()
+        ),
+        None => (None, None),
+    };
+    Ok(Some((
+        PolicySpec {
+            view: PolicyView::with_mode(mode),
+            encoder_px: args.encoder_px,
+            rois,
+        },
+        boxes,
+    )))
 }
 
 pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
@@ -79,6 +142,11 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
             .min(a.shape().get(2).copied().unwrap_or(240))
     };
     let crop_px = cache::crop_side(frame_side);
+    let policy = policy_spec(&args, &dataset)?;
+    let (policy, boxes) = match policy {
+        Some((p, b)) => (Some(p), b),
+        None => (None, None),
+    };
     let cfg = BuildConfig {
         camera: args.camera.clone(),
         augment: AugmentSpec {
@@ -88,9 +156,11 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
             overlay_alpha: args.overlay_alpha,
             overlay_prob: args.overlay_prob,
             textures: source,
+            policy,
         },
         textures: &textures,
         batch_frames: args.batch_frames,
+        boxes: boxes.as_ref(),
     };
     let total = dataset.total_frames() as u64;
     let bar = ProgressBar::new(total);

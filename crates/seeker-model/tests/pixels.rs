@@ -94,9 +94,11 @@ fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
             overlay_alpha: 0.6,
             overlay_prob: 0.5,
             textures: "procedural:4:0".into(),
+            policy: None,
         },
         textures: &textures,
         batch_frames: 4,
+        boxes: None,
     };
     cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
 

@@ -68,6 +68,26 @@ impl BackboneKind {
         (INPUT_SIZE / stride, INPUT_SIZE / stride)
     }
 
+    /// Token grid of a `side × side` input: the patch count of a ViT (the side must be a
+    /// multiple of the patch), four stride-2 stages of EfficientNet (each `ceil(n / 2)`).
+    pub fn grid_at(&self, side: usize) -> Result<(usize, usize)> {
+        match self.vit_config() {
+            Some(c) if side % c.patch == 0 && side > 0 => Ok((side / c.patch, side / c.patch)),
+            Some(c) => Err(VisionError::input(
+                self.name(),
+                format!("input side {side} is not a positive multiple of the patch {}", c.patch),
+            )),
+            None if side >= 16 => {
+                let n = (0..4).fold(side, |n, _| n.div_ceil(2));
+                Ok((n, n))
+            }
+            None => Err(VisionError::input(
+                self.name(),
+                format!("input side {side} is below 16 px"),
+            )),
+        }
+    }
+
     /// Pixels per token cell.
     pub fn stride(&self) -> usize {
         self.vit_config().map(|c| c.patch).unwrap_or(16)
@@ -192,6 +212,28 @@ impl Backbone {
                     cls: None,
                 })
             }
+        }
+    }
+
+    /// images: `B × [side, side, 3]` u8 of any one side → tokens `[B, Np, D]`, the grid of
+    /// [`BackboneKind::grid_at`] (the policy views are 76 px, not 224). ViTs take only 224.
+    pub fn embed_sized(&self, images: &[Image<u8>]) -> Result<Tokens> {
+        let side = images.first().map_or(INPUT_SIZE, |i| i.height());
+        match &self.model {
+            Model::Cnn(cnn) if side != INPUT_SIZE => {
+                let pixels =
+                    preprocess::to_nhwc_sized(images, side, &self.kind.normalization())?;
+                let batch = images.len();
+                let (patches, h, w) = cnn.tokens(&pixels, batch, side, side);
+                Ok(Tokens {
+                    batch,
+                    grid: (h, w),
+                    dim: efficientnet::TOKEN_DIM,
+                    patches,
+                    cls: None,
+                })
+            }
+            _ => self.embed(images),
         }
     }
 

@@ -11,6 +11,12 @@
 //! - `<demo>.views.json`: per frame and view, the crop in stored-image pixels and the
 //!   overlay texture (or none), so boxes on tokens map back to the frame.
 //!
+//! A *policy* cache ([`PolicySpec`]) holds a policy's views instead (`seeker_data::image::crop`):
+//! view 0 is the evaluation view, views `1..=K` training draws (a random 76 crop of the 84
+//! image, or the jittered box), the first half of them clean and the second half with Random
+//! Overlay, so the trainer can warm the overlay's probability up. Each view records its box
+//! in work-image pixels, the box FiLM's input.
+//!
 //! Each demo's files are written under temporary names and renamed when complete; an
 //! interrupted build resumes at the first missing demo. The crop and overlay of a
 //! (demo, frame) come from a generator seeded by (seed, demo number, frame), so a
@@ -25,7 +31,9 @@ use memmap2::Mmap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::atomic::TempPath;
-use seeker_data::image::{ops, Image, RandomOverlay, TextureBank};
+use std::collections::BTreeMap;
+
+use seeker_data::image::{ops, BoxPx, Image, PolicyView, RandomOverlay, TextureBank};
 use seeker_data::{Dataset, DemoInfo, StoredArray};
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +56,20 @@ pub struct AugmentSpec {
     pub overlay_prob: f32,
     /// Where the overlay textures came from (`procedural:<count>:<seed>` or a folder).
     pub textures: String,
+    /// A policy cache's views (absent in a Seeker cache).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy: Option<PolicySpec>,
+}
+
+/// What a policy cache holds: [`PolicyView`]s resized to the encoder's side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicySpec {
+    pub view: PolicyView,
+    /// Side of the backbone's input (the view is resized to it when it differs).
+    pub encoder_px: usize,
+    /// The ROI file whose boxes the views use, as `<path> (<provenance>)`; none for a
+    /// whole view without box FiLM.
+    pub rois: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -130,6 +152,13 @@ pub struct ViewSpec {
     pub left: usize,
     pub side: usize,
     pub overlay: Option<usize>,
+    /// Policy views: the box in work-image pixels (after margin and jitter), when the view
+    /// has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus: Option<BoxPx>,
+    /// Policy views: the jitter draw the view was made with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jitter: Option<seeker_data::image::Jitter>,
 }
 
 /// What `build` does.
@@ -139,6 +168,8 @@ pub struct BuildConfig<'a> {
     pub textures: &'a TextureBank,
     /// Frames per backbone call (each with all its views).
     pub batch_frames: usize,
+    /// A policy cache's boxes: per demo name, one ROI per frame in stored-frame pixels.
+    pub boxes: Option<&'a BTreeMap<String, Vec<BoxPx>>>,
 }
 
 fn image_key(camera: &str) -> String {
@@ -179,6 +210,8 @@ pub fn centre_view(frame_px: [usize; 2], side: usize) -> ViewSpec {
         left: (w - side) / 2,
         side,
         overlay: None,
+        focus: None,
+        jitter: None,
     }
 }
 
@@ -200,6 +233,8 @@ pub fn random_view<R: Rng + ?Sized>(
         left,
         side,
         overlay: overlay.sample(textures, rng),
+        focus: None,
+        jitter: None,
     }
 }
 
@@ -212,11 +247,7 @@ pub fn frame_views(
     textures: &TextureBank,
 ) -> Vec<ViewSpec> {
     let mut views = vec![centre_view(frame_px, spec.crop_px)];
-    let mut rng = ChaCha8Rng::seed_from_u64(
-        spec.seed
-            ^ demo_number.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-            ^ (frame as u64).wrapping_mul(0xD1B5_4A32_D192_ED03),
-    );
+    let mut rng = frame_rng(spec.seed, demo_number, frame);
     let overlay = RandomOverlay::new(spec.overlay_alpha, spec.overlay_prob).unwrap_or_default();
     for _ in 0..spec.count {
         views.push(random_view(
@@ -228,6 +259,85 @@ pub fn frame_views(
         ));
     }
     views
+}
+
+fn frame_rng(seed: u64, demo_number: u64, frame: usize) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(
+        seed ^ demo_number.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (frame as u64).wrapping_mul(0xD1B5_4A32_D192_ED03),
+    )
+}
+
+/// The views of one frame of a policy cache: the evaluation view, then `count` training
+/// draws, the last `count − count / 2` of them with a texture to overlay. `roi` is the
+/// frame's box in stored pixels (required by the crop modes; with a whole view it is only the
+/// box FiLM's input).
+pub fn policy_views(
+    spec: &AugmentSpec,
+    policy: &PolicySpec,
+    frame_px: [usize; 2],
+    demo_number: u64,
+    frame: usize,
+    roi: Option<&BoxPx>,
+    textures: &TextureBank,
+) -> Result<Vec<ViewSpec>> {
+    let mut rng = frame_rng(spec.seed, demo_number, frame);
+    let view = &policy.view;
+    let make = |jitter: seeker_data::image::Jitter, overlay| -> Result<ViewSpec> {
+        let focus = roi
+            .map(|b| view.focus_box(b, frame_px[1], frame_px[0], &jitter))
+            .transpose()?;
+        Ok(ViewSpec {
+            top: jitter.top,
+            left: jitter.left,
+            side: view.view_px,
+            overlay,
+            focus,
+            jitter: Some(jitter),
+        })
+    };
+    let mut views = vec![make(view.no_jitter(), None)?];
+    for k in 1..=spec.count {
+        let jitter = view.draw(&mut rng);
+        let overlay = (k > spec.count / 2 && !textures.is_empty())
+            .then(|| rng.random_range(0..textures.len()));
+        views.push(make(jitter, overlay)?);
+    }
+    Ok(views)
+}
+
+/// Render a view of a policy cache as the backbone's `encoder_px²` input.
+pub fn render_policy_view(
+    frame: &Image<u8>,
+    view: &ViewSpec,
+    spec: &AugmentSpec,
+    policy: &PolicySpec,
+    textures: &TextureBank,
+) -> Result<Image<u8>> {
+    let jitter = view.jitter.unwrap_or_else(|| policy.view.no_jitter());
+    let overlay = view.overlay.map(|i| (spec.overlay_alpha, textures, i));
+    policy_input(frame, policy, view.focus.as_ref(), &jitter, overlay)
+}
+
+/// The backbone's input for a policy view of a stored (or live) frame: the view of
+/// [`PolicyView::render`] resized to `encoder_px`. The cache and closed-loop evaluation both
+/// make their inputs here.
+pub fn policy_input(
+    frame: &Image<u8>,
+    policy: &PolicySpec,
+    focus: Option<&BoxPx>,
+    jitter: &seeker_data::image::Jitter,
+    overlay: Option<(f32, &TextureBank, usize)>,
+) -> Result<Image<u8>> {
+    let img = policy.view.render(frame, focus, jitter, overlay)?;
+    if img.height() == policy.encoder_px {
+        return Ok(img);
+    }
+    Ok(ops::resize_bilinear_u8(
+        &img,
+        policy.encoder_px,
+        policy.encoder_px,
+    )?)
 }
 
 /// Render a view of a stored frame as the backbone's 224 × 224 input.
@@ -280,9 +390,10 @@ pub fn build(
     interrupted: &dyn Fn() -> bool,
 ) -> Result<BuildReport> {
     check_augment(cfg, dir)?;
+    check_policy(dataset, backbone, cfg, dir)?;
     let key = image_key(&cfg.camera);
     let shape = frame_shape(dataset, &key)?;
-    let meta = describe(dataset, backbone, cfg, [shape[1], shape[2]]);
+    let meta = describe(dataset, backbone, cfg, [shape[1], shape[2]])?;
     open_meta(dir, &meta)?;
 
     let mut tracker = ProgressTracker {
@@ -328,6 +439,49 @@ fn check_augment(cfg: &BuildConfig<'_>, dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// A policy cache needs a valid view, an encoder side the backbone takes, and (for the crop
+/// modes, or box FiLM) one box per frame of every demo.
+fn check_policy(
+    dataset: &Dataset,
+    backbone: &Backbone,
+    cfg: &BuildConfig<'_>,
+    dir: &Path,
+) -> Result<()> {
+    let Some(policy) = &cfg.augment.policy else {
+        return Ok(());
+    };
+    policy.view.validate().map_err(|why| cache_err(dir, why))?;
+    backbone.kind().grid_at(policy.encoder_px)?;
+    let needs = policy.view.mode.crops() || policy.rois.is_some();
+    match cfg.boxes {
+        None if needs => Err(cache_err(
+            dir,
+            format!(
+                "a {} view needs boxes: pass an ROI file (made by `seeker extract` or `seeker roi oracle|fixed`)",
+                policy.view.mode.name()
+            ),
+        )),
+        Some(boxes) => {
+            for d in dataset.demos() {
+                let n = boxes.get(&d.name).map(Vec::len);
+                if n != Some(d.len) {
+                    return Err(cache_err(
+                        dataset.path(),
+                        format!(
+                            "{}: the ROI file has {} boxes for its {} frames",
+                            d.name,
+                            n.map_or("no".to_string(), |n| n.to_string()),
+                            d.len
+                        ),
+                    ));
+                }
+            }
+            Ok(())
+        }
+        None => Ok(()),
+    }
+}
+
 /// The shape `[T, H, W, 3]` of the first demo's `key`, which every demo must share.
 fn frame_shape(dataset: &Dataset, key: &str) -> Result<Vec<usize>> {
     let first = dataset.array(0, key)?;
@@ -347,16 +501,20 @@ fn describe(
     backbone: &Backbone,
     cfg: &BuildConfig<'_>,
     frame_px: [usize; 2],
-) -> CacheMeta {
+) -> Result<CacheMeta> {
     let kind = backbone.kind();
-    CacheMeta {
+    let grid = match &cfg.augment.policy {
+        Some(p) => kind.grid_at(p.encoder_px)?,
+        None => kind.grid(),
+    };
+    Ok(CacheMeta {
         format: FORMAT,
         backbone: kind.name().to_string(),
         weights_sha256: backbone.weights_sha256().to_string(),
         dataset: dataset.path().display().to_string(),
         camera: cfg.camera.clone(),
         frame_px,
-        grid: [kind.grid().0, kind.grid().1],
+        grid: [grid.0, grid.1],
         dim: kind.dim(),
         stride_px: kind.stride(),
         views: 1 + cfg.augment.count,
@@ -370,7 +528,7 @@ fn describe(
                 frames: d.len,
             })
             .collect(),
-    }
+    })
 }
 
 /// Create `dir` and its `meta.json`, or check that an existing cache has the same settings
@@ -477,7 +635,7 @@ impl DemoJob<'_> {
             }
             let t1 = (t0 + step).min(self.demo.len);
             let batch = self.render(t0, t1, &mut all_views)?;
-            let tokens = self.backbone.embed(&batch)?;
+            let tokens = self.backbone.embed_sized(&batch)?;
             writer.append(&tokens.patches)?;
             tracker.advance(t1 - t0, &self.demo.name);
             t0 = t1;
@@ -505,15 +663,52 @@ impl DemoJob<'_> {
                 3,
                 pixels[(t - t0) * per..(t - t0 + 1) * per].to_vec(),
             )?;
-            let views = frame_views(&cfg.augment, frame_px, self.demo.number, t, cfg.textures);
-            for v in &views {
-                batch.push(render_view(
-                    &frame,
-                    v,
-                    cfg.augment.overlay_alpha,
-                    cfg.textures,
-                )?);
-            }
+            let views = match &cfg.augment.policy {
+                Some(policy) => {
+                    let roi = cfg
+                        .boxes
+                        .and_then(|b| b.get(&self.demo.name))
+                        .and_then(|b| b.get(t));
+                    let views = policy_views(
+                        &cfg.augment,
+                        policy,
+                        frame_px,
+                        self.demo.number,
+                        t,
+                        roi,
+                        cfg.textures,
+                    )
+                    .map_err(|e| {
+                        cache_err(
+                            Path::new(&self.meta.dataset),
+                            format!("{} frame {t}: {e}", self.demo.name),
+                        )
+                    })?;
+                    for v in &views {
+                        batch.push(render_policy_view(
+                            &frame,
+                            v,
+                            &cfg.augment,
+                            policy,
+                            cfg.textures,
+                        )?);
+                    }
+                    views
+                }
+                None => {
+                    let views =
+                        frame_views(&cfg.augment, frame_px, self.demo.number, t, cfg.textures);
+                    for v in &views {
+                        batch.push(render_view(
+                            &frame,
+                            v,
+                            cfg.augment.overlay_alpha,
+                            cfg.textures,
+                        )?);
+                    }
+                    views
+                }
+            };
             all_views.push(views);
         }
         Ok(batch)

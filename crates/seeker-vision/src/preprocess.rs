@@ -100,9 +100,14 @@ pub fn to_nchw(images: &[Image<u8>], norm: &Normalization) -> Result<Vec<f32>> {
 
 /// images (each `[224, 224, 3]` u8) → `[B, 224, 224, 3]` normalised, channels last.
 pub fn to_nhwc(images: &[Image<u8>], norm: &Normalization) -> Result<Vec<f32>> {
-    let mut out = Vec::with_capacity(images.len() * INPUT_SIZE * INPUT_SIZE * 3);
+    to_nhwc_sized(images, INPUT_SIZE, norm)
+}
+
+/// images (each `[side, side, 3]` u8) → `[B, side, side, 3]` normalised, channels last.
+pub fn to_nhwc_sized(images: &[Image<u8>], side: usize, norm: &Normalization) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(images.len() * side * side * 3);
     for img in images {
-        check_224(img)?;
+        check_side(img, side)?;
         for px in img.data().chunks_exact(3) {
             for ((v, m), s) in px.iter().zip(&norm.mean).zip(&norm.std) {
                 out.push((*v as f32 / 255.0 - m) / s);
@@ -113,10 +118,14 @@ pub fn to_nhwc(images: &[Image<u8>], norm: &Normalization) -> Result<Vec<f32>> {
 }
 
 fn check_224(img: &Image<u8>) -> Result<()> {
-    if img.shape() != (INPUT_SIZE, INPUT_SIZE, 3) {
+    check_side(img, INPUT_SIZE)
+}
+
+fn check_side(img: &Image<u8>, side: usize) -> Result<()> {
+    if img.shape() != (side, side, 3) {
         return Err(VisionError::input(
             "backbone input",
-            format!("expected a 224x224 RGB image, found {:?}", img.shape()),
+            format!("expected a {side}x{side} RGB image, found {:?}", img.shape()),
         ));
     }
     Ok(())

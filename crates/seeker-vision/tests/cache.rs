@@ -56,6 +56,7 @@ fn spec(count: usize) -> AugmentSpec {
         overlay_alpha: 0.6,
         overlay_prob: 0.5,
         textures: "procedural:4:7".into(),
+        policy: None,
     }
 }
 
@@ -70,6 +71,7 @@ fn cache_round_trip_resume_and_refusals() {
         augment: spec(2),
         textures: &textures,
         batch_frames: 2,
+        boxes: None,
     };
     let out = dir.path().join("cache");
     let mut calls = 0;
@@ -93,7 +95,9 @@ fn cache_round_trip_resume_and_refusals() {
             top: 8,
             left: 8,
             side: 224,
-            overlay: None
+            overlay: None,
+            focus: None,
+            jitter: None,
         }
     );
     let img = Image::new(240, 240, 3, frame(1, 1)).unwrap();
@@ -184,6 +188,7 @@ fn an_interrupted_build_keeps_finished_demos_only() {
         augment: spec(1),
         textures: &textures,
         batch_frames: 1,
+        boxes: None,
     };
     let out = dir.path().join("cache");
     // stop after demo_0 (three one-frame batches) and the first batch of demo_1

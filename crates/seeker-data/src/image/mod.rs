@@ -8,10 +8,12 @@
 //! [`texture`] the texture bank they draw from. Nothing here panics on bad input: every
 //! failure is an [`ImageError`] with a one-line, specific message.
 
+pub mod crop;
 pub mod ops;
 pub mod overlay;
 pub mod texture;
 
+pub use crop::{Jitter, PolicyView, ViewMode};
 pub use ops::{
     center_crop, center_crop_origin, crop, crop_resize, crop_resize_u8, imagenet_normalize,
     random_crop, random_crop_origin, resize_bilinear, resize_bilinear_u8, to_chw, BoxPx,
