@@ -20,7 +20,8 @@ use seeker_data::camera::{image_size, read_cameras_sized};
 use seeker_data::image::BoxPx;
 use seeker_data::reference::{self, FixedRule};
 use seeker_data::roi_file::{ImageSize, Source};
-use seeker_data::stage::read_boxes;
+use seeker_data::stage::{read_boxes, DemoStages};
+use seeker_data::stage_rule;
 use seeker_data::{Dataset, KeyTarget, Provenance, RoiDemo, RoiWriter};
 
 #[derive(Subcommand, Debug)]
@@ -30,6 +31,19 @@ pub enum RoiCommand {
     /// A box that needs no learning: the whole image, a centred box, or a box on the
     /// projected end-effector.
     Fixed(FixedArgs),
+    /// How often the state-based stage rule (what the online Oracle ROI uses in closed loop)
+    /// agrees with the stages collection labelled from the expert's phase.
+    Stages(StagesArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct StagesArgs {
+    /// The dataset (made by `seeker sim collect`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Print the agreement as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -93,6 +107,7 @@ pub fn run(cmd: RoiCommand) -> Result<ExitCode> {
     let out = match cmd {
         RoiCommand::Oracle(a) => oracle(&a)?,
         RoiCommand::Fixed(a) => fixed(&a)?,
+        RoiCommand::Stages(a) => return stages(&a),
     };
     eprintln!("roi: -> {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -201,4 +216,29 @@ fn eef_boxes(
         .zip(eef)
         .map(|(c, p)| reference::eef_box(c, p, bw, bh))
         .collect())
+}
+
+/// The state rule against the stored labels, over every frame of the dataset.
+fn stages(a: &StagesArgs) -> Result<ExitCode> {
+    let ds = open(&a.dataset)?;
+    let (mut rule, mut labels) = (Vec::new(), Vec::new());
+    for i in 0..ds.demos().len() {
+        let stored = DemoStages::read(&ds, i)?;
+        rule.extend(stage_rule::demo_stages(&ds, i, &stored)?);
+        labels.extend(stored.stages);
+    }
+    let agree = stage_rule::agreement(&rule, &labels);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&agree)?);
+    } else {
+        println!(
+            "{}: {} frames of {} demos; the state rule agrees with the expert's stage on {:.1} % of frames, on what the oracle looks at on {:.1} %",
+            a.dataset.display(),
+            agree.frames,
+            ds.demos().len(),
+            100.0 * agree.stage,
+            100.0 * agree.oracle
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

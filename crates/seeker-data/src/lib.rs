@@ -18,6 +18,7 @@ pub mod reference;
 pub mod robomimic;
 pub mod roi_file;
 pub mod stage;
+pub mod stage_rule;
 pub mod window;
 pub mod writer;
 
