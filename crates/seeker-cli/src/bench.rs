@@ -19,6 +19,9 @@ pub enum BenchCommand {
     Backbone(crate::bench_backbone::BackboneArgs),
     /// One Seeker training step (readout + diffusion head) and ROI extraction per frame.
     Readout(crate::bench_readout::ReadoutArgs),
+    /// One closed-loop control step of a policy row (ROI, crop features, sampling), one
+    /// training step beside PyTorch, and episodes per hour.
+    Policy(crate::policy::BenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -64,6 +67,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Data(args) => bench_data(args),
         BenchCommand::Backbone(args) => crate::bench_backbone::bench_backbone(args),
         BenchCommand::Readout(args) => crate::bench_readout::bench_readout(args),
+        BenchCommand::Policy(args) => crate::policy::bench(args),
     }
 }
 

@@ -8,6 +8,7 @@ mod eval_roi;
 mod extract;
 mod features;
 mod inspect;
+mod policy;
 mod roi;
 mod sim;
 mod train;
@@ -43,6 +44,10 @@ enum Command {
     /// centred, on the end-effector).
     #[command(subcommand)]
     Roi(roi::RoiCommand),
+    /// The downstream policy of a row (DiffPo, FiLM only, low-res crop, Seeker, Oracle ROI):
+    /// train it on policy caches, evaluate it in closed loop.
+    #[command(subcommand)]
+    Policy(policy::PolicyCommand),
     /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
     Viz(viz::VizArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
@@ -87,6 +92,7 @@ fn main() -> ExitCode {
         Command::Extract(args) => extract::run(args),
         Command::EvalRoi(args) => eval_roi::run(args),
         Command::Roi(cmd) => roi::run(cmd),
+        Command::Policy(cmd) => policy::run(cmd),
         Command::Viz(args) => viz::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),

@@ -64,7 +64,7 @@ pub struct ServerArgs {
 }
 
 impl ServerArgs {
-    fn config(&self) -> ServerConfig {
+    pub fn config(&self) -> ServerConfig {
         let mut c = ServerConfig::default();
         if let Some(p) = &self.python {
             c.python = p.clone();

@@ -40,7 +40,7 @@ pub struct ConfigError {
 pub type Result<T> = std::result::Result<T, SeekerError>;
 
 /// A tensor's values read back to the host, `[∏ dims]` row-major.
-pub(crate) fn tensor_vec<const D: usize>(t: burn::prelude::Tensor<D>) -> Result<Vec<f32>> {
+pub fn tensor_vec<const D: usize>(t: burn::prelude::Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()
         .try_to_vec::<f32>()
         .map_err(|e| SeekerError::Invalid(format!("tensor read-back: {e:?}")))

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
 use crate::expert::Policy;
-use crate::rollout::{rollout, Episode};
+use crate::rollout::{rollout_rendering, Episode};
 use crate::task::Task;
 use crate::workers::{run_workers, Restarting};
 
@@ -128,8 +128,10 @@ pub fn evaluate(
             let Some(&(group, seed)) = jobs.get(j) else {
                 break;
             };
-            let (episode, retries) =
-                sim.run(|c| rollout(c, policy.as_mut(), config.task, seed, render))?;
+            let video = config.video_dir.is_some();
+            let (episode, retries) = sim.run(|c| {
+                rollout_rendering(c, policy.as_mut(), config.task, seed, render, video)
+            })?;
             if let Some(dir) = &config.video_dir {
                 write_gif(
                     &dir.join(format!("{}_seed{seed}.gif", config.task.name())),

@@ -31,6 +31,17 @@ pub trait Policy {
     fn cameras(&self) -> Vec<String> {
         Vec::new()
     }
+    /// How many of the latest observations of an action chunk the policy reads (the one it
+    /// acts on and those before it; Diffusion Policy: 2). Only these are rendered, unless a
+    /// video is being written.
+    fn history(&self) -> usize {
+        1
+    }
+    /// An observation of the chunk that the policy does not act on (every step between two
+    /// calls of [`Policy::act`]); it may keep it as history.
+    fn observe(&mut self, _obs: &Observation) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// What a policy returns for one decision.

@@ -37,6 +37,20 @@ pub fn rollout(
     seed: u64,
     render: bool,
 ) -> Result<Episode> {
+    rollout_rendering(client, policy, task, seed, render, render)
+}
+
+/// [`rollout`], rendering every step when `render_all` (for videos), else with `render` only
+/// the last [`Policy::history`] observations of each action chunk, the ones the policy reads.
+pub fn rollout_rendering(
+    client: &mut SimClient,
+    policy: &mut dyn Policy,
+    task: Task,
+    seed: u64,
+    render: bool,
+    render_all: bool,
+) -> Result<Episode> {
+    let history = policy.history().max(1);
     policy.reset(seed);
     let mut obs = client.reset(Some(seed), render)?;
     let mut steps = Vec::new();
@@ -50,8 +64,10 @@ pub fn rollout(
                 steps.len()
             )));
         }
-        for action in out.actions {
-            let next = client.step(&action, render)?;
+        let n = out.actions.len();
+        for (k, action) in out.actions.into_iter().enumerate() {
+            let needed = render_all || (render && k + history >= n);
+            let next = client.step(&action, needed)?;
             steps.push(StepRecord {
                 obs,
                 action,
@@ -62,6 +78,9 @@ pub fn rollout(
             held = if obs.success { held + 1 } else { 0 };
             if held >= SUCCESS_HOLD || steps.len() >= task.horizon() {
                 break 'episode;
+            }
+            if k + 1 < n {
+                policy.observe(&obs)?;
             }
         }
     }

@@ -1,0 +1,1003 @@
+//! `seeker policy train | eval`: the downstream policy of a row (DiffPo, FiLM only, low-res
+//! crop, Seeker, Oracle ROI), trained on policy caches and run in closed loop.
+//!
+//! In closed loop, each decision renders the two cameras (only the last two observations of
+//! every eight-action chunk are rendered), computes the box of the live agentview the way
+//! the row's training boxes were made (a frozen Seeker on its backbone's tokens, or the
+//! privileged oracle from the simulator's state), cuts the policy view, embeds both views
+//! with the frozen backbone, samples the action chunk and executes eight actions.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use burn::prelude::*;
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use seeker_data::image::{BoxPx, Image, Jitter};
+use seeker_data::stage::oracle_box;
+use seeker_data::stage_rule::{StageTracker, StateFrame};
+use seeker_model::checkpoint::Checkpoint;
+use seeker_model::error::tensor_vec;
+use seeker_model::extract::Extractor;
+use seeker_model::proprio::{lowdim_keys, ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_model::roi::ViewCrop;
+use seeker_model::run::RunDir;
+use seeker_model::scheduler::{NoiseSchedule, Scheduler};
+use seeker_policy::samples::ViewInfo;
+use seeker_policy::{DiffusionPolicy, Observation as PolicyObs, PolicyCheckpoint, PolicyConfig, PolicyTrainer};
+use seeker_sim::camera::Camera;
+use seeker_sim::eval::{evaluate, EvalConfig};
+use seeker_sim::{Observation, Policy, PolicyOutput, SimError, Task};
+use seeker_vision::cache::{crop_side, policy_input};
+use seeker_vision::{Backbone, BackboneKind};
+
+use crate::sim::ServerArgs;
+
+#[derive(Subcommand, Debug)]
+pub enum PolicyCommand {
+    /// Train a row's Diffusion Policy on the policy caches of its two views.
+    Train(TrainArgs),
+    /// Closed-loop success of a trained policy in the simulator.
+    Eval(EvalArgs),
+    /// The rows' success side by side (markdown), from each run's `eval_<task>.json`.
+    Table(TableArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TableArgs {
+    /// Policy run folders, one per row, in table order.
+    #[arg(long, num_args = 1..)]
+    pub runs: Vec<PathBuf>,
+    /// The task whose `eval_<task>.json` to read.
+    #[arg(long)]
+    pub task: String,
+    /// Print the rows as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// The row's experiment (TOML; `configs/policy/*.toml`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Continue the run in the config's run_dir from its latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override schedule.steps.
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Stop after this step (checkpointed; --resume continues).
+    #[arg(long)]
+    pub until: Option<usize>,
+    /// Override run_dir.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// No progress bar (log lines instead).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// The policy run folder (its latest checkpoint) or a checkpoint folder.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Stack, NutAssemblySquare, PickPlaceCan or Lift: must be a task the policy was trained on.
+    #[arg(long)]
+    pub task: String,
+    /// Episodes per seed group.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Seed groups (mean ± std over them).
+    #[arg(long, default_value_t = 1)]
+    pub seeds: usize,
+    /// First test seed (Diffusion Policy's and the authors': 100 000).
+    #[arg(long, default_value_t = 100_000)]
+    pub seed: u64,
+    /// Parallel simulator processes (each with its own copy of the models).
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// One GIF per episode with the live ROI drawn.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// The Seeker checkpoint for rows whose boxes came from Seeker (`seeker extract`).
+    #[arg(long)]
+    pub seeker: Option<PathBuf>,
+    /// The backbone weights (the policy's backbone, and the Seeker's when it is the same).
+    #[arg(long, default_value = "weights/efficientnet-lite0.safetensors")]
+    pub weights: PathBuf,
+    /// Weights of the Seeker's backbone when it differs from the policy's.
+    #[arg(long)]
+    pub seeker_weights: Option<PathBuf>,
+    /// Also write the report (JSON) to this file, atomically.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(cmd: PolicyCommand) -> Result<ExitCode> {
+    match cmd {
+        PolicyCommand::Train(a) => train(a),
+        PolicyCommand::Eval(a) => eval(a),
+        PolicyCommand::Table(a) => table(a),
+    }
+}
+
+fn train(args: TrainArgs) -> Result<ExitCode> {
+    let mut cfg = PolicyConfig::load(&args.config)?;
+    if let Some(s) = args.steps {
+        cfg.schedule.steps = s;
+    }
+    if let Some(r) = &args.run_dir {
+        cfg.run_dir = r.clone();
+    }
+    cfg.validate()
+        .map_err(|m| anyhow::anyhow!("{}: {m}", args.config.display()))?;
+    let mut trainer = PolicyTrainer::new(cfg.clone(), args.resume)?;
+    let run = RunDir::new(&cfg.run_dir);
+    run.write_config(&cfg.to_toml()?)?;
+    let mut metrics = run.metrics(trainer.step)?;
+    let a = &trainer.data.agentview;
+    eprintln!(
+        "seeker policy train: row {}, {} dataset(s), {} windows; agentview {} view{} ({}), wrist {}; tokens {} {}x{}x{}, {} cached views; {:.2} M params; steps {}..{}",
+        cfg.row,
+        cfg.datasets.len(),
+        trainer.data.windows(),
+        a.spec.view.mode.name(),
+        if cfg.model.film { " + box FiLM" } else { "" },
+        a.roi_source.as_deref().unwrap_or("no boxes"),
+        trainer.data.eye_in_hand.camera,
+        a.backbone,
+        a.grid[0],
+        a.grid[1],
+        a.dim,
+        trainer.data.views,
+        trainer.parameters() as f64 / 1e6,
+        trainer.step,
+        cfg.schedule.steps
+    );
+    let total = cfg.schedule.steps;
+    let stop = args.until.unwrap_or(total).min(total);
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("policy");
+    bar.set_position(trainer.step as u64);
+    let start = Instant::now();
+    let first = trainer.step;
+    let mut last_saved = trainer.step;
+    while trainer.step < stop {
+        if seeker_data::atomic::interrupt_requested() {
+            let p = trainer.save()?;
+            bar.abandon();
+            eprintln!(
+                "interrupted at step {}; checkpoint {} written; continue with --resume",
+                trainer.step,
+                p.display()
+            );
+            return Ok(ExitCode::from(130));
+        }
+        let mut log = trainer.step()?;
+        let done = trainer.step;
+        let elapsed = start.elapsed().as_secs_f64();
+        log.elapsed_s = elapsed;
+        log.steps_per_s = (done - first) as f64 / elapsed.max(1e-9);
+        bar.set_position(done as u64);
+        if log.step.is_multiple_of(cfg.schedule.log_every.max(1)) || done == stop {
+            let line = metrics.append(&log)?;
+            bar.set_message(format!("loss {:.4} overlay p {:.2}", log.loss, log.overlay_p));
+            if args.quiet {
+                eprintln!("{line}");
+            }
+        }
+        if done.is_multiple_of(cfg.schedule.checkpoint_every.max(1)) && done != stop {
+            trainer.save()?;
+            last_saved = done;
+        }
+    }
+    if last_saved != trainer.step || run.latest()?.is_none() {
+        let p = trainer.save()?;
+        bar.finish();
+        eprintln!(
+            "trained {} steps in {:.1} s ({:.3} s/step); checkpoint {}",
+            trainer.step - first,
+            start.elapsed().as_secs_f64(),
+            start.elapsed().as_secs_f64() / (trainer.step - first).max(1) as f64,
+            p.display()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Where a row's boxes come from in closed loop.
+#[derive(Clone, Debug)]
+enum BoxSource {
+    /// No box (the whole image, no FiLM).
+    None,
+    /// A frozen Seeker on the live agentview.
+    Seeker { checkpoint: PathBuf, weights: PathBuf },
+    /// The privileged stage-aware oracle from the simulator's state.
+    Oracle,
+    /// The whole frame (a `seeker roi fixed --rule whole` file).
+    Whole,
+}
+
+/// Everything a worker needs to build its own policy (loaded on its first decision).
+#[derive(Debug)]
+struct LiveSpec {
+    checkpoint: PathBuf,
+    weights: PathBuf,
+    boxes: BoxSource,
+    task: Task,
+}
+
+/// The refusals: another task, another ROI source, another camera set.
+fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
+    let ckpt = PolicyCheckpoint::open(&args.run)?;
+    let meta = &ckpt.meta;
+    if !meta
+        .env_names
+        .iter()
+        .any(|e| e.as_deref() == Some(task.name()))
+    {
+        bail!(
+            "{}: trained on {:?}, not {}",
+            ckpt.dir.display(),
+            meta.env_names.iter().flatten().collect::<Vec<_>>(),
+            task.name()
+        );
+    }
+    for (v, want) in [(&meta.agentview, "agentview"), (&meta.eye_in_hand, "robot0_eye_in_hand")] {
+        if v.camera != want {
+            bail!(
+                "{}: trained on camera {} where the closed loop renders {want}",
+                ckpt.dir.display(),
+                v.camera
+            );
+        }
+    }
+    let source = meta.agentview.roi_source.as_deref();
+    let boxes = match (source, &args.seeker) {
+        (None, None) => BoxSource::None,
+        (Some("seeker"), Some(p)) => {
+            let s = Checkpoint::open(p)?;
+            if s.meta.tokens.camera != "agentview" {
+                bail!("{}: a Seeker of camera {}, not agentview", p.display(), s.meta.tokens.camera);
+            }
+            BoxSource::Seeker {
+                checkpoint: s.dir.clone(),
+                weights: args.seeker_weights.clone().unwrap_or_else(|| args.weights.clone()),
+            }
+        }
+        (Some("seeker"), None) => bail!(
+            "{}: trained on Seeker boxes ({}); pass --seeker with that Seeker checkpoint",
+            ckpt.dir.display(),
+            meta.agentview.spec.rois.as_deref().unwrap_or("?")
+        ),
+        (Some("oracle"), None) => BoxSource::Oracle,
+        (Some("fixed"), None) => BoxSource::Whole,
+        (s, Some(p)) => bail!(
+            "{}: trained on {} boxes, so --seeker {} would change its ROI source",
+            ckpt.dir.display(),
+            s.unwrap_or("no"),
+            p.display()
+        ),
+        (Some(other), None) => bail!(
+            "{}: boxes of source `{other}` cannot be made online",
+            ckpt.dir.display()
+        ),
+    };
+    if matches!(boxes, BoxSource::Whole) && meta.agentview.spec.rois.as_deref().is_some_and(|r| !r.contains("fixed")) {
+        bail!("{}: unexpected ROI source", ckpt.dir.display());
+    }
+    Ok(LiveSpec {
+        checkpoint: ckpt.dir.clone(),
+        weights: args.weights.clone(),
+        boxes,
+        task,
+    })
+}
+
+/// A frozen Seeker running on the live agentview.
+struct LiveSeeker {
+    extractor: Extractor,
+    backbone: Backbone,
+    normalizers: seeker_data::Normalizers,
+    rotation: bool,
+}
+
+impl LiveSeeker {
+    fn load(checkpoint: &Path, weights: &Path, task: Task) -> Result<Self> {
+        let ckpt = Checkpoint::open(checkpoint)?;
+        let entry = ckpt.task(Some(task.description()), Some(task.name()))?;
+        let kind: BackboneKind = ckpt.meta.tokens.backbone.parse()?;
+        let backbone = Backbone::load(kind, weights)?;
+        if backbone.weights_sha256() != ckpt.meta.tokens.weights_sha256 {
+            bail!(
+                "{}: its tokens came from weights {}, {} is {}",
+                checkpoint.display(),
+                ckpt.meta.tokens.weights_sha256,
+                weights.display(),
+                backbone.weights_sha256()
+            );
+        }
+        Ok(LiveSeeker {
+            extractor: Extractor::new(&ckpt, entry.embedding.clone())?,
+            backbone,
+            rotation: ckpt.config.model.rotation,
+            normalizers: ckpt.normalizers.clone(),
+        })
+    }
+
+    /// The Seeker box of a live frame, in its pixels: the readout on the centre crop's tokens.
+    fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
+        let side = crop_side(frame.height().min(frame.width()));
+        let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
+        let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
+        if side != 224 {
+            crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
+        }
+        let tokens = self.backbone.embed(&[crop])?.patches;
+        let mut state = Vec::new();
+        for key in &lowdim_keys(self.rotation)[1..] {
+            let mut v = raw_state(obs, key)?;
+            self.normalizers.get(key)?.normalize(&mut v);
+            state.extend(v);
+        }
+        let view = ViewCrop {
+            top: top as f32,
+            left: left as f32,
+            side: side as f32,
+        };
+        let rois = self
+            .extractor
+            .demo(1, &mut |_| Ok(tokens.clone()), &state, &[view])?;
+        Ok(rois.box_at(0))
+    }
+}
+
+/// One proprioception key of a live observation, checked to be finite.
+fn raw_state(obs: &Observation, key: &str) -> Result<Vec<f32>> {
+    let v: Vec<f32> = match key {
+        EEF_POS => obs.eef_pos.iter().map(|&x| x as f32).collect(),
+        EEF_QUAT => obs.eef_quat.iter().map(|&x| x as f32).collect(),
+        GRIPPER => obs.gripper_qpos.iter().map(|&x| x as f32).collect(),
+        other => bail!("no live value for proprioception key {other}"),
+    };
+    if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+        bail!("the observation's {key} is {x}; expected finite proprioception");
+    }
+    Ok(v)
+}
+
+/// One frame's inputs to the policy.
+struct FrameInputs {
+    agentview: Vec<f32>,
+    eye_in_hand: Vec<f32>,
+    film: Option<[f32; 3]>,
+    state: Vec<f32>,
+    /// The crop box actually used, in the frame's pixels (drawn on videos).
+    shown: Option<BoxPx>,
+}
+
+/// The loaded models of one worker.
+struct Loaded {
+    policy: DiffusionPolicy,
+    scheduler: Box<dyn Scheduler>,
+    normalizers: seeker_data::Normalizers,
+    agentview: ViewInfo,
+    eye_in_hand: ViewInfo,
+    state_keys: Vec<String>,
+    film: bool,
+    backbone: Backbone,
+    seeker: Option<LiveSeeker>,
+    device: Device,
+}
+
+/// The policy of a row in closed loop.
+struct LivePolicy {
+    spec: Arc<LiveSpec>,
+    loaded: Option<Loaded>,
+    previous: Option<Observation>,
+    stages: StageTracker,
+}
+
+impl LivePolicy {
+    fn loaded(&mut self) -> Result<&Loaded> {
+        if self.loaded.is_none() {
+            let spec = &self.spec;
+            let ckpt = PolicyCheckpoint::open(&spec.checkpoint)?;
+            let device = seeker_model::device::inference();
+            let kind: BackboneKind = ckpt.meta.agentview.backbone.parse()?;
+            let backbone = Backbone::load(kind, &spec.weights)?;
+            if backbone.weights_sha256() != ckpt.meta.agentview.weights_sha256 {
+                bail!(
+                    "{}: its tokens came from weights {}, {} is {}",
+                    ckpt.dir.display(),
+                    ckpt.meta.agentview.weights_sha256,
+                    spec.weights.display(),
+                    backbone.weights_sha256()
+                );
+            }
+            let seeker = match &spec.boxes {
+                BoxSource::Seeker { checkpoint, weights } => {
+                    Some(LiveSeeker::load(checkpoint, weights, spec.task)?)
+                }
+                _ => None,
+            };
+            self.loaded = Some(Loaded {
+                policy: ckpt.policy(&device)?,
+                scheduler: ckpt
+                    .config
+                    .inference
+                    .build(NoiseSchedule::diffusion_policy())?,
+                normalizers: ckpt.normalizers.clone(),
+                agentview: ckpt.meta.agentview.clone(),
+                eye_in_hand: ckpt.meta.eye_in_hand.clone(),
+                state_keys: ckpt.meta.state_keys.clone(),
+                film: ckpt.config.model.film,
+                backbone,
+                seeker,
+                device,
+            });
+        }
+        self.loaded
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("the policy did not load"))
+    }
+
+    /// The stage-aware oracle box of a live frame (the state rule's stage).
+    fn oracle(&mut self, obs: &Observation, camera: &str) -> Result<BoxPx> {
+        let frame = obs
+            .cameras
+            .get(camera)
+            .with_context(|| format!("the observation has no {camera} image"))?;
+        let cam = Camera::from(frame);
+        let task = self.spec.task;
+        let picked = obs.object(task.picked())?;
+        let target = task.target().map(|t| obs.object(t)).transpose()?;
+        let stage = self.stages.update(&state_frame(obs, task)?);
+        let held = cam.box_of(&picked.points).0;
+        let tbox = target.map(|t| cam.box_of(&t.points).0);
+        Ok(oracle_box(stage, Some(held), tbox, frame.width, frame.height))
+    }
+
+    fn inputs(&mut self, obs: &Observation) -> Result<FrameInputs> {
+        let oracle = matches!(self.spec.boxes, BoxSource::Oracle);
+        let camera = self.loaded()?.agentview.camera.clone();
+        let oracle_roi = if oracle {
+            Some(self.oracle(obs, &camera)?)
+        } else {
+            None
+        };
+        let spec = self.spec.clone();
+        let l = self.loaded()?;
+        let image = |cam: &str| -> Result<Image<u8>> {
+            let f = obs
+                .cameras
+                .get(cam)
+                .with_context(|| format!("the observation has no {cam} image"))?;
+            Ok(Image::new(f.height, f.width, 3, f.image.clone())?)
+        };
+        let agent = image(&l.agentview.camera)?;
+        let eye = image(&l.eye_in_hand.camera)?;
+        let (w, h) = (agent.width(), agent.height());
+        let roi = match &spec.boxes {
+            BoxSource::None => None,
+            BoxSource::Whole => Some(BoxPx::full(w, h)),
+            BoxSource::Oracle => oracle_roi,
+            BoxSource::Seeker { .. } => match &l.seeker {
+                Some(s) => Some(s.roi(&agent, obs)?),
+                None => bail!("the Seeker did not load"),
+            },
+        };
+        let view = &l.agentview.spec.view;
+        let none: Jitter = view.no_jitter();
+        let focus = roi
+            .map(|r| view.focus_box(&r, w, h, &none))
+            .transpose()
+            .context("the live ROI")?;
+        let agent_in = policy_input(&agent, &l.agentview.spec, focus.as_ref(), &none, None)?;
+        let eye_view = &l.eye_in_hand.spec;
+        let eye_in = policy_input(&eye, eye_view, None, &eye_view.view.no_jitter(), None)?;
+        let tokens = l.backbone.embed_sized(&[agent_in, eye_in])?.patches;
+        let half = tokens.len() / 2;
+        let mut state = Vec::new();
+        for key in &l.state_keys {
+            let mut v = raw_state(obs, key)?;
+            l.normalizers.get(key)?.normalize(&mut v);
+            state.extend(v);
+        }
+        let scale = w as f32 / view.work_px as f32;
+        Ok(FrameInputs {
+            agentview: tokens[..half].to_vec(),
+            eye_in_hand: tokens[half..].to_vec(),
+            film: if l.film { focus.map(|b| view.film(&b)) } else { None },
+            state,
+            shown: focus.map(|b| {
+                BoxPx::new(b.x_min * scale, b.y_min * scale, b.x_max * scale, b.y_max * scale)
+            }),
+        })
+    }
+
+    fn decide(&mut self, obs: &Observation) -> Result<PolicyOutput> {
+        let previous = self.previous.take().unwrap_or_else(|| obs.clone());
+        let frames = [self.inputs(&previous)?, self.inputs(obs)?];
+        let l = self.loaded()?;
+        let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
+        let to = frames.len();
+        let cat = |f: &dyn Fn(&FrameInputs) -> Vec<f32>| -> Vec<f32> { frames.iter().flat_map(f).collect() };
+        let s = frames[1].state.len();
+        let film = match (l.film, frames[0].film, frames[1].film) {
+            (true, Some(p), Some(c)) => Some(
+                Tensor::<1>::from_floats([p, c].concat().as_slice(), &l.device).reshape([1, to, 3]),
+            ),
+            (true, _, _) => bail!("the policy has box FiLM but the frame has no box"),
+            _ => None,
+        };
+        let obs_t = PolicyObs {
+            agentview: Tensor::<1>::from_floats(cat(&|f| f.agentview.clone()).as_slice(), &l.device)
+                .reshape([1, to, a, d]),
+            eye_in_hand: Tensor::<1>::from_floats(cat(&|f| f.eye_in_hand.clone()).as_slice(), &l.device)
+                .reshape([1, to, a, d]),
+            film_box: film,
+            state: Tensor::<1>::from_floats(cat(&|f| f.state.clone()).as_slice(), &l.device)
+                .reshape([1, to, s]),
+        };
+        let chunk = l.policy.predict_action(obs_t, l.scheduler.as_ref())?;
+        let mut v = tensor_vec(chunk)?;
+        let norm = l.normalizers.get(ACTIONS)?;
+        norm.unnormalize(&mut v);
+        let dim = norm.dim();
+        let actions = v
+            .chunks_exact(dim)
+            .map(|c| {
+                let mut a = [0.0f64; 7];
+                for (o, x) in a.iter_mut().zip(c) {
+                    *o = f64::from(*x);
+                }
+                a
+            })
+            .collect();
+        Ok(PolicyOutput {
+            actions,
+            roi_box: frames[1].shown.map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
+            stage: None,
+        })
+    }
+}
+
+/// The state the stage rule reads, from a live observation.
+fn state_frame(obs: &Observation, task: Task) -> Result<StateFrame> {
+    let picked = obs.object(task.picked())?;
+    let target = task.target().map(|t| obs.object(t)).transpose()?;
+    let g = &obs.gripper_qpos;
+    if g.len() < 2 {
+        bail!("gripper_qpos has {} values, expected 2", g.len());
+    }
+    Ok(StateFrame {
+        eef_pos: obs.eef_pos,
+        fingers: [g[0], g[1]],
+        object_pos: picked.pos,
+        target_pos: target.map(|t| t.pos),
+    })
+}
+
+fn sim_err(e: anyhow::Error) -> SimError {
+    SimError::Invalid(format!("{e:#}"))
+}
+
+impl Policy for LivePolicy {
+    fn reset(&mut self, _seed: u64) {
+        self.previous = None;
+        self.stages = StageTracker::new();
+    }
+
+    fn act(&mut self, obs: &Observation) -> seeker_sim::Result<PolicyOutput> {
+        self.decide(obs).map_err(sim_err)
+    }
+
+    fn cameras(&self) -> Vec<String> {
+        vec!["agentview".into(), "robot0_eye_in_hand".into()]
+    }
+
+    fn history(&self) -> usize {
+        2
+    }
+
+    fn observe(&mut self, obs: &Observation) -> seeker_sim::Result<()> {
+        // The oracle's stage latch must see every step, rendered or not.
+        if matches!(self.spec.boxes, BoxSource::Oracle) {
+            let f = state_frame(obs, self.spec.task).map_err(sim_err)?;
+            self.stages.update(&f);
+        }
+        self.previous = Some(obs.clone());
+        Ok(())
+    }
+}
+
+fn eval(args: EvalArgs) -> Result<ExitCode> {
+    let task = Task::parse(&args.task)?;
+    let spec = Arc::new(live_spec(&args, task)?);
+    let row = PolicyCheckpoint::open(&args.run)?;
+    let name = format!("{} (step {})", row.meta.row, row.meta.step);
+    // Load once here so that a bad checkpoint or weights file fails before any simulator starts.
+    let mut probe = LivePolicy {
+        spec: spec.clone(),
+        loaded: None,
+        previous: None,
+        stages: StageTracker::new(),
+    };
+    probe.loaded()?;
+    drop(probe);
+    let mut config = EvalConfig::new(task, args.episodes);
+    config.seed = args.seed;
+    config.seed_groups = args.seeds;
+    config.workers = args.workers;
+    config.video_dir = args.video.clone();
+    let total = (args.episodes * args.seeds) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template("  {prefix} {bar:30} {pos}/{len} episodes [{elapsed_precise}] eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(task.name());
+    let make = {
+        let spec = spec.clone();
+        move || -> Box<dyn Policy> {
+            Box::new(LivePolicy {
+                spec: spec.clone(),
+                loaded: None,
+                previous: None,
+                stages: StageTracker::new(),
+            })
+        }
+    };
+    let start = Instant::now();
+    let report = evaluate(&config, &args.server.config(), &name, &make, &|n| bar.set_position(n as u64))
+        .with_context(|| format!("evaluating {} on {}", args.run.display(), task.name()))?;
+    bar.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    let json = serde_json::json!({
+        "report": report,
+        "row": row.meta.row,
+        "step": row.meta.step,
+        "checkpoint": row.dir,
+        "seconds": secs,
+        "episodes_per_hour": report.episodes.len() as f64 * 3600.0 / secs.max(1e-9),
+        "inference": row.config.inference,
+    });
+    if let Some(out) = &args.out {
+        seeker_data::atomic::write_bytes(out, serde_json::to_string_pretty(&json)?.as_bytes())
+            .with_context(|| format!("writing {}", out.display()))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&json)?);
+    } else {
+        for g in &report.groups {
+            println!("  group {}: {}/{} = {:.1} %", g.group, g.successes, g.episodes, 100.0 * g.success_rate);
+        }
+        println!(
+            "{} with {}: success {:.1} ± {:.1} % over {} seed group(s) of {} episodes; {:.0} s ({:.0} episodes/hour, {} retried)",
+            report.task,
+            report.policy,
+            100.0 * report.mean,
+            100.0 * report.std,
+            report.groups.len(),
+            args.episodes,
+            secs,
+            report.episodes.len() as f64 * 3600.0 / secs.max(1e-9),
+            report.retries
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// One row of the table.
+#[derive(Debug, serde::Serialize)]
+struct TableRow {
+    row: String,
+    agentview: String,
+    film: bool,
+    boxes: String,
+    train_steps: usize,
+    train_s: Option<f64>,
+    episodes: usize,
+    seed_groups: usize,
+    mean: f64,
+    std: f64,
+    eval_s: f64,
+    retries: usize,
+}
+
+/// The training time of a run: the sum over its sessions of the last `elapsed_s` logged
+/// before each restart (a resumed run starts its clock again).
+fn train_seconds(run: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).ok()?;
+    let (mut total, mut last) = (0.0, 0.0f64);
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).ok()?;
+        let e = v.get("elapsed_s")?.as_f64()?;
+        if e < last {
+            total += last;
+        }
+        last = e;
+    }
+    Some(total + last)
+}
+
+fn table(args: TableArgs) -> Result<ExitCode> {
+    let task = Task::parse(&args.task)?;
+    let mut rows = Vec::new();
+    for run in &args.runs {
+        let ckpt = PolicyCheckpoint::open(run)?;
+        let path = run.join(format!("eval_{}.json", task.name()));
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{}: no evaluation; run `seeker policy eval --run {} --task {} --out {}`", path.display(), run.display(), task.name(), path.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not an evaluation report", path.display()))?;
+        let r = &v["report"];
+        let num = |x: &serde_json::Value, what: &str| -> Result<f64> {
+            x.as_f64().with_context(|| format!("{}: `{what}` missing", path.display()))
+        };
+        let a = &ckpt.meta.agentview;
+        rows.push(TableRow {
+            row: ckpt.meta.row.clone(),
+            agentview: a.spec.view.mode.name().to_string(),
+            film: ckpt.config.model.film,
+            boxes: a.roi_source.clone().unwrap_or_else(|| "-".into()),
+            train_steps: ckpt.meta.step,
+            train_s: train_seconds(run),
+            episodes: r["episodes"].as_array().map_or(0, Vec::len),
+            seed_groups: r["groups"].as_array().map_or(0, Vec::len),
+            mean: num(&r["mean"], "report.mean")?,
+            std: num(&r["std"], "report.std")?,
+            eval_s: num(&v["seconds"], "seconds")?,
+            retries: r["retries"].as_u64().unwrap_or(0) as usize,
+        });
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("| row | agentview | box FiLM | boxes | training steps (min) | episodes | success % | evaluation (min) |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    for r in &rows {
+        println!(
+            "| {} | {} | {} | {} | {} ({}) | {} x {} | {:.1} ± {:.1} | {:.0} |",
+            r.row,
+            r.agentview,
+            if r.film { "yes" } else { "-" },
+            r.boxes,
+            r.train_steps,
+            r.train_s.map_or("?".into(), |s| format!("{:.0}", s / 60.0)),
+            r.seed_groups,
+            r.episodes / r.seed_groups.max(1),
+            100.0 * r.mean,
+            100.0 * r.std,
+            r.eval_s / 60.0
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// The policy run (its latest checkpoint).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// A dataset of the run's task whose frames stand in for live observations.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The Seeker checkpoint, for rows whose boxes came from Seeker.
+    #[arg(long)]
+    pub seeker: Option<PathBuf>,
+    #[arg(long, default_value = "weights/efficientnet-lite0.safetensors")]
+    pub weights: PathBuf,
+    /// Timed control steps (after one warm-up).
+    #[arg(long, default_value_t = 30)]
+    pub control_steps: usize,
+    /// Timed training steps (after one warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub train_steps: usize,
+    /// Python with torch for the training-step reference (default: $SEEKER_TORCH_PYTHON, else
+    /// .venv-ref/bin/python).
+    #[arg(long)]
+    pub python: Option<PathBuf>,
+    /// Skip the PyTorch reference.
+    #[arg(long)]
+    pub no_reference: bool,
+    /// Print the figures as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A stored frame as the simulator would send it: both cameras with their calibration and the
+/// proprioception.
+fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Result<Observation> {
+    use seeker_sim::protocol::CameraFrame;
+    let row = |key: &str| -> Result<Vec<f64>> {
+        let a = ds.array(demo, key)?;
+        let v = a.read_rows_f32(t, t + 1)?;
+        Ok(v.into_iter().map(f64::from).collect())
+    };
+    let mut cameras = std::collections::BTreeMap::new();
+    for cam in ["agentview", "robot0_eye_in_hand"] {
+        let img = ds.array(demo, &format!("obs/{cam}_image"))?;
+        let shape = img.shape().to_vec();
+        let image: Vec<u8> = img.read_rows(t, t + 1)?;
+        let k = row(&format!("obs/{cam}_intrinsics"))?;
+        let pose = row(&format!("obs/{cam}_world_from_camera"))?;
+        cameras.insert(
+            cam.to_string(),
+            CameraFrame {
+                height: shape[1],
+                width: shape[2],
+                image,
+                depth_mm: None,
+                intrinsics: k.try_into().map_err(|_| anyhow::anyhow!("{cam}_intrinsics: expected 9 values"))?,
+                world_from_camera: pose
+                    .try_into()
+                    .map_err(|_| anyhow::anyhow!("{cam}_world_from_camera: expected 16 values"))?,
+            },
+        );
+    }
+    let p3 = |v: Vec<f64>| -> Result<[f64; 3]> { v.try_into().map_err(|_| anyhow::anyhow!("expected 3 values")) };
+    let q4 = |v: Vec<f64>| -> Result<[f64; 4]> { v.try_into().map_err(|_| anyhow::anyhow!("expected 4 values")) };
+    Ok(Observation {
+        eef_pos: p3(row(EEF_POS)?)?,
+        eef_quat: q4(row(EEF_QUAT)?)?,
+        gripper_qpos: row(GRIPPER)?,
+        state: Vec::new(),
+        success: false,
+        objects: Default::default(),
+        cameras,
+        reward: None,
+    })
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// `seeker bench policy`: one control step (ROI, crop features, sampling), one training step
+/// beside the same modules in PyTorch, and the closed-loop episodes per hour of the run's
+/// evaluations.
+pub fn bench(args: BenchArgs) -> Result<ExitCode> {
+    let ckpt = PolicyCheckpoint::open(&args.run)?;
+    let ds = seeker_data::Dataset::open(&args.dataset)?;
+    let task = Task::parse(ds.env_name().unwrap_or("Stack"))?;
+    let eval_args = EvalArgs {
+        run: args.run.clone(),
+        task: task.name().into(),
+        episodes: 1,
+        seeds: 1,
+        seed: 0,
+        workers: 1,
+        video: None,
+        seeker: args.seeker.clone(),
+        weights: args.weights.clone(),
+        seeker_weights: None,
+        out: None,
+        server: ServerArgs {
+            python: None,
+            step_timeout: 60,
+        },
+        json: false,
+    };
+    let spec = Arc::new(live_spec(&eval_args, task)?);
+    if matches!(spec.boxes, BoxSource::Oracle) {
+        bail!("the oracle needs the simulator's object state; bench a Seeker or DiffPo row");
+    }
+    let mut live = LivePolicy {
+        spec,
+        loaded: None,
+        previous: None,
+        stages: StageTracker::new(),
+    };
+    live.loaded()?;
+    let len = ds.demos().first().map_or(0, |d| d.len);
+    if len < 2 {
+        bail!("{}: the first demo needs at least 2 frames", args.dataset.display());
+    }
+    let mut ms = Vec::new();
+    for i in 0..=args.control_steps {
+        let t = 1 + i % (len - 1);
+        let prev = stored_observation(&ds, 0, t - 1)?;
+        let obs = stored_observation(&ds, 0, t)?;
+        live.observe(&prev).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let start = Instant::now();
+        live.decide(&obs)?;
+        if i > 0 {
+            ms.push(1e3 * start.elapsed().as_secs_f64());
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    let (p50, p90) = (percentile(&ms, 0.5), percentile(&ms, 0.9));
+
+    let mut cfg = ckpt.config.clone();
+    let tmp = tempfile::tempdir()?;
+    cfg.run_dir = tmp.path().join("run");
+    let mut trainer = PolicyTrainer::new(cfg.clone(), false)?;
+    trainer.step()?;
+    let start = Instant::now();
+    for _ in 0..args.train_steps {
+        trainer.step()?;
+    }
+    let train_ms = 1e3 * start.elapsed().as_secs_f64() / args.train_steps.max(1) as f64;
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mut torch_ms = None;
+    if !args.no_reference {
+        let python = crate::bench::torch_python(args.python.as_deref());
+        let spec = tmp.path().join("spec.json");
+        let a = &ckpt.meta.agentview;
+        let m = &cfg.model;
+        std::fs::write(
+            &spec,
+            serde_json::to_vec(&serde_json::json!({
+                "batch": cfg.optim.batch_size, "tokens": a.grid[0] * a.grid[1], "token_dim": a.dim,
+                "state_dim": ckpt.meta.state_dim, "action_dim": ckpt.meta.action_dim,
+                "feature_dim": m.feature_dim, "keypoints": m.keypoints, "token_hidden": m.token_hidden,
+                "fused_dim": m.fused_dim, "film": m.film, "n_obs": m.n_obs, "horizon": m.horizon,
+                "down_dims": m.down_dims, "steps": args.train_steps, "threads": threads}))?,
+        )?;
+        eprintln!("  PyTorch reference ({}) …", python.display());
+        let v = crate::bench::run_reference(
+            "PyTorch",
+            &python,
+            &crate::bench::script_path("scripts/bench/policy_torch.py")?,
+            &spec,
+            &[("OMP_NUM_THREADS", threads.to_string())],
+        )?;
+        torch_ms = v["train_step_ms"].as_f64();
+    }
+    let evals: Vec<serde_json::Value> = std::fs::read_dir(&args.run)?
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with("eval_"))
+        .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+        .filter_map(|t| serde_json::from_str(&t).ok())
+        .collect();
+    let per_hour: Vec<f64> = evals.iter().filter_map(|v| v["episodes_per_hour"].as_f64()).collect();
+    let report = serde_json::json!({
+        "row": ckpt.meta.row,
+        "inference": ckpt.config.inference,
+        "control_step_ms_p50": p50,
+        "control_step_ms_p90": p90,
+        "train_step_ms": train_ms,
+        "batch": cfg.optim.batch_size,
+        "torch_train_step_ms": torch_ms,
+        "ratio_vs_torch": torch_ms.map(|t| train_ms / t),
+        "episodes_per_hour": per_hour,
+        "threads": threads,
+        "backend": seeker_model::device::backend_name(),
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: control step p50 {p50:.1} ms, p90 {p90:.1} ms ({:?}); training step {train_ms:.0} ms at batch {}{}; closed loop {:?} episodes/hour",
+            ckpt.meta.row,
+            ckpt.config.inference,
+            cfg.optim.batch_size,
+            torch_ms.map_or(String::new(), |t| format!(" (PyTorch {t:.0} ms, ratio {:.2})", train_ms / t)),
+            per_hour
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,463 @@
+//! Training windows of the policy from the two views' policy caches: per window the tokens of
+//! both views at the two observation frames (a cached training view drawn per frame, with
+//! Random Overlay's probability warmed up), the box FiLM input of the agentview's view, the
+//! normalised proprioception and the 16 normalised actions.
+
+use std::path::Path;
+
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use seeker_data::image::PolicyView;
+use seeker_data::{Dataset, Normalizers, RoiFile, WindowConfig, WindowSampler};
+use seeker_model::error::{Result, SeekerError};
+use seeker_model::proprio::{ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_vision::cache::{DemoTokens, FeatureCache, PolicySpec};
+use serde::{Deserialize, Serialize};
+
+use crate::config::PolicyConfig;
+use crate::encoder::Observation;
+
+/// The policy's proprioception, in this order: eef position (3), eef quaternion (4),
+/// gripper fingers (2).
+pub const STATE_KEYS: [&str; 3] = [EEF_POS, EEF_QUAT, GRIPPER];
+
+/// What one view's cache holds, as the checkpoint records it and evaluation rebuilds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewInfo {
+    pub camera: String,
+    pub backbone: String,
+    pub weights_sha256: String,
+    pub grid: [usize; 2],
+    pub dim: usize,
+    pub spec: PolicySpec,
+    /// The source kind of the ROI file the boxes came from (`seeker`, `oracle`, `fixed`), if any.
+    pub roi_source: Option<String>,
+}
+
+impl ViewInfo {
+    fn of(cache: &FeatureCache, dir: &Path) -> Result<ViewInfo> {
+        let m = cache.meta();
+        let spec = m.augment.policy.clone().ok_or_else(|| {
+            SeekerError::file(
+                dir,
+                "is a Seeker feature cache, not a policy cache: make it with `seeker features --view whole|crop|low-res-crop`",
+            )
+        })?;
+        let roi_source = spec.rois.as_ref().and_then(|r| {
+            r.rsplit_once('(')
+                .map(|(_, k)| k.trim_end_matches(')').to_string())
+        });
+        Ok(ViewInfo {
+            camera: m.camera.clone(),
+            backbone: m.backbone.clone(),
+            weights_sha256: m.weights_sha256.clone(),
+            grid: m.grid,
+            dim: m.dim,
+            spec,
+            roi_source,
+        })
+    }
+
+    pub fn view(&self) -> &PolicyView {
+        &self.spec.view
+    }
+
+    /// Errors unless `other` holds the same kind of view (what a second dataset of the same
+    /// run, or an evaluation, must match).
+    pub fn check_same(&self, other: &ViewInfo, what: &str) -> Result<()> {
+        let mine = (&self.camera, &self.backbone, &self.weights_sha256, self.grid, self.dim, &self.spec.view, self.spec.encoder_px, &self.roi_source);
+        let theirs = (&other.camera, &other.backbone, &other.weights_sha256, other.grid, other.dim, &other.spec.view, other.spec.encoder_px, &other.roi_source);
+        if mine != theirs {
+            return Err(SeekerError::Invalid(format!(
+                "{what}: its view is {:?} but the run's is {:?}",
+                theirs, mine
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One batch.
+#[derive(Debug, Clone)]
+pub struct PolicyBatch {
+    pub obs: Observation,
+    /// `[B, horizon, A]`, normalised.
+    pub actions: Tensor<3>,
+}
+
+struct DemoData {
+    len: usize,
+    /// `[T][views]` box FiLM inputs (empty without box FiLM).
+    film: Vec<Vec<[f32; 3]>>,
+    agentview: DemoTokens,
+    eye_in_hand: DemoTokens,
+    /// `[T, S]` normalised.
+    state: Vec<f32>,
+    /// `[T, A]` normalised.
+    actions: Vec<f32>,
+}
+
+/// Every dataset's demos; tokens stay memory-mapped.
+pub struct PolicySet {
+    demos: Vec<Vec<DemoData>>,
+    pub normalizers: Normalizers,
+    pub agentview: ViewInfo,
+    pub eye_in_hand: ViewInfo,
+    pub env_names: Vec<Option<String>>,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    pub views: usize,
+    film: bool,
+    window: WindowConfig,
+    sampler: WindowSampler,
+    seed: u64,
+}
+
+/// Errors on a non-finite value, naming the key and the frame.
+fn check_finite(path: &Path, demo: &str, key: &str, v: &[f32], dim: usize) -> Result<()> {
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(SeekerError::file(
+            path,
+            format!(
+                "data/{demo}/{key}: {} at frame {}; expected finite values",
+                v[i],
+                i / dim.max(1)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The clean and the overlaid training views of a cache's frame (the cache's evaluation
+/// view 0 counts as clean).
+fn partition(views: &[seeker_vision::cache::ViewSpec]) -> (Vec<usize>, Vec<usize>) {
+    let (mut clean, mut overlaid) = (Vec::new(), Vec::new());
+    for (i, v) in views.iter().enumerate() {
+        if v.overlay.is_some() {
+            overlaid.push(i);
+        } else {
+            clean.push(i);
+        }
+    }
+    (clean, overlaid)
+}
+
+/// The box FiLM input of every cached view of a demo: the cache's own boxes, or those of
+/// `rois` rebuilt with each view's recorded jitter.
+fn film_boxes(
+    tokens: &DemoTokens,
+    rois: Option<&RoiFile>,
+    demo: &str,
+    frame_px: [usize; 2],
+    cache: &Path,
+    view: &PolicyView,
+) -> Result<Vec<Vec<[f32; 3]>>> {
+    let boxes = match rois {
+        Some(f) => {
+            let i = f.demo_index(demo).ok_or_else(|| {
+                SeekerError::file(f.path(), format!("no ROIs for {demo}"))
+            })?;
+            let b = f.boxes(i)?;
+            if b.len() != tokens.frames {
+                return Err(SeekerError::file(
+                    f.path(),
+                    format!("{demo}: {} boxes for {} frames", b.len(), tokens.frames),
+                ));
+            }
+            Some(b)
+        }
+        None => None,
+    };
+    let mut out = Vec::with_capacity(tokens.frames);
+    for (t, views) in tokens.views.iter().enumerate() {
+        let mut row = Vec::with_capacity(views.len());
+        for (k, v) in views.iter().enumerate() {
+            let focus = match &boxes {
+                Some(b) => {
+                    let jitter = v.jitter.ok_or_else(|| {
+                        SeekerError::file(cache, format!("{demo} frame {t} view {k}: no recorded jitter"))
+                    })?;
+                    Some(view.focus_box(&b[t], frame_px[1], frame_px[0], &jitter)?)
+                }
+                None => v.focus,
+            };
+            let focus = focus.ok_or_else(|| {
+                SeekerError::file(
+                    cache,
+                    format!("{demo} frame {t} view {k}: no box; model.film needs every view's box"),
+                )
+            })?;
+            row.push(view.film(&focus));
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+impl PolicySet {
+    /// Opens every dataset and its two caches, checks that they agree, fits the normalisers
+    /// (or takes `normalizers`, on resume).
+    pub fn load(cfg: &PolicyConfig, normalizers: Option<Normalizers>) -> Result<Self> {
+        cfg.validate().map_err(SeekerError::Invalid)?;
+        let mut opened = Vec::new();
+        let mut agent_info: Option<ViewInfo> = None;
+        let mut eye_info: Option<ViewInfo> = None;
+        for spec in &cfg.datasets {
+            let ds = Dataset::open(&spec.path)?;
+            if ds.demos().is_empty() {
+                return Err(SeekerError::file(&spec.path, "holds no demos"));
+            }
+            let agent = FeatureCache::open(&spec.agentview)?;
+            agent.check_dataset(&ds)?;
+            let eye = FeatureCache::open(&spec.eye_in_hand)?;
+            eye.check_dataset(&ds)?;
+            let a = ViewInfo::of(&agent, &spec.agentview)?;
+            let e = ViewInfo::of(&eye, &spec.eye_in_hand)?;
+            if e.spec.view.mode.crops() {
+                return Err(SeekerError::file(
+                    &spec.eye_in_hand,
+                    "the wrist view is never cropped: make it with --view whole",
+                ));
+            }
+            if (a.grid, a.dim, &a.backbone) != (e.grid, e.dim, &e.backbone) {
+                return Err(SeekerError::file(
+                    &spec.eye_in_hand,
+                    format!(
+                        "tokens {} {:?}x{} differ from the agentview's {} {:?}x{}",
+                        e.backbone, e.grid, e.dim, a.backbone, a.grid, a.dim
+                    ),
+                ));
+            }
+            let mut a = a;
+            let film_rois = match &spec.film_rois {
+                Some(path) => {
+                    let f = RoiFile::open(path)?;
+                    if f.provenance().camera.as_deref().is_some_and(|c| c != a.camera) {
+                        return Err(SeekerError::file(
+                            path,
+                            format!("holds boxes of another camera than {}", a.camera),
+                        ));
+                    }
+                    a.roi_source = Some(f.provenance().source.kind().to_string());
+                    Some(f)
+                }
+                None => None,
+            };
+            if cfg.model.film && a.roi_source.is_none() {
+                return Err(SeekerError::file(
+                    &spec.agentview,
+                    "model.film needs boxes: make the agentview cache with --rois FILE, or give film_rois",
+                ));
+            }
+            match &agent_info {
+                None => agent_info = Some(a),
+                Some(first) => first.check_same(&a, &spec.agentview.display().to_string())?,
+            }
+            match &eye_info {
+                None => eye_info = Some(e),
+                Some(first) => first.check_same(&e, &spec.eye_in_hand.display().to_string())?,
+            }
+            opened.push((spec, ds, agent, eye, film_rois));
+        }
+        let (Some(agentview), Some(eye_in_hand)) = (agent_info, eye_info) else {
+            return Err(SeekerError::Invalid("no datasets".into()));
+        };
+        let mut keys = vec![ACTIONS];
+        keys.extend(STATE_KEYS);
+        let normalizers = match normalizers {
+            Some(n) => n,
+            None => {
+                let all: Vec<Dataset> = opened.iter().map(|(_, ds, _, _, _)| ds.clone()).collect();
+                Normalizers::fit(&all, &keys)?
+            }
+        };
+        let action_dim = normalizers.get(ACTIONS)?.dim();
+        let dims: Vec<usize> = STATE_KEYS
+            .iter()
+            .map(|k| normalizers.get(k).map(|n| n.dim()))
+            .collect::<std::result::Result<_, _>>()?;
+        let state_dim = dims.iter().sum();
+        let mut demos = Vec::new();
+        let mut views = usize::MAX;
+        for (spec, ds, agent, eye, film_rois) in &opened {
+            views = views.min(agent.meta().views).min(eye.meta().views);
+            let mut list = Vec::with_capacity(ds.demos().len());
+            for (i, d) in ds.demos().iter().enumerate() {
+                let mut parts = Vec::new();
+                for (key, dim) in STATE_KEYS.iter().zip(&dims) {
+                    let mut v = ds.array(i, key)?.read_all_f32()?;
+                    if v.len() != d.len * dim {
+                        return Err(SeekerError::file(
+                            &spec.path,
+                            format!("data/{}/{key}: expected {} x {dim} values, found {}", d.name, d.len, v.len()),
+                        ));
+                    }
+                    check_finite(&spec.path, &d.name, key, &v, *dim)?;
+                    normalizers.get(key)?.normalize(&mut v);
+                    parts.push(v);
+                }
+                let mut state = Vec::with_capacity(d.len * state_dim);
+                for t in 0..d.len {
+                    for (v, dim) in parts.iter().zip(&dims) {
+                        state.extend_from_slice(&v[t * dim..(t + 1) * dim]);
+                    }
+                }
+                let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
+                if actions.len() != d.len * action_dim {
+                    return Err(SeekerError::file(
+                        &spec.path,
+                        format!("data/{}/actions: expected {} x {action_dim} values, found {}", d.name, d.len, actions.len()),
+                    ));
+                }
+                check_finite(&spec.path, &d.name, ACTIONS, &actions, action_dim)?;
+                normalizers.get(ACTIONS)?.normalize(&mut actions);
+                let agentview = agent.demo(&d.name)?;
+                let film = if cfg.model.film {
+                    let view = agent
+                        .meta()
+                        .augment
+                        .policy
+                        .as_ref()
+                        .map(|p| p.view.clone())
+                        .unwrap_or_default();
+                    film_boxes(
+                        &agentview,
+                        film_rois.as_ref(),
+                        &d.name,
+                        agent.meta().frame_px,
+                        &spec.agentview,
+                        &view,
+                    )?
+                } else {
+                    Vec::new()
+                };
+                list.push(DemoData {
+                    len: d.len,
+                    film,
+                    agentview,
+                    eye_in_hand: eye.demo(&d.name)?,
+                    state,
+                    actions,
+                });
+            }
+            demos.push(list);
+        }
+        let env_names = opened
+            .iter()
+            .map(|(_, ds, _, _, _)| ds.env_name().map(str::to_string))
+            .collect();
+        let window = WindowConfig {
+            n_obs_steps: cfg.model.n_obs,
+            horizon: cfg.model.horizon,
+            pad_after: cfg.model.n_action_steps.saturating_sub(1).min(cfg.model.horizon - 1),
+        };
+        let episodes: Vec<Vec<usize>> = demos
+            .iter()
+            .map(|l| l.iter().map(|d| d.len).collect())
+            .collect();
+        let sampler = WindowSampler::new(&window, &episodes, cfg.schedule.seed)?;
+        Ok(PolicySet {
+            demos,
+            normalizers,
+            agentview,
+            eye_in_hand,
+            env_names,
+            state_dim,
+            action_dim,
+            views,
+            film: cfg.model.film,
+            window,
+            sampler,
+            seed: cfg.schedule.seed,
+        })
+    }
+
+    /// Windows in one pass over the data.
+    pub fn windows(&self) -> usize {
+        self.sampler.len()
+    }
+
+    /// Batch `step`: samples `step·B .. (step+1)·B` of the sampler's endless order. Each
+    /// frame of each view takes an overlaid cached view with probability `overlay_p` (when
+    /// the cache has one), else a clean one; `augmented = false` takes view 0 throughout.
+    pub fn batch(
+        &self,
+        step: usize,
+        batch_size: usize,
+        overlay_p: f32,
+        augmented: bool,
+        device: &Device,
+    ) -> Result<PolicyBatch> {
+        let to = self.window.n_obs_steps;
+        let h = self.window.horizon;
+        let np = self.agentview.grid[0] * self.agentview.grid[1];
+        let d = self.agentview.dim;
+        let (s, a) = (self.state_dim, self.action_dim);
+        let mut agent = Vec::with_capacity(batch_size * to * np * d);
+        let mut eye = Vec::with_capacity(batch_size * to * np * d);
+        let mut film: Vec<f32> = Vec::with_capacity(batch_size * to * 3);
+        let mut state = Vec::with_capacity(batch_size * to * s);
+        let mut actions = Vec::with_capacity(batch_size * h * a);
+        for i in 0..batch_size {
+            let n = (step * batch_size + i) as u64;
+            let w = self.sampler.nth(n);
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(self.seed ^ n.wrapping_mul(0xD1B5_4A32_D192_ED03));
+            let demo = &self.demos[w.source][w.demo];
+            for f in self.window.obs_frames(w.t, demo.len) {
+                for (cache, out, is_agent) in [
+                    (&demo.agentview, &mut agent, true),
+                    (&demo.eye_in_hand, &mut eye, false),
+                ] {
+                    let specs = cache.views.get(f).map(Vec::as_slice).unwrap_or(&[]);
+                    let v = if augmented {
+                        let (clean, overlaid) = partition(&specs[..specs.len().min(self.views)]);
+                        let pool = if !overlaid.is_empty() && rng.random::<f32>() < overlay_p {
+                            overlaid
+                        } else {
+                            clean
+                        };
+                        pool.get(rng.random_range(0..pool.len().max(1))).copied().unwrap_or(0)
+                    } else {
+                        0
+                    };
+                    let t = cache.tokens(f, v).ok_or_else(|| {
+                        SeekerError::Invalid(format!(
+                            "policy cache: no tokens for dataset {} demo {} frame {f} view {v}",
+                            w.source, w.demo
+                        ))
+                    })?;
+                    out.extend_from_slice(&t);
+                    if is_agent && self.film {
+                        let b = demo.film.get(f).and_then(|fv| fv.get(v)).ok_or_else(|| {
+                            SeekerError::Invalid(format!(
+                                "policy cache: no box for dataset {} demo {} frame {f} view {v}",
+                                w.source, w.demo
+                            ))
+                        })?;
+                        film.extend(b);
+                    }
+                }
+                state.extend_from_slice(&demo.state[f * s..(f + 1) * s]);
+            }
+            for f in self.window.action_frames(w.t, demo.len) {
+                actions.extend_from_slice(&demo.actions[f * a..(f + 1) * a]);
+            }
+        }
+        let t4 = |v: &[f32]| Tensor::<1>::from_floats(v, device).reshape([batch_size, to, np, d]);
+        Ok(PolicyBatch {
+            obs: Observation {
+                agentview: t4(&agent),
+                eye_in_hand: t4(&eye),
+                film_box: self.film.then(|| {
+                    Tensor::<1>::from_floats(film.as_slice(), device).reshape([batch_size, to, 3])
+                }),
+                state: Tensor::<1>::from_floats(state.as_slice(), device)
+                    .reshape([batch_size, to, s]),
+            },
+            actions: Tensor::<1>::from_floats(actions.as_slice(), device)
+                .reshape([batch_size, h, a]),
+        })
+    }
+}

@@ -1,0 +1,347 @@
+//! The policy half end to end on a small made dataset with real EfficientNet-Lite0 weights
+//! (`scripts/setup.sh`): policy caches of both views (whole and ROI crop), training that
+//! lowers the loss, a resumed run that repeats the uninterrupted one exactly, a checkpoint
+//! whose EMA policy samples an action chunk, and the refusals of bad input.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use seeker_data::image::{BoxPx, PolicyView, TextureBank, ViewMode};
+use seeker_data::roi_file::{ImageSize, Source};
+use seeker_data::{Dataset, DatasetWriter, KeyTarget, Provenance, RoiDemo, RoiWriter, WriteOptions};
+use seeker_policy::config::{PolicyConfig, PolicyDataset, PolicyModel, PolicySchedule};
+use seeker_policy::samples::PolicySet;
+use seeker_policy::{PolicyCheckpoint, PolicyTrainer};
+use seeker_vision::cache::{self, AugmentSpec, BuildConfig, PolicySpec};
+use seeker_vision::{Backbone, BackboneKind};
+
+fn weights() -> PathBuf {
+    let p =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../weights/efficientnet-lite0.safetensors");
+    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
+    p
+}
+
+const LENS: [usize; 2] = [14, 12];
+
+/// Two demos of a red square moving over a grey table, both cameras, the proprioception the
+/// policy reads and actions that follow the square.
+fn make_dataset(path: &Path) {
+    let mut w = DatasetWriter::create(
+        path,
+        &serde_json::json!({"env_name": "Stack"}),
+        WriteOptions::default(),
+    )
+    .unwrap();
+    for n in LENS {
+        let mut d = w.demo().unwrap();
+        let mut px = vec![0u8; n * 240 * 240 * 3];
+        for (i, v) in px.iter_mut().enumerate() {
+            *v = 60 + ((i / 3 / 240) % 40) as u8 + (i % 3) as u8 * 20;
+        }
+        let (mut eef, mut quat, mut actions, mut grip) = (vec![], vec![], vec![], vec![]);
+        for t in 0..n {
+            let x = 30 + t * 12;
+            for y in 90..126 {
+                for xx in x..x + 36 {
+                    let i = ((t * 240 + y) * 240 + xx) * 3;
+                    px[i..i + 3].copy_from_slice(&[220, 20, 20]);
+                }
+            }
+            eef.extend([t as f64 * 0.1, 0.0, 1.0]);
+            quat.extend([0.0, 1.0, 0.0, 0.0]);
+            grip.extend([0.04 - 0.002 * t as f64, -0.04 + 0.002 * t as f64]);
+            actions.extend([t as f64 / n as f64, 0.1, 0.0, 0.0, 0.0, 0.0, -1.0]);
+        }
+        d.write("actions", &[n, 7], &actions).unwrap();
+        d.write("obs/agentview_image", &[n, 240, 240, 3], &px).unwrap();
+        d.write("obs/robot0_eye_in_hand_image", &[n, 240, 240, 3], &px).unwrap();
+        d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
+        d.write("obs/robot0_eef_quat", &[n, 4], &quat).unwrap();
+        d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
+        d.finish().unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// The square's box in every frame, as an oracle ROI file.
+fn make_rois(ds: &Dataset, out: &Path) -> BTreeMap<String, Vec<BoxPx>> {
+    let p = Provenance::new(
+        Source::Oracle {
+            key: "obs/oracle_bbox_agentview".into(),
+        },
+        "agentview",
+        ImageSize {
+            width: 240,
+            height: 240,
+        },
+        None,
+    );
+    let mut w = RoiWriter::new(ds, KeyTarget::Sidecar(out.to_path_buf()), false, p).unwrap();
+    let mut all = BTreeMap::new();
+    for (i, d) in ds.demos().iter().enumerate() {
+        let boxes: Vec<BoxPx> = (0..d.len)
+            .map(|t| {
+                let x = 30.0 + 12.0 * t as f32;
+                BoxPx::new(x, 90.0, x + 36.0, 126.0)
+            })
+            .collect();
+        w.write(i, &RoiDemo::boxes(boxes.clone())).unwrap();
+        all.insert(d.name.clone(), boxes);
+    }
+    w.commit().unwrap();
+    all
+}
+
+fn build(
+    ds: &Dataset,
+    net: &Backbone,
+    camera: &str,
+    mode: ViewMode,
+    boxes: Option<&BTreeMap<String, Vec<BoxPx>>>,
+    out: &Path,
+) {
+    let textures = TextureBank::procedural(4, 64, 0).unwrap();
+    let cfg = BuildConfig {
+        camera: camera.into(),
+        augment: AugmentSpec {
+            count: 2,
+            seed: 0,
+            crop_px: 224,
+            overlay_alpha: 0.6,
+            overlay_prob: 0.5,
+            textures: "procedural:4:0".into(),
+            policy: Some(PolicySpec {
+                view: PolicyView::with_mode(mode),
+                encoder_px: 112,
+                rois: boxes.map(|_| "rois.hdf5 (oracle)".to_string()),
+            }),
+        },
+        textures: &textures,
+        batch_frames: 4,
+        boxes,
+    };
+    cache::build(ds, net, &cfg, out, &mut |_| {}, &|| false).unwrap();
+}
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+fn fixture() -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    make_dataset(&root.join("d.hdf5"));
+    let ds = Dataset::open(root.join("d.hdf5")).unwrap();
+    let boxes = make_rois(&ds, &root.join("rois.hdf5"));
+    let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    build(&ds, &net, "robot0_eye_in_hand", ViewMode::Whole, None, &root.join("eye"));
+    build(&ds, &net, "agentview", ViewMode::Crop, Some(&boxes), &root.join("crop"));
+    build(&ds, &net, "agentview", ViewMode::Whole, None, &root.join("whole"));
+    Fixture { _dir: dir, root }
+}
+
+fn config(root: &Path, agentview: &str, film: bool, run: &str, steps: usize) -> PolicyConfig {
+    let mut cfg = PolicyConfig {
+        run_dir: root.join(run),
+        row: "test".into(),
+        datasets: vec![PolicyDataset {
+            path: root.join("d.hdf5"),
+            agentview: root.join(agentview),
+            eye_in_hand: root.join("eye"),
+            film_rois: None,
+        }],
+        model: PolicyModel {
+            film,
+            down_dims: vec![16, 32],
+            feature_dim: 16,
+            keypoints: 8,
+            token_hidden: 16,
+            fused_dim: 32,
+            ..PolicyModel::default()
+        },
+        optim: Default::default(),
+        schedule: PolicySchedule {
+            steps,
+            checkpoint_every: 1000,
+            overlay_warmup_steps: 10,
+            ..PolicySchedule::default()
+        },
+        inference: seeker_model::scheduler::SchedulerConfig::ddim(),
+    };
+    cfg.optim.batch_size = 8;
+    cfg.optim.lr = 1e-3;
+    cfg.optim.warmup_steps = 5;
+    cfg
+}
+
+#[test]
+fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
+    let fx = fixture();
+    let root = &fx.root;
+    let ds = Dataset::open(root.join("d.hdf5")).unwrap();
+    let crop = seeker_vision::cache::FeatureCache::open(root.join("crop")).unwrap();
+    assert_eq!(crop.meta().grid, [7, 7], "112 px through four stride-2 stages");
+    let demo = crop.demo("demo_0").unwrap();
+    let v0 = &demo.views[3][0];
+    let b = v0.focus.unwrap();
+    // The square (36 px at 240 → 33.6 at 224) plus 8 px a side, centred on it.
+    assert!((b.width() - (36.0 * 224.0 / 240.0 + 16.0)).abs() < 1e-3, "{b:?}");
+    assert!(demo.views[3][1].overlay.is_none() && demo.views[3][2].overlay.is_some());
+    drop(ds);
+
+    // The loss falls: 150 steps on two demos.
+    let mut long_cfg = config(root, "crop", true, "long", 150);
+    long_cfg.optim.lr = 3e-3;
+    let mut t = PolicyTrainer::new(long_cfg, false).unwrap();
+    let mut long = Vec::new();
+    while t.step < 150 {
+        long.push(t.step().unwrap().loss);
+    }
+    let head: f32 = long[..10].iter().sum::<f32>() / 10.0;
+    let tail: f32 = long[140..].iter().sum::<f32>() / 10.0;
+    // Measured: 1.11 → 0.75 (a model that does not learn stays at the noise's variance, 1).
+    assert!(tail < 0.8 * head, "loss {head} → {tail}");
+
+    // Straight to 40 steps, against 20 + a resume to 40.
+    let cfg = config(root, "crop", true, "a", 40);
+    let mut t = PolicyTrainer::new(cfg.clone(), false).unwrap();
+    let mut losses = Vec::new();
+    while t.step < 40 {
+        losses.push(t.step().unwrap().loss);
+    }
+    t.save().unwrap();
+
+    let mut cfg_b = config(root, "crop", true, "b", 40);
+    let mut t = PolicyTrainer::new(cfg_b.clone(), false).unwrap();
+    while t.step < 20 {
+        t.step().unwrap();
+    }
+    t.save().unwrap();
+    cfg_b.schedule.steps = 40;
+    let mut t = PolicyTrainer::new(cfg_b, true).unwrap();
+    assert_eq!(t.step, 20);
+    let mut resumed = Vec::new();
+    while t.step < 40 {
+        resumed.push(t.step().unwrap().loss);
+    }
+    t.save().unwrap();
+    assert_eq!(&losses[20..], resumed.as_slice(), "a resumed run repeats its batches and noise");
+    // The checkpoints' EMA policies sample an 8-step chunk from a batch's observation, the
+    // same chunk for the same noise: the resumed EMA is the uninterrupted one.
+    let device = seeker_model::device::inference();
+    let sample = |run: &str| -> Vec<f32> {
+        let ckpt = PolicyCheckpoint::open(&root.join(run)).unwrap();
+        assert_eq!(ckpt.meta.agentview.roi_source.as_deref(), Some("oracle"));
+        assert_eq!(ckpt.meta.step, 40);
+        let policy = ckpt.policy(&device).unwrap();
+        let set = PolicySet::load(&ckpt.config, Some(ckpt.normalizers.clone())).unwrap();
+        let batch = set.batch(0, 2, 0.0, false, &device).unwrap();
+        let sched = ckpt
+            .config
+            .inference
+            .build(seeker_model::scheduler::NoiseSchedule::diffusion_policy())
+            .unwrap();
+        device.seed(7);
+        let chunk = policy.predict_action(batch.obs, sched.as_ref()).unwrap();
+        assert_eq!(chunk.dims(), [2, 8, 7]);
+        chunk.into_data().try_to_vec::<f32>().unwrap()
+    };
+    let (a, b) = (sample("a"), sample("b"));
+    assert!(a.iter().all(|x| x.is_finite()));
+    assert_eq!(a, b, "the resumed run's EMA policy samples what the uninterrupted one does");
+}
+
+#[test]
+fn bad_input_is_refused_in_one_line() {
+    let fx = fixture();
+    let root = &fx.root;
+    // Box FiLM on a whole view made without boxes.
+    let err = PolicySet::load(&config(root, "whole", true, "r", 10), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("model.film needs boxes"), "{err}");
+    // A wrist cache made as a crop.
+    let mut cfg = config(root, "crop", true, "r", 10);
+    cfg.datasets[0].eye_in_hand = root.join("crop");
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(err.contains("never cropped"), "{err}");
+    // A crop cache without an ROI file.
+    let ds = Dataset::open(root.join("d.hdf5")).unwrap();
+    let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    let textures = TextureBank::procedural(4, 64, 0).unwrap();
+    let bc = BuildConfig {
+        camera: "agentview".into(),
+        augment: AugmentSpec {
+            count: 0,
+            seed: 0,
+            crop_px: 224,
+            overlay_alpha: 0.6,
+            overlay_prob: 0.5,
+            textures: "procedural:4:0".into(),
+            policy: Some(PolicySpec {
+                view: PolicyView::with_mode(ViewMode::Crop),
+                encoder_px: 112,
+                rois: None,
+            }),
+        },
+        textures: &textures,
+        batch_frames: 4,
+        boxes: None,
+    };
+    let err = cache::build(&ds, &net, &bc, &root.join("x"), &mut |_| {}, &|| false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("needs boxes") && err.contains("seeker roi oracle"), "{err}");
+    // A box outside the image.
+    let mut far = BTreeMap::new();
+    for d in ds.demos() {
+        far.insert(d.name.clone(), vec![BoxPx::new(200.0, 10.0, 260.0, 40.0); d.len]);
+    }
+    let bc = BuildConfig {
+        boxes: Some(&far),
+        ..bc
+    };
+    let err = cache::build(&ds, &net, &bc, &root.join("y"), &mut |_| {}, &|| false)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("outside the image") && err.contains("demo_0 frame 0"), "{err}");
+    // NaN in the proprioception (our writer refuses to store one; h5py does not).
+    make_dataset(&root.join("nan.hdf5"));
+    let python = std::env::var("SEEKER_PYTHON").unwrap_or_else(|_| {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../.venv/bin/python")
+            .display()
+            .to_string()
+    });
+    let ok = std::process::Command::new(&python)
+        .arg("-c")
+        .arg("import h5py,sys; f=h5py.File(sys.argv[1],'r+'); d=f['data/demo_0/obs/robot0_eef_pos']; d[3,0]=float('nan'); f.close()")
+        .arg(root.join("nan.hdf5"))
+        .status()
+        .expect("python with h5py (scripts/setup.sh)");
+    assert!(ok.success());
+    let mut cfg = config(root, "crop", true, "r", 10);
+    cfg.datasets[0].path = root.join("nan.hdf5");
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(
+        err.contains("nan.hdf5") && err.contains("robot0_eef_pos") && err.contains("row 3") && err.contains("finite"),
+        "{err}"
+    );
+    // A Seeker cache is not a policy cache.
+    let seeker = BuildConfig {
+        augment: AugmentSpec {
+            policy: None,
+            ..bc.augment.clone()
+        },
+        boxes: None,
+        ..bc
+    };
+    cache::build(&ds, &net, &seeker, &root.join("s"), &mut |_| {}, &|| false).unwrap();
+    let mut cfg = config(root, "s", false, "r", 10);
+    cfg.datasets[0].agentview = root.join("s");
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(err.contains("not a policy cache"), "{err}");
+}

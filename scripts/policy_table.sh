@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The policy table (README, "Policy success"): the rows of the paper's Table 1 on our simulator.
+#   collect TRAIN_EP Stack demos -> Seeker ROIs of every frame (a frozen Seeker, $SEEKER) and the
+#   oracle's -> policy caches of every view the rows need -> train each row -> closed-loop
+#   success over EPISODES test episodes x SEEDS seed groups (seeds from 100 000) -> the table.
+#
+#   scripts/policy_table.sh                     every row, the README's sizes
+#   ROWS="diffpo seeker" EPISODES=10 scripts/policy_table.sh
+#   SEEKER=runs/full SOURCE=data/full/Stack_train.hdf5 scripts/policy_table.sh
+#
+# Every step resumes: collection adds missing demos, caches extend, training continues from
+# its latest checkpoint, an evaluation already written is kept (delete its JSON to redo it).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+TASK=Stack                      # configs/policy/*.toml name Stack's files
+TRAIN_EP=${TRAIN_EP:-100}
+EPISODES=${EPISODES:-50}
+SEEDS=${SEEDS:-1}
+VIEWS=${VIEWS:-2}               # training draws per frame in the policy caches
+SEEKER=${SEEKER:-runs/demo}     # the frozen Seeker whose boxes the Seeker rows use
+ROWS=${ROWS:-"diffpo seeker oracle film_only lowres_crop"}
+WORKERS=${WORKERS:-2}
+export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
+S=target/release/seeker
+W=weights/efficientnet-lite0.safetensors
+D=data/policy
+P="$D/${TASK}_train"
+mkdir -p "$D" runs/policy
+[ -x "$S" ] || cargo build --release --locked -p seeker-cli
+if [ ! -f "$SEEKER/latest" ] && [ ! -f "$SEEKER/meta.json" ]; then
+  echo "no Seeker checkpoint at $SEEKER: run scripts/demo.sh first, or set SEEKER=RUN" >&2
+  exit 2
+fi
+
+# A collection made elsewhere with the same seeds (scripts/demo.sh --full) is linked, not redone.
+if [ -n "${SOURCE:-}" ] && [ -f "$SOURCE" ] && [ ! -e "$P.hdf5" ]; then ln "$SOURCE" "$P.hdf5"; fi
+$S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$WORKERS" --seed 0
+[ -f "$P.seeker.rois.hdf5" ] || $S extract --checkpoint "$SEEKER" --dataset "$P.hdf5" --weights $W \
+  --out "$P.seeker.rois.hdf5"
+[ -f "$P.oracle.rois.hdf5" ] || $S roi oracle --dataset "$P.hdf5" --out "$P.oracle.rois.hdf5"
+$S roi stages --dataset "$P.hdf5"
+
+cache() { # out camera view [rois]
+  local rois=(); [ -n "${4:-}" ] && rois=(--rois "$4")
+  $S features --dataset "$P.hdf5" --camera "$2" --view "$3" "${rois[@]}" --augment "$VIEWS" \
+    --weights $W --out "$1"
+}
+cache "$P.eye_in_hand" robot0_eye_in_hand whole
+for row in $ROWS; do
+  case $row in
+    diffpo|film_only) cache "$P.agentview_whole" agentview whole ;;
+    seeker) cache "$P.agentview_seeker" agentview crop "$P.seeker.rois.hdf5" ;;
+    lowres_crop) cache "$P.agentview_lowres" agentview low-res-crop "$P.seeker.rois.hdf5" ;;
+    oracle) cache "$P.agentview_oracle" agentview crop "$P.oracle.rois.hdf5" ;;
+    *) echo "unknown row $row" >&2; exit 2 ;;
+  esac
+done
+
+for row in $ROWS; do
+  RUN=runs/policy/$row
+  RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
+  $S policy train --config configs/policy/$row.toml $RESUME --quiet
+  OUT="$RUN/eval_${TASK}.json"
+  SEEKER_ARG=(); case $row in seeker|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;; esac
+  [ -f "$OUT" ] || $S policy eval --run "$RUN" --task $TASK --episodes "$EPISODES" --seeds "$SEEDS" \
+    --workers "$WORKERS" "${SEEKER_ARG[@]}" --out "$OUT"
+done
+$S policy table --runs $(for r in $ROWS; do echo -n "runs/policy/$r "; done) --task $TASK
