@@ -68,11 +68,14 @@ pub struct FeaturesArgs {
     pub encoder_px: usize,
 }
 
+/// Every demo's boxes, by demo name.
+type DemoBoxes = BTreeMap<String, Vec<BoxPx>>;
+
 /// The policy view's settings and every demo's boxes, from the flags.
 fn policy_spec(
     args: &FeaturesArgs,
     dataset: &Dataset,
-) -> Result<Option<(PolicySpec, Option<BTreeMap<String, Vec<BoxPx>>>)>> {
+) -> Result<Option<(PolicySpec, Option<DemoBoxes>)>> {
     let Some(mode) = &args.view else {
         if args.rois.is_some() {
             anyhow::bail!("--rois is for a policy cache: give --view whole|crop|low-res-crop");

@@ -27,7 +27,9 @@ use seeker_model::roi::ViewCrop;
 use seeker_model::run::RunDir;
 use seeker_model::scheduler::{NoiseSchedule, Scheduler};
 use seeker_policy::samples::ViewInfo;
-use seeker_policy::{DiffusionPolicy, Observation as PolicyObs, PolicyCheckpoint, PolicyConfig, PolicyTrainer};
+use seeker_policy::{
+    DiffusionPolicy, Observation as PolicyObs, PolicyCheckpoint, PolicyConfig, PolicyTrainer,
+};
 use seeker_sim::camera::Camera;
 use seeker_sim::eval::{evaluate, EvalConfig};
 use seeker_sim::{Observation, Policy, PolicyOutput, SimError, Task};
@@ -172,8 +174,10 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
         ProgressBar::new(total as u64)
     };
     bar.set_style(
-        ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "{prefix:>8} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_prefix("policy");
     bar.set_position(trainer.step as u64);
@@ -199,7 +203,10 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
         bar.set_position(done as u64);
         if log.step.is_multiple_of(cfg.schedule.log_every.max(1)) || done == stop {
             let line = metrics.append(&log)?;
-            bar.set_message(format!("loss {:.4} overlay p {:.2}", log.loss, log.overlay_p));
+            bar.set_message(format!(
+                "loss {:.4} overlay p {:.2}",
+                log.loss, log.overlay_p
+            ));
             if args.quiet {
                 eprintln!("{line}");
             }
@@ -229,11 +236,12 @@ enum BoxSource {
     /// No box (the whole image, no FiLM).
     None,
     /// A frozen Seeker on the live agentview.
-    Seeker { checkpoint: PathBuf, weights: PathBuf },
+    Seeker {
+        checkpoint: PathBuf,
+        weights: PathBuf,
+    },
     /// The privileged stage-aware oracle from the simulator's state.
     Oracle,
-    /// The whole frame (a `seeker roi fixed --rule whole` file).
-    Whole,
 }
 
 /// Everything a worker needs to build its own policy (loaded on its first decision).
@@ -261,7 +269,10 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
             task.name()
         );
     }
-    for (v, want) in [(&meta.agentview, "agentview"), (&meta.eye_in_hand, "robot0_eye_in_hand")] {
+    for (v, want) in [
+        (&meta.agentview, "agentview"),
+        (&meta.eye_in_hand, "robot0_eye_in_hand"),
+    ] {
         if v.camera != want {
             bail!(
                 "{}: trained on camera {} where the closed loop renders {want}",
@@ -276,11 +287,18 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
         (Some("seeker"), Some(p)) => {
             let s = Checkpoint::open(p)?;
             if s.meta.tokens.camera != "agentview" {
-                bail!("{}: a Seeker of camera {}, not agentview", p.display(), s.meta.tokens.camera);
+                bail!(
+                    "{}: a Seeker of camera {}, not agentview",
+                    p.display(),
+                    s.meta.tokens.camera
+                );
             }
             BoxSource::Seeker {
                 checkpoint: s.dir.clone(),
-                weights: args.seeker_weights.clone().unwrap_or_else(|| args.weights.clone()),
+                weights: args
+                    .seeker_weights
+                    .clone()
+                    .unwrap_or_else(|| args.weights.clone()),
             }
         }
         (Some("seeker"), None) => bail!(
@@ -289,7 +307,6 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
             meta.agentview.spec.rois.as_deref().unwrap_or("?")
         ),
         (Some("oracle"), None) => BoxSource::Oracle,
-        (Some("fixed"), None) => BoxSource::Whole,
         (s, Some(p)) => bail!(
             "{}: trained on {} boxes, so --seeker {} would change its ROI source",
             ckpt.dir.display(),
@@ -301,9 +318,6 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
             ckpt.dir.display()
         ),
     };
-    if matches!(boxes, BoxSource::Whole) && meta.agentview.spec.rois.as_deref().is_some_and(|r| !r.contains("fixed")) {
-        bail!("{}: unexpected ROI source", ckpt.dir.display());
-    }
     Ok(LiveSpec {
         checkpoint: ckpt.dir.clone(),
         weights: args.weights.clone(),
@@ -434,9 +448,10 @@ impl LivePolicy {
                 );
             }
             let seeker = match &spec.boxes {
-                BoxSource::Seeker { checkpoint, weights } => {
-                    Some(LiveSeeker::load(checkpoint, weights, spec.task)?)
-                }
+                BoxSource::Seeker {
+                    checkpoint,
+                    weights,
+                } => Some(LiveSeeker::load(checkpoint, weights, spec.task)?),
                 _ => None,
             };
             self.loaded = Some(Loaded {
@@ -460,8 +475,9 @@ impl LivePolicy {
             .ok_or_else(|| anyhow::anyhow!("the policy did not load"))
     }
 
-    /// The stage-aware oracle box of a live frame (the state rule's stage).
-    fn oracle(&mut self, obs: &Observation, camera: &str) -> Result<BoxPx> {
+    /// The stage-aware oracle box of a live frame (the state rule's stage). `seen`: the
+    /// frame already went through [`Policy::observe`], which advanced the rule.
+    fn oracle(&mut self, obs: &Observation, camera: &str, seen: bool) -> Result<BoxPx> {
         let frame = obs
             .cameras
             .get(camera)
@@ -470,17 +486,27 @@ impl LivePolicy {
         let task = self.spec.task;
         let picked = obs.object(task.picked())?;
         let target = task.target().map(|t| obs.object(t)).transpose()?;
-        let stage = self.stages.update(&state_frame(obs, task)?);
+        let stage = if seen {
+            self.stages.current()
+        } else {
+            self.stages.update(&state_frame(obs, task)?)
+        };
         let held = cam.box_of(&picked.points).0;
         let tbox = target.map(|t| cam.box_of(&t.points).0);
-        Ok(oracle_box(stage, Some(held), tbox, frame.width, frame.height))
+        Ok(oracle_box(
+            stage,
+            Some(held),
+            tbox,
+            frame.width,
+            frame.height,
+        ))
     }
 
-    fn inputs(&mut self, obs: &Observation) -> Result<FrameInputs> {
+    fn inputs(&mut self, obs: &Observation, seen: bool) -> Result<FrameInputs> {
         let oracle = matches!(self.spec.boxes, BoxSource::Oracle);
         let camera = self.loaded()?.agentview.camera.clone();
         let oracle_roi = if oracle {
-            Some(self.oracle(obs, &camera)?)
+            Some(self.oracle(obs, &camera, seen)?)
         } else {
             None
         };
@@ -498,7 +524,6 @@ impl LivePolicy {
         let (w, h) = (agent.width(), agent.height());
         let roi = match &spec.boxes {
             BoxSource::None => None,
-            BoxSource::Whole => Some(BoxPx::full(w, h)),
             BoxSource::Oracle => oracle_roi,
             BoxSource::Seeker { .. } => match &l.seeker {
                 Some(s) => Some(s.roi(&agent, obs)?),
@@ -526,21 +551,38 @@ impl LivePolicy {
         Ok(FrameInputs {
             agentview: tokens[..half].to_vec(),
             eye_in_hand: tokens[half..].to_vec(),
-            film: if l.film { focus.map(|b| view.film(&b)) } else { None },
+            film: if l.film {
+                focus.map(|b| view.film(&b))
+            } else {
+                None
+            },
             state,
             shown: focus.map(|b| {
-                BoxPx::new(b.x_min * scale, b.y_min * scale, b.x_max * scale, b.y_max * scale)
+                BoxPx::new(
+                    b.x_min * scale,
+                    b.y_min * scale,
+                    b.x_max * scale,
+                    b.y_max * scale,
+                )
             }),
         })
     }
 
     fn decide(&mut self, obs: &Observation) -> Result<PolicyOutput> {
-        let previous = self.previous.take().unwrap_or_else(|| obs.clone());
-        let frames = [self.inputs(&previous)?, self.inputs(obs)?];
+        // DP pads the first decision's history with its own observation.
+        let (previous, seen) = match self.previous.take() {
+            Some(p) => (p, true),
+            None => (obs.clone(), false),
+        };
+        let first = self.inputs(&previous, seen)?;
+        // Without a history the frame went through the stage rule just now.
+        let frames = [first, self.inputs(obs, !seen)?];
         let l = self.loaded()?;
         let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
         let to = frames.len();
-        let cat = |f: &dyn Fn(&FrameInputs) -> Vec<f32>| -> Vec<f32> { frames.iter().flat_map(f).collect() };
+        let cat = |f: &dyn Fn(&FrameInputs) -> Vec<f32>| -> Vec<f32> {
+            frames.iter().flat_map(f).collect()
+        };
         let s = frames[1].state.len();
         let film = match (l.film, frames[0].film, frames[1].film) {
             (true, Some(p), Some(c)) => Some(
@@ -550,10 +592,16 @@ impl LivePolicy {
             _ => None,
         };
         let obs_t = PolicyObs {
-            agentview: Tensor::<1>::from_floats(cat(&|f| f.agentview.clone()).as_slice(), &l.device)
-                .reshape([1, to, a, d]),
-            eye_in_hand: Tensor::<1>::from_floats(cat(&|f| f.eye_in_hand.clone()).as_slice(), &l.device)
-                .reshape([1, to, a, d]),
+            agentview: Tensor::<1>::from_floats(
+                cat(&|f| f.agentview.clone()).as_slice(),
+                &l.device,
+            )
+            .reshape([1, to, a, d]),
+            eye_in_hand: Tensor::<1>::from_floats(
+                cat(&|f| f.eye_in_hand.clone()).as_slice(),
+                &l.device,
+            )
+            .reshape([1, to, a, d]),
             film_box: film,
             state: Tensor::<1>::from_floats(cat(&|f| f.state.clone()).as_slice(), &l.device)
                 .reshape([1, to, s]),
@@ -575,7 +623,9 @@ impl LivePolicy {
             .collect();
         Ok(PolicyOutput {
             actions,
-            roi_box: frames[1].shown.map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
+            roi_box: frames[1]
+                .shown
+                .map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
             stage: None,
         })
     }
@@ -651,8 +701,10 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     config.video_dir = args.video.clone();
     let total = (args.episodes * args.seeds) as u64;
     let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template("  {prefix} {bar:30} {pos}/{len} episodes [{elapsed_precise}] eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        ProgressStyle::with_template(
+            "  {prefix} {bar:30} {pos}/{len} episodes [{elapsed_precise}] eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_prefix(task.name());
     let make = {
@@ -667,8 +719,10 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
         }
     };
     let start = Instant::now();
-    let report = evaluate(&config, &args.server.config(), &name, &make, &|n| bar.set_position(n as u64))
-        .with_context(|| format!("evaluating {} on {}", args.run.display(), task.name()))?;
+    let report = evaluate(&config, &args.server.config(), &name, &make, &|n| {
+        bar.set_position(n as u64)
+    })
+    .with_context(|| format!("evaluating {} on {}", args.run.display(), task.name()))?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
     let json = serde_json::json!({
@@ -688,7 +742,13 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         for g in &report.groups {
-            println!("  group {}: {}/{} = {:.1} %", g.group, g.successes, g.episodes, 100.0 * g.success_rate);
+            println!(
+                "  group {}: {}/{} = {:.1} %",
+                g.group,
+                g.successes,
+                g.episodes,
+                100.0 * g.success_rate
+            );
         }
         println!(
             "{} with {}: success {:.1} ± {:.1} % over {} seed group(s) of {} episodes; {:.0} s ({:.0} episodes/hour, {} retried)",
@@ -745,13 +805,21 @@ fn table(args: TableArgs) -> Result<ExitCode> {
     for run in &args.runs {
         let ckpt = PolicyCheckpoint::open(run)?;
         let path = run.join(format!("eval_{}.json", task.name()));
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("{}: no evaluation; run `seeker policy eval --run {} --task {} --out {}`", path.display(), run.display(), task.name(), path.display()))?;
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "{}: no evaluation; run `seeker policy eval --run {} --task {} --out {}`",
+                path.display(),
+                run.display(),
+                task.name(),
+                path.display()
+            )
+        })?;
         let v: serde_json::Value = serde_json::from_str(&text)
             .with_context(|| format!("{}: not an evaluation report", path.display()))?;
         let r = &v["report"];
         let num = |x: &serde_json::Value, what: &str| -> Result<f64> {
-            x.as_f64().with_context(|| format!("{}: `{what}` missing", path.display()))
+            x.as_f64()
+                .with_context(|| format!("{}: `{what}` missing", path.display()))
         };
         let a = &ckpt.meta.agentview;
         rows.push(TableRow {
@@ -848,15 +916,23 @@ fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Resul
                 width: shape[2],
                 image,
                 depth_mm: None,
-                intrinsics: k.try_into().map_err(|_| anyhow::anyhow!("{cam}_intrinsics: expected 9 values"))?,
+                intrinsics: k
+                    .try_into()
+                    .map_err(|_| anyhow::anyhow!("{cam}_intrinsics: expected 9 values"))?,
                 world_from_camera: pose
                     .try_into()
                     .map_err(|_| anyhow::anyhow!("{cam}_world_from_camera: expected 16 values"))?,
             },
         );
     }
-    let p3 = |v: Vec<f64>| -> Result<[f64; 3]> { v.try_into().map_err(|_| anyhow::anyhow!("expected 3 values")) };
-    let q4 = |v: Vec<f64>| -> Result<[f64; 4]> { v.try_into().map_err(|_| anyhow::anyhow!("expected 4 values")) };
+    let p3 = |v: Vec<f64>| -> Result<[f64; 3]> {
+        v.try_into()
+            .map_err(|_| anyhow::anyhow!("expected 3 values"))
+    };
+    let q4 = |v: Vec<f64>| -> Result<[f64; 4]> {
+        v.try_into()
+            .map_err(|_| anyhow::anyhow!("expected 4 values"))
+    };
     Ok(Observation {
         eef_pos: p3(row(EEF_POS)?)?,
         eef_quat: q4(row(EEF_QUAT)?)?,
@@ -914,7 +990,10 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     live.loaded()?;
     let len = ds.demos().first().map_or(0, |d| d.len);
     if len < 2 {
-        bail!("{}: the first demo needs at least 2 frames", args.dataset.display());
+        bail!(
+            "{}: the first demo needs at least 2 frames",
+            args.dataset.display()
+        );
     }
     let mut ms = Vec::new();
     for i in 0..=args.control_steps {
@@ -941,7 +1020,9 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         trainer.step()?;
     }
     let train_ms = 1e3 * start.elapsed().as_secs_f64() / args.train_steps.max(1) as f64;
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mut torch_ms = None;
     if !args.no_reference {
         let python = crate::bench::torch_python(args.python.as_deref());
@@ -973,7 +1054,10 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         .filter_map(|e| std::fs::read_to_string(e.path()).ok())
         .filter_map(|t| serde_json::from_str(&t).ok())
         .collect();
-    let per_hour: Vec<f64> = evals.iter().filter_map(|v| v["episodes_per_hour"].as_f64()).collect();
+    let per_hour: Vec<f64> = evals
+        .iter()
+        .filter_map(|v| v["episodes_per_hour"].as_f64())
+        .collect();
     let report = serde_json::json!({
         "row": ckpt.meta.row,
         "inference": ckpt.config.inference,

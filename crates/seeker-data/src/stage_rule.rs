@@ -54,6 +54,7 @@ pub struct StageTracker {
     rest_z: Option<f64>,
     start: Option<[f64; 3]>,
     lifted: bool,
+    last: Option<Stage>,
 }
 
 impl StageTracker {
@@ -61,12 +62,25 @@ impl StageTracker {
         Self::default()
     }
 
+    /// The stage the last [`StageTracker::update`] gave (reach before any).
+    pub fn current(&self) -> Stage {
+        self.last.unwrap_or(Stage::Reach)
+    }
+
     /// The stage of the next frame of the episode.
     pub fn update(&mut self, f: &StateFrame) -> Stage {
+        let s = self.rule(f);
+        self.last = Some(s);
+        s
+    }
+
+    fn rule(&mut self, f: &StateFrame) -> Stage {
         // Where the object rests: the lowest it has been before the lift (objects may still
         // be settling at the first frames).
         if !self.lifted {
-            let z = self.rest_z.map_or(f.object_pos[2], |z| z.min(f.object_pos[2]));
+            let z = self
+                .rest_z
+                .map_or(f.object_pos[2], |z| z.min(f.object_pos[2]));
             if Some(z) != self.rest_z {
                 self.start = Some(f.object_pos);
             }
@@ -150,13 +164,19 @@ pub fn demo_stages(ds: &Dataset, demo: usize, labels: &DemoStages) -> Result<Vec
     };
     let name = |i: Option<usize>| i.and_then(|i| labels.objects.get(i).cloned());
     let picked = labels.picked.iter().find_map(|&p| name(p)).ok_or_else(|| {
-        DataError::layout(ds.path(), format!("demo {demo}/obs/stage_object"), "no picked object")
+        DataError::layout(
+            ds.path(),
+            format!("demo {demo}/obs/stage_object"),
+            "no picked object",
+        )
     })?;
     let target = labels.target.iter().find_map(|&t| name(t));
     let eef = read("obs/robot0_eef_pos".into(), 3)?;
     let fingers = read("obs/robot0_gripper_qpos".into(), 2)?;
     let obj = read(format!("obs/{picked}_pos"), 3)?;
-    let tgt = target.map(|t| read(format!("obs/{t}_pos"), 3)).transpose()?;
+    let tgt = target
+        .map(|t| read(format!("obs/{t}_pos"), 3))
+        .transpose()?;
     let p3 = |v: &[f64], t: usize| [v[3 * t], v[3 * t + 1], v[3 * t + 2]];
     let mut tracker = StageTracker::new();
     Ok((0..len)
@@ -192,10 +212,22 @@ mod tests {
             (frame([0.0, 0.0, 1.0], 0.08, obj), Stage::Reach),
             (frame([0.0, 0.0, 0.83], 0.078, obj), Stage::Reach),
             (frame([0.0, 0.0, 0.83], 0.04, obj), Stage::Grasp),
-            (frame([0.0, 0.0, 0.86], 0.035, [0.0, 0.0, 0.85]), Stage::Carry),
-            (frame([0.05, 0.0, 0.9], 0.035, [0.05, 0.0, 0.89]), Stage::Carry),
-            (frame([0.1, 0.0, 0.88], 0.035, [0.1, 0.0, 0.87]), Stage::Place),
-            (frame([0.1, 0.0, 0.9], 0.08, [0.1, 0.0, 0.87]), Stage::Release),
+            (
+                frame([0.0, 0.0, 0.86], 0.035, [0.0, 0.0, 0.85]),
+                Stage::Carry,
+            ),
+            (
+                frame([0.05, 0.0, 0.9], 0.035, [0.05, 0.0, 0.89]),
+                Stage::Carry,
+            ),
+            (
+                frame([0.1, 0.0, 0.88], 0.035, [0.1, 0.0, 0.87]),
+                Stage::Place,
+            ),
+            (
+                frame([0.1, 0.0, 0.9], 0.08, [0.1, 0.0, 0.87]),
+                Stage::Release,
+            ),
         ];
         let got: Vec<Stage> = seq.iter().map(|(f, _)| t.update(f)).collect();
         let want: Vec<Stage> = seq.iter().map(|(_, s)| *s).collect();
@@ -209,8 +241,14 @@ mod tests {
         let mut t = StageTracker::new();
         let obj = [0.0, 0.0, 0.82];
         t.update(&frame([0.0, 0.0, 0.83], 0.04, obj));
-        assert_eq!(t.update(&frame([0.0, 0.0, 0.86], 0.04, [0.0, 0.0, 0.85])), Stage::Carry);
-        assert_eq!(t.update(&frame([0.0, 0.0, 0.95], 0.08, [0.0, 0.0, 0.85])), Stage::Release);
+        assert_eq!(
+            t.update(&frame([0.0, 0.0, 0.86], 0.04, [0.0, 0.0, 0.85])),
+            Stage::Carry
+        );
+        assert_eq!(
+            t.update(&frame([0.0, 0.0, 0.95], 0.08, [0.0, 0.0, 0.85])),
+            Stage::Release
+        );
         assert_eq!(t.update(&frame([0.0, 0.0, 0.95], 0.08, obj)), Stage::Reach);
     }
 }

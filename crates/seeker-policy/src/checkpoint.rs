@@ -82,7 +82,10 @@ impl PolicyCheckpoint {
         if meta.format != FORMAT {
             return Err(SeekerError::file(
                 folder.path("meta.json"),
-                format!("policy checkpoint format {} (this build reads {FORMAT})", meta.format),
+                format!(
+                    "policy checkpoint format {} (this build reads {FORMAT})",
+                    meta.format
+                ),
             ));
         }
         let config = PolicyConfig::load(&folder.path("config.toml"))?;

@@ -48,7 +48,10 @@ impl DiffusionPolicyConfig {
                 self.horizon
             ));
         }
-        if self.horizon % (1 << self.down_dims.len().saturating_sub(1)) != 0 {
+        if !self
+            .horizon
+            .is_multiple_of(1 << self.down_dims.len().saturating_sub(1))
+        {
             return Err(format!(
                 "horizon {} must divide by 2^(levels - 1) for down_dims {:?}",
                 self.horizon, self.down_dims
@@ -97,7 +100,11 @@ impl DiffusionPolicy {
 
     /// The actions to execute: observation → `[B, n_action_steps, A]` normalised, the sampled
     /// horizon from the last observation frame on (DP: `start = n_obs − 1`).
-    pub fn predict_action(&self, obs: Observation, scheduler: &dyn Scheduler) -> error::Result<Tensor<3>> {
+    pub fn predict_action(
+        &self,
+        obs: Observation,
+        scheduler: &dyn Scheduler,
+    ) -> error::Result<Tensor<3>> {
         let cond = self.encoder.forward(obs)?;
         let chunk = self.head.conditional_sample(cond, scheduler);
         Ok(chunk.narrow(1, self.n_obs - 1, self.n_action_steps))

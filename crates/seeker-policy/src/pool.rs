@@ -107,7 +107,11 @@ mod tests {
         assert_eq!(kp.len(), 2 * 32 * 2);
         assert!(kp.iter().all(|v| v.abs() < 1e-6), "{:?}", &kp[..4]);
         // Any map keeps them inside the grid's span.
-        let t = Tensor::<3>::random([2, 9, 4], burn::tensor::Distribution::Normal(0.0, 3.0), &device);
+        let t = Tensor::<3>::random(
+            [2, 9, 4],
+            burn::tensor::Distribution::Normal(0.0, 3.0),
+            &device,
+        );
         let kp = tensor_vec(pool.keypoints(t.clone())).unwrap();
         assert!(kp.iter().all(|v| v.abs() <= 1.0 + 1e-6));
         assert_eq!(pool.forward(t).dims(), [2, 64]);

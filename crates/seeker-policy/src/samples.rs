@@ -66,8 +66,26 @@ impl ViewInfo {
     /// Errors unless `other` holds the same kind of view (what a second dataset of the same
     /// run, or an evaluation, must match).
     pub fn check_same(&self, other: &ViewInfo, what: &str) -> Result<()> {
-        let mine = (&self.camera, &self.backbone, &self.weights_sha256, self.grid, self.dim, &self.spec.view, self.spec.encoder_px, &self.roi_source);
-        let theirs = (&other.camera, &other.backbone, &other.weights_sha256, other.grid, other.dim, &other.spec.view, other.spec.encoder_px, &other.roi_source);
+        let mine = (
+            &self.camera,
+            &self.backbone,
+            &self.weights_sha256,
+            self.grid,
+            self.dim,
+            &self.spec.view,
+            self.spec.encoder_px,
+            &self.roi_source,
+        );
+        let theirs = (
+            &other.camera,
+            &other.backbone,
+            &other.weights_sha256,
+            other.grid,
+            other.dim,
+            &other.spec.view,
+            other.spec.encoder_px,
+            &other.roi_source,
+        );
         if mine != theirs {
             return Err(SeekerError::Invalid(format!(
                 "{what}: its view is {:?} but the run's is {:?}",
@@ -155,9 +173,9 @@ fn film_boxes(
 ) -> Result<Vec<Vec<[f32; 3]>>> {
     let boxes = match rois {
         Some(f) => {
-            let i = f.demo_index(demo).ok_or_else(|| {
-                SeekerError::file(f.path(), format!("no ROIs for {demo}"))
-            })?;
+            let i = f
+                .demo_index(demo)
+                .ok_or_else(|| SeekerError::file(f.path(), format!("no ROIs for {demo}")))?;
             let b = f.boxes(i)?;
             if b.len() != tokens.frames {
                 return Err(SeekerError::file(
@@ -176,7 +194,10 @@ fn film_boxes(
             let focus = match &boxes {
                 Some(b) => {
                     let jitter = v.jitter.ok_or_else(|| {
-                        SeekerError::file(cache, format!("{demo} frame {t} view {k}: no recorded jitter"))
+                        SeekerError::file(
+                            cache,
+                            format!("{demo} frame {t} view {k}: no recorded jitter"),
+                        )
                     })?;
                     Some(view.focus_box(&b[t], frame_px[1], frame_px[0], &jitter)?)
                 }
@@ -233,7 +254,11 @@ impl PolicySet {
             let film_rois = match &spec.film_rois {
                 Some(path) => {
                     let f = RoiFile::open(path)?;
-                    if f.provenance().camera.as_deref().is_some_and(|c| c != a.camera) {
+                    if f.provenance()
+                        .camera
+                        .as_deref()
+                        .is_some_and(|c| c != a.camera)
+                    {
                         return Err(SeekerError::file(
                             path,
                             format!("holds boxes of another camera than {}", a.camera),
@@ -290,7 +315,12 @@ impl PolicySet {
                     if v.len() != d.len * dim {
                         return Err(SeekerError::file(
                             &spec.path,
-                            format!("data/{}/{key}: expected {} x {dim} values, found {}", d.name, d.len, v.len()),
+                            format!(
+                                "data/{}/{key}: expected {} x {dim} values, found {}",
+                                d.name,
+                                d.len,
+                                v.len()
+                            ),
                         ));
                     }
                     check_finite(&spec.path, &d.name, key, &v, *dim)?;
@@ -307,7 +337,12 @@ impl PolicySet {
                 if actions.len() != d.len * action_dim {
                     return Err(SeekerError::file(
                         &spec.path,
-                        format!("data/{}/actions: expected {} x {action_dim} values, found {}", d.name, d.len, actions.len()),
+                        format!(
+                            "data/{}/actions: expected {} x {action_dim} values, found {}",
+                            d.name,
+                            d.len,
+                            actions.len()
+                        ),
                     ));
                 }
                 check_finite(&spec.path, &d.name, ACTIONS, &actions, action_dim)?;
@@ -350,7 +385,11 @@ impl PolicySet {
         let window = WindowConfig {
             n_obs_steps: cfg.model.n_obs,
             horizon: cfg.model.horizon,
-            pad_after: cfg.model.n_action_steps.saturating_sub(1).min(cfg.model.horizon - 1),
+            pad_after: cfg
+                .model
+                .n_action_steps
+                .saturating_sub(1)
+                .min(cfg.model.horizon - 1),
         };
         let episodes: Vec<Vec<usize>> = demos
             .iter()
@@ -418,7 +457,9 @@ impl PolicySet {
                         } else {
                             clean
                         };
-                        pool.get(rng.random_range(0..pool.len().max(1))).copied().unwrap_or(0)
+                        pool.get(rng.random_range(0..pool.len().max(1)))
+                            .copied()
+                            .unwrap_or(0)
                     } else {
                         0
                     };

@@ -8,7 +8,9 @@ use std::path::{Path, PathBuf};
 
 use seeker_data::image::{BoxPx, PolicyView, TextureBank, ViewMode};
 use seeker_data::roi_file::{ImageSize, Source};
-use seeker_data::{Dataset, DatasetWriter, KeyTarget, Provenance, RoiDemo, RoiWriter, WriteOptions};
+use seeker_data::{
+    Dataset, DatasetWriter, KeyTarget, Provenance, RoiDemo, RoiWriter, WriteOptions,
+};
 use seeker_policy::config::{PolicyConfig, PolicyDataset, PolicyModel, PolicySchedule};
 use seeker_policy::samples::PolicySet;
 use seeker_policy::{PolicyCheckpoint, PolicyTrainer};
@@ -54,8 +56,10 @@ fn make_dataset(path: &Path) {
             actions.extend([t as f64 / n as f64, 0.1, 0.0, 0.0, 0.0, 0.0, -1.0]);
         }
         d.write("actions", &[n, 7], &actions).unwrap();
-        d.write("obs/agentview_image", &[n, 240, 240, 3], &px).unwrap();
-        d.write("obs/robot0_eye_in_hand_image", &[n, 240, 240, 3], &px).unwrap();
+        d.write("obs/agentview_image", &[n, 240, 240, 3], &px)
+            .unwrap();
+        d.write("obs/robot0_eye_in_hand_image", &[n, 240, 240, 3], &px)
+            .unwrap();
         d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
         d.write("obs/robot0_eef_quat", &[n, 4], &quat).unwrap();
         d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
@@ -136,9 +140,30 @@ fn fixture() -> Fixture {
     let ds = Dataset::open(root.join("d.hdf5")).unwrap();
     let boxes = make_rois(&ds, &root.join("rois.hdf5"));
     let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
-    build(&ds, &net, "robot0_eye_in_hand", ViewMode::Whole, None, &root.join("eye"));
-    build(&ds, &net, "agentview", ViewMode::Crop, Some(&boxes), &root.join("crop"));
-    build(&ds, &net, "agentview", ViewMode::Whole, None, &root.join("whole"));
+    build(
+        &ds,
+        &net,
+        "robot0_eye_in_hand",
+        ViewMode::Whole,
+        None,
+        &root.join("eye"),
+    );
+    build(
+        &ds,
+        &net,
+        "agentview",
+        ViewMode::Crop,
+        Some(&boxes),
+        &root.join("crop"),
+    );
+    build(
+        &ds,
+        &net,
+        "agentview",
+        ViewMode::Whole,
+        None,
+        &root.join("whole"),
+    );
     Fixture { _dir: dir, root }
 }
 
@@ -182,12 +207,19 @@ fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
     let root = &fx.root;
     let ds = Dataset::open(root.join("d.hdf5")).unwrap();
     let crop = seeker_vision::cache::FeatureCache::open(root.join("crop")).unwrap();
-    assert_eq!(crop.meta().grid, [7, 7], "112 px through four stride-2 stages");
+    assert_eq!(
+        crop.meta().grid,
+        [7, 7],
+        "112 px through four stride-2 stages"
+    );
     let demo = crop.demo("demo_0").unwrap();
     let v0 = &demo.views[3][0];
     let b = v0.focus.unwrap();
     // The square (36 px at 240 → 33.6 at 224) plus 8 px a side, centred on it.
-    assert!((b.width() - (36.0 * 224.0 / 240.0 + 16.0)).abs() < 1e-3, "{b:?}");
+    assert!(
+        (b.width() - (36.0 * 224.0 / 240.0 + 16.0)).abs() < 1e-3,
+        "{b:?}"
+    );
     assert!(demo.views[3][1].overlay.is_none() && demo.views[3][2].overlay.is_some());
     drop(ds);
 
@@ -227,7 +259,11 @@ fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
         resumed.push(t.step().unwrap().loss);
     }
     t.save().unwrap();
-    assert_eq!(&losses[20..], resumed.as_slice(), "a resumed run repeats its batches and noise");
+    assert_eq!(
+        &losses[20..],
+        resumed.as_slice(),
+        "a resumed run repeats its batches and noise"
+    );
     // The checkpoints' EMA policies sample an 8-step chunk from a batch's observation, the
     // same chunk for the same noise: the resumed EMA is the uninterrupted one.
     let device = seeker_model::device::inference();
@@ -250,7 +286,10 @@ fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
     };
     let (a, b) = (sample("a"), sample("b"));
     assert!(a.iter().all(|x| x.is_finite()));
-    assert_eq!(a, b, "the resumed run's EMA policy samples what the uninterrupted one does");
+    assert_eq!(
+        a, b,
+        "the resumed run's EMA policy samples what the uninterrupted one does"
+    );
 }
 
 #[test]
@@ -294,11 +333,17 @@ fn bad_input_is_refused_in_one_line() {
     let err = cache::build(&ds, &net, &bc, &root.join("x"), &mut |_| {}, &|| false)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("needs boxes") && err.contains("seeker roi oracle"), "{err}");
+    assert!(
+        err.contains("needs boxes") && err.contains("seeker roi oracle"),
+        "{err}"
+    );
     // A box outside the image.
     let mut far = BTreeMap::new();
     for d in ds.demos() {
-        far.insert(d.name.clone(), vec![BoxPx::new(200.0, 10.0, 260.0, 40.0); d.len]);
+        far.insert(
+            d.name.clone(),
+            vec![BoxPx::new(200.0, 10.0, 260.0, 40.0); d.len],
+        );
     }
     let bc = BuildConfig {
         boxes: Some(&far),
@@ -307,7 +352,10 @@ fn bad_input_is_refused_in_one_line() {
     let err = cache::build(&ds, &net, &bc, &root.join("y"), &mut |_| {}, &|| false)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("outside the image") && err.contains("demo_0 frame 0"), "{err}");
+    assert!(
+        err.contains("outside the image") && err.contains("demo_0 frame 0"),
+        "{err}"
+    );
     // NaN in the proprioception (our writer refuses to store one; h5py does not).
     make_dataset(&root.join("nan.hdf5"));
     let python = std::env::var("SEEKER_PYTHON").unwrap_or_else(|_| {
@@ -327,7 +375,10 @@ fn bad_input_is_refused_in_one_line() {
     cfg.datasets[0].path = root.join("nan.hdf5");
     let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
     assert!(
-        err.contains("nan.hdf5") && err.contains("robot0_eef_pos") && err.contains("row 3") && err.contains("finite"),
+        err.contains("nan.hdf5")
+            && err.contains("robot0_eef_pos")
+            && err.contains("row 3")
+            && err.contains("finite"),
         "{err}"
     );
     // A Seeker cache is not a policy cache.

@@ -129,9 +129,8 @@ pub fn evaluate(
                 break;
             };
             let video = config.video_dir.is_some();
-            let (episode, retries) = sim.run(|c| {
-                rollout_rendering(c, policy.as_mut(), config.task, seed, render, video)
-            })?;
+            let (episode, retries) = sim
+                .run(|c| rollout_rendering(c, policy.as_mut(), config.task, seed, render, video))?;
             if let Some(dir) = &config.video_dir {
                 write_gif(
                     &dir.join(format!("{}_seed{seed}.gif", config.task.name())),

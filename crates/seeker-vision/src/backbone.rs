@@ -72,10 +72,15 @@ impl BackboneKind {
     /// multiple of the patch), four stride-2 stages of EfficientNet (each `ceil(n / 2)`).
     pub fn grid_at(&self, side: usize) -> Result<(usize, usize)> {
         match self.vit_config() {
-            Some(c) if side % c.patch == 0 && side > 0 => Ok((side / c.patch, side / c.patch)),
+            Some(c) if side.is_multiple_of(c.patch) && side > 0 => {
+                Ok((side / c.patch, side / c.patch))
+            }
             Some(c) => Err(VisionError::input(
                 self.name(),
-                format!("input side {side} is not a positive multiple of the patch {}", c.patch),
+                format!(
+                    "input side {side} is not a positive multiple of the patch {}",
+                    c.patch
+                ),
             )),
             None if side >= 16 => {
                 let n = (0..4).fold(side, |n, _| n.div_ceil(2));
@@ -221,8 +226,7 @@ impl Backbone {
         let side = images.first().map_or(INPUT_SIZE, |i| i.height());
         match &self.model {
             Model::Cnn(cnn) if side != INPUT_SIZE => {
-                let pixels =
-                    preprocess::to_nhwc_sized(images, side, &self.kind.normalization())?;
+                let pixels = preprocess::to_nhwc_sized(images, side, &self.kind.normalization())?;
                 let batch = images.len();
                 let (patches, h, w) = cnn.tokens(&pixels, batch, side, side);
                 Ok(Tokens {

@@ -125,7 +125,10 @@ fn check_side(img: &Image<u8>, side: usize) -> Result<()> {
     if img.shape() != (side, side, 3) {
         return Err(VisionError::input(
             "backbone input",
-            format!("expected a {side}x{side} RGB image, found {:?}", img.shape()),
+            format!(
+                "expected a {side}x{side} RGB image, found {:?}",
+                img.shape()
+            ),
         ));
     }
     Ok(())

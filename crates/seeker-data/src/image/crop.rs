@@ -283,9 +283,18 @@ mod tests {
         let v = PolicyView::with_mode(ViewMode::Crop);
         // A 60 x 30 box centred at (120, 90) of a 240 frame: 56 x 28 at 224, centre (112, 84).
         let b = v
-            .focus_box(&BoxPx::new(90.0, 75.0, 150.0, 105.0), 240, 240, &v.no_jitter())
+            .focus_box(
+                &BoxPx::new(90.0, 75.0, 150.0, 105.0),
+                240,
+                240,
+                &v.no_jitter(),
+            )
             .unwrap();
-        assert!((b.width() - 72.0).abs() < 1e-4, "56 + 2 * 8 = {}", b.width());
+        assert!(
+            (b.width() - 72.0).abs() < 1e-4,
+            "56 + 2 * 8 = {}",
+            b.width()
+        );
         assert!((b.height() - 72.0).abs() < 1e-4);
         assert!((0.5 * (b.x_min + b.x_max) - 112.0).abs() < 1e-4);
         assert!((0.5 * (b.y_min + b.y_max) - 84.0).abs() < 1e-4);
@@ -324,7 +333,10 @@ mod tests {
             assert!(v.focus_box(&b, 240, 240, &j).is_err(), "{b:?}");
         }
         let img = gradient(240);
-        assert!(v.render(&img, None, &j, None).is_err(), "a crop needs a box");
+        assert!(
+            v.render(&img, None, &j, None).is_err(),
+            "a crop needs a box"
+        );
     }
 
     #[test]
@@ -333,7 +345,12 @@ mod tests {
         for mode in [ViewMode::Whole, ViewMode::Crop, ViewMode::LowResCrop] {
             let v = PolicyView::with_mode(mode);
             let b = v
-                .focus_box(&BoxPx::new(0.0, 0.0, 120.0, 120.0), 240, 240, &v.no_jitter())
+                .focus_box(
+                    &BoxPx::new(0.0, 0.0, 120.0, 120.0),
+                    240,
+                    240,
+                    &v.no_jitter(),
+                )
                 .unwrap();
             let out = v.render(&img, Some(&b), &v.no_jitter(), None).unwrap();
             assert_eq!(out.shape(), (76, 76, 3), "{mode:?}");
