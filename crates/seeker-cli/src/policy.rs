@@ -1085,3 +1085,131 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use seeker_data::image::{PolicyView, ViewMode};
+    use seeker_policy::config::{PolicyDataset, PolicyModel, PolicySchedule};
+    use seeker_policy::PolicyMeta;
+    use seeker_vision::cache::PolicySpec;
+
+    /// A policy checkpoint folder with everything `live_spec` reads (no weights).
+    fn checkpoint(dir: &Path, camera: &str, mode: ViewMode, source: Option<&str>) -> PathBuf {
+        let view = |camera: &str, mode, source: Option<&str>| ViewInfo {
+            camera: camera.into(),
+            backbone: "efficientnet-lite0".into(),
+            weights_sha256: "0".into(),
+            grid: [7, 7],
+            dim: 112,
+            spec: PolicySpec {
+                view: PolicyView::with_mode(mode),
+                encoder_px: 112,
+                rois: source.map(|s| format!("r.hdf5 ({s})")),
+            },
+            roi_source: source.map(str::to_string),
+        };
+        let meta = PolicyMeta {
+            format: seeker_policy::checkpoint::FORMAT,
+            step: 10,
+            row: "row".into(),
+            agentview: view(camera, mode, source),
+            eye_in_hand: view("robot0_eye_in_hand", ViewMode::Whole, None),
+            env_names: vec![Some("Stack".into())],
+            state_keys: vec![],
+            state_dim: 9,
+            action_dim: 7,
+        };
+        let cfg = PolicyConfig {
+            run_dir: dir.to_path_buf(),
+            row: "row".into(),
+            datasets: vec![PolicyDataset {
+                path: "d.hdf5".into(),
+                agentview: "a".into(),
+                eye_in_hand: "e".into(),
+                film_rois: None,
+            }],
+            model: PolicyModel::default(),
+            optim: Default::default(),
+            schedule: PolicySchedule::default(),
+            inference: seeker_model::scheduler::SchedulerConfig::ddim(),
+        };
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(dir.join("meta.json"), serde_json::to_vec(&meta).unwrap()).unwrap();
+        std::fs::write(dir.join("config.toml"), cfg.to_toml().unwrap()).unwrap();
+        seeker_data::Normalizers::default()
+            .save(&dir.join("normalizers.json"))
+            .unwrap();
+        dir.to_path_buf()
+    }
+
+    fn args(run: &Path, task: &str, seeker: Option<&Path>) -> EvalArgs {
+        EvalArgs {
+            run: run.to_path_buf(),
+            task: task.into(),
+            episodes: 1,
+            seeds: 1,
+            seed: 0,
+            workers: 1,
+            video: None,
+            seeker: seeker.map(Path::to_path_buf),
+            weights: "w.safetensors".into(),
+            seeker_weights: None,
+            out: None,
+            server: ServerArgs {
+                python: None,
+                step_timeout: 60,
+            },
+            json: false,
+        }
+    }
+
+    fn refusal(a: &EvalArgs) -> String {
+        let task = Task::parse(&a.task).unwrap();
+        let e = live_spec(a, task).err().unwrap().to_string();
+        assert!(!e.contains('\n'), "one line: {e}");
+        e
+    }
+
+    #[test]
+    fn a_checkpoint_is_refused_with_another_task_camera_or_roi_source() {
+        let dir = tempfile::tempdir().unwrap();
+        let diffpo = checkpoint(&dir.path().join("d"), "agentview", ViewMode::Whole, None);
+        let spec = live_spec(&args(&diffpo, "Stack", None), Task::Stack).unwrap();
+        assert!(matches!(spec.boxes, BoxSource::None));
+        let e = refusal(&args(&diffpo, "NutAssemblySquare", None));
+        assert!(e.contains("not NutAssemblySquare"), "{e}");
+        let oracle = checkpoint(
+            &dir.path().join("o"),
+            "agentview",
+            ViewMode::Crop,
+            Some("oracle"),
+        );
+        let spec = live_spec(&args(&oracle, "Stack", None), Task::Stack).unwrap();
+        assert!(matches!(spec.boxes, BoxSource::Oracle));
+        let e = refusal(&args(&oracle, "Stack", Some(Path::new("runs/x"))));
+        assert!(
+            e.contains("trained on oracle boxes") && e.contains("ROI source"),
+            "{e}"
+        );
+        let seeker = checkpoint(
+            &dir.path().join("s"),
+            "agentview",
+            ViewMode::Crop,
+            Some("seeker"),
+        );
+        let e = refusal(&args(&seeker, "Stack", None));
+        assert!(e.contains("pass --seeker"), "{e}");
+        let fixed = checkpoint(
+            &dir.path().join("f"),
+            "agentview",
+            ViewMode::Crop,
+            Some("fixed"),
+        );
+        let e = refusal(&args(&fixed, "Stack", None));
+        assert!(e.contains("cannot be made online"), "{e}");
+        let front = checkpoint(&dir.path().join("c"), "frontview", ViewMode::Whole, None);
+        let e = refusal(&args(&front, "Stack", None));
+        assert!(e.contains("camera frontview"), "{e}");
+    }
+}
