@@ -399,6 +399,7 @@ fn raw_state(obs: &Observation, key: &str) -> Result<Vec<f32>> {
 }
 
 /// One frame's inputs to the policy.
+#[derive(Clone)]
 struct FrameInputs {
     agentview: Vec<f32>,
     eye_in_hand: Vec<f32>,
@@ -427,6 +428,9 @@ struct LivePolicy {
     spec: Arc<LiveSpec>,
     loaded: Option<Loaded>,
     previous: Option<Observation>,
+    /// The previous observation's inputs, computed when it arrived (so a decision embeds
+    /// only its own frame).
+    previous_inputs: Option<FrameInputs>,
     stages: StageTracker,
 }
 
@@ -570,13 +574,14 @@ impl LivePolicy {
 
     fn decide(&mut self, obs: &Observation) -> Result<PolicyOutput> {
         // DP pads the first decision's history with its own observation.
-        let (previous, seen) = match self.previous.take() {
-            Some(p) => (p, true),
-            None => (obs.clone(), false),
+        let frames = match (self.previous.take(), self.previous_inputs.take()) {
+            (Some(_), Some(first)) => [first, self.inputs(obs, false)?],
+            (Some(p), None) => [self.inputs(&p, true)?, self.inputs(obs, false)?],
+            (None, _) => {
+                let f = self.inputs(obs, false)?;
+                [f.clone(), f]
+            }
         };
-        let first = self.inputs(&previous, seen)?;
-        // Without a history the frame went through the stage rule just now.
-        let frames = [first, self.inputs(obs, !seen)?];
         let l = self.loaded()?;
         let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
         let to = frames.len();
@@ -654,6 +659,7 @@ fn sim_err(e: anyhow::Error) -> SimError {
 impl Policy for LivePolicy {
     fn reset(&mut self, _seed: u64) {
         self.previous = None;
+        self.previous_inputs = None;
         self.stages = StageTracker::new();
     }
 
@@ -675,6 +681,12 @@ impl Policy for LivePolicy {
             let f = state_frame(obs, self.spec.task).map_err(sim_err)?;
             self.stages.update(&f);
         }
+        // A rendered observation is one the next decision reads: embed it now.
+        self.previous_inputs = if obs.cameras.is_empty() {
+            None
+        } else {
+            Some(self.inputs(obs, true).map_err(sim_err)?)
+        };
         self.previous = Some(obs.clone());
         Ok(())
     }
@@ -690,6 +702,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
         spec: spec.clone(),
         loaded: None,
         previous: None,
+        previous_inputs: None,
         stages: StageTracker::new(),
     };
     probe.loaded()?;
@@ -714,6 +727,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
                 spec: spec.clone(),
                 loaded: None,
                 previous: None,
+                previous_inputs: None,
                 stages: StageTracker::new(),
             })
         }
@@ -888,9 +902,44 @@ pub struct BenchArgs {
     /// Skip the PyTorch reference.
     #[arg(long)]
     pub no_reference: bool,
+    /// The run's agentview policy cache of `--dataset`: check that the live inputs of its
+    /// first demo's frames equal the cache's evaluation view (what the policy trained on).
+    #[arg(long)]
+    pub check_cache: Option<PathBuf>,
     /// Print the figures as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The largest difference between the live agentview tokens of a stored frame and the
+/// cache's view 0 of it, over the first demo's first `frames` frames (and the boxes' FiLM
+/// inputs).
+fn live_vs_cache(
+    live: &mut LivePolicy,
+    ds: &seeker_data::Dataset,
+    cache: &Path,
+    frames: usize,
+) -> Result<(f32, f32)> {
+    let c = seeker_vision::cache::FeatureCache::open(cache)?;
+    c.check_dataset(ds)?;
+    let name = &ds.demos().first().context("no demos")?.name;
+    let tokens = c.demo(name)?;
+    let view = live.loaded()?.agentview.spec.view.clone();
+    let (mut tok_err, mut film_err) = (0.0f32, 0.0f32);
+    for t in 0..frames.min(tokens.frames) {
+        let obs = stored_observation(ds, 0, t)?;
+        let got = live.inputs(&obs, true)?;
+        let want = tokens.tokens(t, 0).context("no cached tokens")?;
+        for (a, b) in got.agentview.iter().zip(&want) {
+            tok_err = tok_err.max((a - b).abs() / (1.0 + b.abs()));
+        }
+        if let (Some(f), Some(b)) = (got.film, tokens.views[t][0].focus) {
+            for (x, y) in f.iter().zip(view.film(&b)) {
+                film_err = film_err.max((x - y).abs());
+            }
+        }
+    }
+    Ok((tok_err, film_err))
 }
 
 /// A stored frame as the simulator would send it: both cameras with their calibration and the
@@ -985,9 +1034,14 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         spec,
         loaded: None,
         previous: None,
+        previous_inputs: None,
         stages: StageTracker::new(),
     };
     live.loaded()?;
+    let parity = match &args.check_cache {
+        Some(c) => Some(live_vs_cache(&mut live, &ds, c, 20)?),
+        None => None,
+    };
     let len = ds.demos().first().map_or(0, |d| d.len);
     if len < 2 {
         bail!(
@@ -1070,6 +1124,8 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         "episodes_per_hour": per_hour,
         "threads": threads,
         "backend": seeker_model::device::backend_name(),
+        "live_vs_cache_token_rel_err": parity.map(|p| p.0),
+        "live_vs_cache_film_err": parity.map(|p| p.1),
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -1082,6 +1138,9 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
             torch_ms.map_or(String::new(), |t| format!(" (PyTorch {t:.0} ms, ratio {:.2})", train_ms / t)),
             per_hour
         );
+        if let Some((t, f)) = parity {
+            println!("  live inputs vs the cache's evaluation view: tokens rel. error {t:.2e} (f16 cache), box FiLM {f:.2e}");
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
