@@ -93,7 +93,6 @@ else
   $S features --dataset "$P.hdf5" --camera agentview --view whole --augment 2 --weights $W --out "$P.agentview_whole"
   $S features --dataset "$P.hdf5" --camera agentview --view crop --rois "$P.seeker.rois.hdf5" --augment 2 --weights $W --out "$P.agentview_seeker"
   for row in diffpo seeker; do
-    view=whole; [ $row = seeker ] && view=seeker
     sed -e "s#runs/policy/$row#$RUN/policy_$row#" -e "s#data/policy/Stack_train#$P#g" \
       -e "s#^steps = .*#steps = $POLICY_STEPS#" configs/policy/$row.toml > "$RUN/policy_$row.toml"
     RESUME=""; [ -f "$RUN/policy_$row/latest" ] && RESUME="--resume"
