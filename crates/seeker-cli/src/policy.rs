@@ -37,6 +37,7 @@ use seeker_vision::cache::{crop_side, policy_input};
 use seeker_vision::{Backbone, BackboneKind};
 
 use crate::sim::ServerArgs;
+use crate::train::{drive, Schedule, Steps};
 
 #[derive(Subcommand, Debug)]
 pub enum PolicyCommand {
@@ -146,7 +147,6 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
     let mut trainer = PolicyTrainer::new(cfg.clone(), args.resume)?;
     let run = RunDir::new(&cfg.run_dir);
     run.write_config(&cfg.to_toml()?)?;
-    let mut metrics = run.metrics(trainer.step)?;
     let a = &trainer.data.agentview;
     eprintln!(
         "seeker policy train: row {}, {} dataset(s), {} windows; agentview {} view{} ({}), wrist {}; tokens {} {}x{}x{}, {} cached views; {:.2} M params; steps {}..{}",
@@ -166,68 +166,42 @@ fn train(args: TrainArgs) -> Result<ExitCode> {
         trainer.step,
         cfg.schedule.steps
     );
-    let total = cfg.schedule.steps;
-    let stop = args.until.unwrap_or(total).min(total);
-    let bar = if args.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total as u64)
+    let schedule = Schedule {
+        total: cfg.schedule.steps,
+        stop: args.until,
+        log_every: cfg.schedule.log_every,
+        checkpoint_every: cfg.schedule.checkpoint_every,
+        quiet: args.quiet,
+        prefix: "policy",
     };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>8} [{bar:30}] {pos}/{len} steps {per_sec} eta {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix("policy");
-    bar.set_position(trainer.step as u64);
-    let start = Instant::now();
-    let first = trainer.step;
-    let mut last_saved = trainer.step;
-    while trainer.step < stop {
-        if seeker_data::atomic::interrupt_requested() {
-            let p = trainer.save()?;
-            bar.abandon();
-            eprintln!(
-                "interrupted at step {}; checkpoint {} written; continue with --resume",
-                trainer.step,
-                p.display()
-            );
-            return Ok(ExitCode::from(130));
-        }
-        let mut log = trainer.step()?;
-        let done = trainer.step;
-        let elapsed = start.elapsed().as_secs_f64();
-        log.elapsed_s = elapsed;
-        log.steps_per_s = (done - first) as f64 / elapsed.max(1e-9);
-        bar.set_position(done as u64);
-        if log.step.is_multiple_of(cfg.schedule.log_every.max(1)) || done == stop {
-            let line = metrics.append(&log)?;
-            bar.set_message(format!(
-                "loss {:.4} overlay p {:.2}",
-                log.loss, log.overlay_p
-            ));
-            if args.quiet {
-                eprintln!("{line}");
-            }
-        }
-        if done.is_multiple_of(cfg.schedule.checkpoint_every.max(1)) && done != stop {
-            trainer.save()?;
-            last_saved = done;
-        }
+    drive(&mut trainer, &run, &schedule)
+}
+
+impl Steps for PolicyTrainer {
+    type Log = seeker_policy::train::PolicyStepLog;
+
+    fn done(&self) -> usize {
+        self.step
     }
-    if last_saved != trainer.step || run.latest()?.is_none() {
-        let p = trainer.save()?;
-        bar.finish();
-        eprintln!(
-            "trained {} steps in {:.1} s ({:.3} s/step); checkpoint {}",
-            trainer.step - first,
-            start.elapsed().as_secs_f64(),
-            start.elapsed().as_secs_f64() / (trainer.step - first).max(1) as f64,
-            p.display()
-        );
+
+    fn step(&mut self) -> Result<(Self::Log, usize)> {
+        let log = PolicyTrainer::step(self)?;
+        let step = log.step;
+        Ok((log, step))
     }
-    Ok(ExitCode::SUCCESS)
+
+    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
+        log.elapsed_s = elapsed_s;
+        log.steps_per_s = steps_per_s;
+    }
+
+    fn message(log: &Self::Log) -> String {
+        format!("loss {:.4} overlay p {:.2}", log.loss, log.overlay_p)
+    }
+
+    fn save(&mut self) -> Result<PathBuf> {
+        Ok(PolicyTrainer::save(self)?)
+    }
 }
 
 /// Where a row's boxes come from in closed loop.

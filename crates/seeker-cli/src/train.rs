@@ -56,7 +56,6 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
     let mut trainer = Trainer::new(cfg.clone(), args.resume, &mut embed)?;
     let run = RunDir::new(&cfg.run_dir);
     run.write_config(&cfg.to_toml()?)?;
-    let mut metrics = run.metrics(trainer.step)?;
     let (readout_params, all_params) = trainer.parameters();
     eprintln!(
         "seeker train: {} task(s), {} windows, tokens {} {}x{}x{} ({}); readout {:.2} M params, with head {:.2} M; steps {}..{}",
@@ -85,12 +84,52 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
             f.context_dim
         );
     }
-    let total = cfg.schedule.steps;
-    let stop = args.until.unwrap_or(total).min(total);
-    let bar = if args.quiet {
+    let schedule = Schedule {
+        total: cfg.schedule.steps,
+        stop: args.until,
+        log_every: cfg.schedule.log_every,
+        checkpoint_every: cfg.schedule.checkpoint_every,
+        quiet: args.quiet,
+        prefix: "train",
+    };
+    drive(&mut trainer, &run, &schedule)
+}
+
+/// A training run the shared loop of [`drive`] can step, log and checkpoint.
+pub(crate) trait Steps {
+    type Log: serde::Serialize;
+    /// Optimizer steps done.
+    fn done(&self) -> usize;
+    /// One step; its log's own step number.
+    fn step(&mut self) -> Result<(Self::Log, usize)>;
+    /// Stamps the wall-clock figures into a log.
+    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64);
+    /// The progress bar's message for a log.
+    fn message(log: &Self::Log) -> String;
+    fn save(&mut self) -> Result<PathBuf>;
+}
+
+/// Steps, logging and checkpoints of a run.
+pub(crate) struct Schedule {
+    pub total: usize,
+    /// Stop after this step (checkpointed; --resume continues).
+    pub stop: Option<usize>,
+    pub log_every: usize,
+    pub checkpoint_every: usize,
+    pub quiet: bool,
+    pub prefix: &'static str,
+}
+
+/// The training loop of `seeker train` and `seeker policy train`: a progress bar (or log
+/// lines with `quiet`), `metrics.jsonl` every `log_every` steps, a checkpoint every
+/// `checkpoint_every` steps, at the end and on Ctrl-C (exit 130).
+pub(crate) fn drive<T: Steps>(t: &mut T, run: &RunDir, s: &Schedule) -> Result<ExitCode> {
+    let mut metrics = run.metrics(t.done())?;
+    let stop = s.stop.unwrap_or(s.total).min(s.total);
+    let bar = if s.quiet {
         ProgressBar::hidden()
     } else {
-        ProgressBar::new(total as u64)
+        ProgressBar::new(s.total as u64)
     };
     bar.set_style(
         ProgressStyle::with_template(
@@ -98,56 +137,82 @@ pub fn run(args: TrainArgs) -> Result<ExitCode> {
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    bar.set_prefix("train");
-    bar.set_position(trainer.step as u64);
+    bar.set_prefix(s.prefix);
+    bar.set_position(t.done() as u64);
     let start = Instant::now();
-    let first = trainer.step;
-    let mut last_saved = trainer.step;
-    while trainer.step < stop {
+    let first = t.done();
+    let mut last_saved = first;
+    while t.done() < stop {
         if seeker_data::atomic::interrupt_requested() {
-            let p = trainer.save()?;
+            let p = t.save()?;
             bar.abandon();
             eprintln!(
                 "interrupted at step {}; checkpoint {} written; continue with --resume",
-                trainer.step,
+                t.done(),
                 p.display()
             );
             return Ok(ExitCode::from(130));
         }
-        let mut log = trainer.step()?;
-        let done = trainer.step;
+        let (mut log, step) = t.step()?;
+        let done = t.done();
         let elapsed = start.elapsed().as_secs_f64();
-        log.elapsed_s = elapsed;
-        log.steps_per_s = (done - first) as f64 / elapsed.max(1e-9);
+        T::stamp(&mut log, elapsed, (done - first) as f64 / elapsed.max(1e-9));
         bar.set_position(done as u64);
-        if log.step.is_multiple_of(cfg.schedule.log_every.max(1)) || done == stop {
+        if step.is_multiple_of(s.log_every.max(1)) || done == stop {
             let line = metrics.append(&log)?;
-            bar.set_message(format!(
-                "loss {:.4} box {:.0}% peak {:.2} {}",
-                log.loss,
-                100.0 * log.box_cells,
-                log.peak_mass,
-                log.stage
-            ));
-            if args.quiet {
+            bar.set_message(T::message(&log));
+            if s.quiet {
                 eprintln!("{line}");
             }
         }
-        if done.is_multiple_of(cfg.schedule.checkpoint_every.max(1)) && done != stop {
-            trainer.save()?;
+        if done.is_multiple_of(s.checkpoint_every.max(1)) && done != stop {
+            t.save()?;
             last_saved = done;
         }
     }
-    if last_saved != trainer.step || run.latest()?.is_none() {
-        let p = trainer.save()?;
+    if last_saved != t.done() || run.latest()?.is_none() {
+        let p = t.save()?;
         bar.finish();
         eprintln!(
             "trained {} steps in {:.1} s ({:.3} s/step); checkpoint {}",
-            trainer.step - first,
+            t.done() - first,
             start.elapsed().as_secs_f64(),
-            start.elapsed().as_secs_f64() / (trainer.step - first).max(1) as f64,
+            start.elapsed().as_secs_f64() / (t.done() - first).max(1) as f64,
             p.display()
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+impl Steps for Trainer {
+    type Log = seeker_model::train::StepLog;
+
+    fn done(&self) -> usize {
+        self.step
+    }
+
+    fn step(&mut self) -> Result<(Self::Log, usize)> {
+        let log = Trainer::step(self)?;
+        let step = log.step;
+        Ok((log, step))
+    }
+
+    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
+        log.elapsed_s = elapsed_s;
+        log.steps_per_s = steps_per_s;
+    }
+
+    fn message(log: &Self::Log) -> String {
+        format!(
+            "loss {:.4} box {:.0}% peak {:.2} {}",
+            log.loss,
+            100.0 * log.box_cells,
+            log.peak_mass,
+            log.stage
+        )
+    }
+
+    fn save(&mut self) -> Result<PathBuf> {
+        Ok(Trainer::save(self)?)
+    }
 }
