@@ -42,7 +42,7 @@ use crate::train::{drive, Schedule, Steps};
 #[derive(Subcommand, Debug)]
 pub enum PolicyCommand {
     /// Train a row's Diffusion Policy on the policy caches of its two views.
-    Train(TrainArgs),
+    Train(crate::train::TrainArgs),
     /// Closed-loop success of a trained policy in the simulator.
     Eval(EvalArgs),
     /// The rows' success side by side (markdown), from each run's `eval_<task>.json`.
@@ -60,28 +60,6 @@ pub struct TableArgs {
     /// Print the rows as JSON.
     #[arg(long)]
     pub json: bool,
-}
-
-#[derive(Args, Debug)]
-pub struct TrainArgs {
-    /// The row's experiment (TOML; `configs/policy/*.toml`).
-    #[arg(long)]
-    pub config: PathBuf,
-    /// Continue the run in the config's run_dir from its latest checkpoint.
-    #[arg(long)]
-    pub resume: bool,
-    /// Override schedule.steps.
-    #[arg(long)]
-    pub steps: Option<usize>,
-    /// Stop after this step (checkpointed; --resume continues).
-    #[arg(long)]
-    pub until: Option<usize>,
-    /// Override run_dir.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
-    /// No progress bar (log lines instead).
-    #[arg(long)]
-    pub quiet: bool,
 }
 
 #[derive(Args, Debug)]
@@ -134,7 +112,7 @@ pub fn run(cmd: PolicyCommand) -> Result<ExitCode> {
     }
 }
 
-fn train(args: TrainArgs) -> Result<ExitCode> {
+fn train(args: crate::train::TrainArgs) -> Result<ExitCode> {
     let mut cfg = PolicyConfig::load(&args.config)?;
     if let Some(s) = args.steps {
         cfg.schedule.steps = s;
@@ -729,15 +707,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        for g in &report.groups {
-            println!(
-                "  group {}: {}/{} = {:.1} %",
-                g.group,
-                g.successes,
-                g.episodes,
-                100.0 * g.success_rate
-            );
-        }
+        crate::sim::print_groups(&report);
         println!(
             "{} with {}: success {:.1} ± {:.1} % over {} seed group(s) of {} episodes; {:.0} s ({:.0} episodes/hour, {} retried)",
             report.task,

@@ -187,15 +187,7 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        for g in &report.groups {
-            println!(
-                "  group {}: {}/{} = {:.1} %",
-                g.group,
-                g.successes,
-                g.episodes,
-                100.0 * g.success_rate
-            );
-        }
+        print_groups(&report);
         println!(
             "{} with {}: success {:.1} ± {:.1} % over {} seed group(s) of {} episodes ({} retried after server faults)",
             report.task,
@@ -208,4 +200,17 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// One line per seed group of an evaluation.
+pub(crate) fn print_groups(report: &seeker_sim::eval::EvalReport) {
+    for g in &report.groups {
+        println!(
+            "  group {}: {}/{} = {:.1} %",
+            g.group,
+            g.successes,
+            g.episodes,
+            100.0 * g.success_rate
+        );
+    }
 }

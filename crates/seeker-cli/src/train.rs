@@ -16,7 +16,8 @@ use seeker_vision::text::TextEncoder;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// The experiment (TOML; `configs/seeker.toml` has the paper's defaults).
+    /// The experiment (TOML): `configs/seeker.toml` has the paper's defaults for Seeker,
+    /// `configs/policy/*.toml` the rows of the policy table.
     #[arg(long)]
     pub config: PathBuf,
     /// Continue the run in the config's run_dir from its latest checkpoint.
