@@ -258,22 +258,12 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// Reads a TOML file; relative paths inside it are taken relative to the working directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let err = |message: String| ConfigError {
-            path: path.display().to_string(),
-            message,
-        };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        let cfg: TrainConfig = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
-        cfg.validate().map_err(err)?;
-        Ok(cfg)
+        crate::error::load_toml(path, TrainConfig::validate)
     }
 
     /// The config as TOML, every default written out (what a run folder records).
     pub fn to_toml(&self) -> Result<String, ConfigError> {
-        toml::to_string_pretty(self).map_err(|e| ConfigError {
-            path: self.run_dir.join("config.toml").display().to_string(),
-            message: format!("cannot write the config as TOML: {e}"),
-        })
+        crate::error::to_toml(self, &self.run_dir)
     }
 
     /// Checks what serde cannot: ranges and the relations between fields.

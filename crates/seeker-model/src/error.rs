@@ -39,6 +39,33 @@ pub struct ConfigError {
 
 pub type Result<T> = std::result::Result<T, SeekerError>;
 
+/// Reads an experiment file: TOML into `T`, then `validate`; every failure names the file.
+pub fn load_toml<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    validate: impl Fn(&T) -> std::result::Result<(), String>,
+) -> std::result::Result<T, ConfigError> {
+    let err = |message: String| ConfigError {
+        path: path.display().to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let cfg: T = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+    validate(&cfg).map_err(err)?;
+    Ok(cfg)
+}
+
+/// An experiment as TOML, every default written out (what a run folder records in
+/// `run_dir/config.toml`).
+pub fn to_toml<T: serde::Serialize>(
+    cfg: &T,
+    run_dir: &std::path::Path,
+) -> std::result::Result<String, ConfigError> {
+    toml::to_string_pretty(cfg).map_err(|e| ConfigError {
+        path: run_dir.join("config.toml").display().to_string(),
+        message: format!("cannot write the config as TOML: {e}"),
+    })
+}
+
 /// A tensor's values read back to the host, `[∏ dims]` row-major.
 pub fn tensor_vec<const D: usize>(t: burn::prelude::Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()

@@ -133,21 +133,11 @@ fn policy_optim() -> OptimConfig {
 
 impl PolicyConfig {
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let err = |message: String| ConfigError {
-            path: path.display().to_string(),
-            message,
-        };
-        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-        let cfg: PolicyConfig = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
-        cfg.validate().map_err(err)?;
-        Ok(cfg)
+        seeker_model::error::load_toml(path, PolicyConfig::validate)
     }
 
     pub fn to_toml(&self) -> Result<String, ConfigError> {
-        toml::to_string_pretty(self).map_err(|e| ConfigError {
-            path: self.run_dir.join("config.toml").display().to_string(),
-            message: format!("cannot write the config as TOML: {e}"),
-        })
+        seeker_model::error::to_toml(self, &self.run_dir)
     }
 
     /// The networks for tokens `dim` wide on a `grid`, with `state_dim` proprioception and
