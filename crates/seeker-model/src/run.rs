@@ -311,6 +311,25 @@ impl CheckpointDir {
     }
 }
 
+/// Refuses to resume a run with another experiment than its checkpoint's (`dir`): only the
+/// total step count may change, which `align` copies from `given` into the saved config.
+pub fn check_resume<T: PartialEq + Clone>(
+    saved: &T,
+    given: &T,
+    dir: &Path,
+    align: impl FnOnce(&mut T, &T),
+) -> Result<()> {
+    let mut saved = saved.clone();
+    align(&mut saved, given);
+    if saved != *given {
+        return Err(SeekerError::file(
+            dir.join("config.toml"),
+            "differs from the config given (only schedule.steps may change on --resume)",
+        ));
+    }
+    Ok(())
+}
+
 /// `RUN/metrics.jsonl`, appended one JSON line per logged step.
 pub struct MetricsLog {
     path: PathBuf,

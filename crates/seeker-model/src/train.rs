@@ -120,14 +120,9 @@ impl Trainer {
             None => None,
         };
         if let Some(c) = &ckpt {
-            let mut saved = c.config.clone();
-            saved.schedule.steps = cfg.schedule.steps;
-            if saved != cfg {
-                return Err(SeekerError::file(
-                    c.dir.join("config.toml"),
-                    "differs from the config given (only schedule.steps may change on --resume)",
-                ));
-            }
+            crate::run::check_resume(&c.config, &cfg, &c.dir, |s, g| {
+                s.schedule.steps = g.schedule.steps
+            })?;
         }
         let mut first = match &cfg.first_view.checkpoint {
             Some(p) => {

@@ -48,14 +48,9 @@ impl PolicyTrainer {
             None => None,
         };
         if let Some(c) = &ckpt {
-            let mut saved = c.config.clone();
-            saved.schedule.steps = cfg.schedule.steps;
-            if saved != cfg {
-                return Err(SeekerError::file(
-                    c.dir.join("config.toml"),
-                    "differs from the config given (only schedule.steps may change on --resume)",
-                ));
-            }
+            seeker_model::run::check_resume(&c.config, &cfg, &c.dir, |s, g| {
+                s.schedule.steps = g.schedule.steps
+            })?;
         }
         let data = PolicySet::load(&cfg, ckpt.as_ref().map(|c| c.normalizers.clone()))?;
         let a = &data.agentview;
