@@ -11,14 +11,18 @@ upright: robosuite's renders are flipped here), depth as raw little-endian uint1
 millimetres.
 
 Commands
-  make      task, seed, cameras, image_size, depth, horizon? -> info
+  make      task, seed, cameras, image_size, depth, horizon?, control_delta? -> info
   reset     seed, render -> observation
-  step      action [7], render -> observation + reward
+  step      action [7], render -> observation + reward + goal [6]
   set_state state [..], render -> observation (re-rendering saved states)
   close     -> {} and exit
 Observations carry the robot proprioception, object poses with world-frame points of their
 geometry (for pixel boxes) and named sites, the flattened simulator state, success, and per
-camera the image, optional depth, intrinsics and world_from_camera.
+camera the image, optional depth, intrinsics and world_from_camera. A step's reply also carries
+the OSC controller's goal after the action: world-frame position and axis-angle orientation,
+the absolute action that Diffusion Policy's converter recovers by replaying states. With
+control_delta false at make, step actions are such absolute goals (position, axis-angle,
+gripper) instead of deltas.
 """
 import os
 import struct
@@ -153,9 +157,12 @@ class Server:
         self.size = int(req.get("image_size", 240))
         self.depth = bool(req.get("depth", False))
         render = bool(req.get("render", True))
+        controller = load_controller_config(default_controller="OSC_POSE")
+        self.control_delta = bool(req.get("control_delta", True))
+        controller["control_delta"] = self.control_delta
         kwargs = dict(
             robots="Panda",
-            controller_configs=load_controller_config(default_controller="OSC_POSE"),
+            controller_configs=controller,
             has_renderer=False,
             has_offscreen_renderer=render,
             use_camera_obs=False,
@@ -181,6 +188,7 @@ class Server:
             "image_size": self.size,
             "env_name": TASKS[task],
             "env_kwargs": {"robots": ["Panda"], "controller": "OSC_POSE", "control_freq": 20,
+                           "control_delta": self.control_delta,
                            "camera_names": self.cameras, "camera_heights": self.size,
                            "camera_widths": self.size, "camera_depths": self.depth},
         }
@@ -234,6 +242,14 @@ class Server:
                 out["cameras"][cam] = c
         return out
 
+    def controller_goal(self):
+        """The OSC goal the last action set: world-frame position (3) + axis-angle (3)."""
+        from robosuite.utils import transform_utils as T
+
+        c = self.env.robots[0].controller
+        rot = T.quat2axisangle(T.mat2quat(np.asarray(c.goal_ori)))
+        return [float(v) for v in np.concatenate([np.asarray(c.goal_pos), rot])]
+
     def handle(self, req):
         cmd = req.get("cmd")
         if cmd == "make":
@@ -259,6 +275,7 @@ class Server:
             _, reward, _, _ = self.env.step(action)
             out = self.observation(bool(req.get("render", False)))
             out["reward"] = float(reward)
+            out["goal"] = self.controller_goal()
             return out
         if cmd == "set_state":
             state = np.asarray(req["state"], dtype=np.float64)

@@ -17,6 +17,7 @@ pub mod normalize;
 pub mod reference;
 pub mod robomimic;
 pub mod roi_file;
+pub mod rotation;
 pub mod stage;
 pub mod stage_rule;
 pub mod window;

@@ -209,6 +209,28 @@ impl SimClient {
             image_size,
             depth,
             render,
+            control_delta: true,
+        })
+    }
+
+    /// [`SimClient::make`] without depth, whose step actions are absolute OSC goals
+    /// (world-frame position, axis-angle orientation, gripper) instead of deltas.
+    pub fn make_absolute(
+        &mut self,
+        task: &str,
+        seed: Option<u64>,
+        cameras: &[String],
+        image_size: u32,
+        render: bool,
+    ) -> Result<EnvInfo> {
+        self.call(&Request::Make {
+            task: task.into(),
+            seed,
+            cameras: cameras.to_vec(),
+            image_size,
+            depth: false,
+            render,
+            control_delta: false,
         })
     }
 

@@ -8,6 +8,9 @@
 //! (and the demos of an existing OUT) are merged into OUT, atomically, in seed order.
 //!
 //! Keys per demo, besides `actions`, `states`, `rewards`, `dones`:
+//! - `actions_abs [T,7]`: the absolute form of each action, the OSC controller's goal after
+//!   it (world-frame position, axis-angle orientation) and the gripper command: what
+//!   Diffusion Policy's converter recovers by replaying states, recorded directly;
 //! - `obs/<cam>_image` uint8 `[T,H,W,3]` (upright), `obs/<cam>_depth` uint16 mm `[T,H,W,1]`;
 //! - `obs/robot0_eef_pos`, `obs/robot0_eef_quat` (xyzw), `obs/robot0_gripper_qpos`;
 //! - `obs/<object>_pos`, `obs/<object>_quat` for every task object;
@@ -466,8 +469,11 @@ fn per_frame(t: usize, f: impl Fn(usize) -> Vec<f64>) -> Vec<f64> {
     (0..t).flat_map(f).collect()
 }
 
-/// `actions`, `states`, `rewards`, `dones` (a success at the last step) and the
-/// proprioception.
+/// The key of the absolute actions (`[T, 7]`: position, axis-angle, gripper).
+pub const ACTIONS_ABS: &str = "actions_abs";
+
+/// `actions`, `actions_abs` (when the server reported every step's goal), `states`,
+/// `rewards`, `dones` (a success at the last step) and the proprioception.
 fn write_robot(d: &mut DemoWriter<'_>, episode: &Episode, frames: &[Observation]) -> Result<()> {
     let t = episode.steps.len();
     let first = frames
@@ -478,6 +484,18 @@ fn write_robot(d: &mut DemoWriter<'_>, episode: &Episode, frames: &[Observation]
         &[t, 7],
         &per_frame(t, |i| episode.steps[i].action.to_vec()),
     )?;
+    let goals: Option<Vec<[f64; 6]>> = episode.steps.iter().map(|s| s.goal).collect();
+    if let Some(goals) = goals {
+        d.write(
+            ACTIONS_ABS,
+            &[t, 7],
+            &per_frame(t, |i| {
+                let mut a = goals[i].to_vec();
+                a.push(episode.steps[i].action[6]);
+                a
+            }),
+        )?;
+    }
     d.write(
         "states",
         &[t, first.state.len()],
@@ -829,6 +847,7 @@ mod tests {
             objects,
             cameras,
             reward: None,
+            goal: None,
         }
     }
 
@@ -850,6 +869,7 @@ mod tests {
                     action: [i as f64; 7],
                     stage: Some(stages[i]),
                     roi_box: None,
+                    goal: Some([0.1 * i as f64, 0.2, 0.3, 0.0, 3.0, 0.0]),
                 })
                 .collect(),
             success: true,
@@ -858,6 +878,11 @@ mod tests {
         let ds = Dataset::open(&path).unwrap();
         let f = |key: &str| ds.array(0, key).unwrap().read_all_f32().unwrap();
         assert_eq!(f("actions")[7..14], [1.0; 7]);
+        assert_eq!(
+            f(ACTIONS_ABS)[7..14],
+            [0.1, 0.2, 0.3, 0.0, 3.0, 0.0, 1.0].map(|x: f64| x as f32),
+            "the goal after action 1 and its gripper command"
+        );
         assert_eq!(f("rewards"), [0.0, 0.0, 1.0]);
         assert_eq!(f("dones"), [0.0, 0.0, 1.0]);
         assert_eq!(f("obs/robot0_eef_pos")[6..9], [0.0, 0.0, 0.3]);

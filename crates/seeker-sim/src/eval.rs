@@ -111,16 +111,27 @@ pub fn evaluate(
         if config.video_dir.is_some() && !cams.iter().any(|c| c == "agentview") {
             cams.push("agentview".to_string());
         }
+        let absolute = policy.absolute();
         let mut sim = Restarting::new(config.max_retries, || {
             let mut c = SimClient::spawn(server)?;
-            c.make(
-                config.task.name(),
-                Some(config.seed),
-                &cams,
-                config.image_size,
-                false,
-                render,
-            )?;
+            if absolute {
+                c.make_absolute(
+                    config.task.name(),
+                    Some(config.seed),
+                    &cams,
+                    config.image_size,
+                    render,
+                )?;
+            } else {
+                c.make(
+                    config.task.name(),
+                    Some(config.seed),
+                    &cams,
+                    config.image_size,
+                    false,
+                    render,
+                )?;
+            }
             Ok(c)
         });
         while !abort.load(Ordering::SeqCst) {

@@ -42,6 +42,11 @@ pub trait Policy {
     fn observe(&mut self, _obs: &Observation) -> Result<()> {
         Ok(())
     }
+    /// Whether the actions are absolute OSC goals (world-frame position, axis-angle,
+    /// gripper) rather than robomimic's deltas; evaluation makes the environment to match.
+    fn absolute(&self) -> bool {
+        false
+    }
 }
 
 /// What a policy returns for one decision.

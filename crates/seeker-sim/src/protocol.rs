@@ -28,6 +28,9 @@ pub enum Request {
         /// Whether an offscreen renderer is created at all (rollouts without pictures
         /// are much faster).
         render: bool,
+        /// OSC actions are deltas (robomimic's, the default) or, when false, absolute
+        /// world-frame goals: position, axis-angle orientation, gripper.
+        control_delta: bool,
     },
     Reset {
         seed: Option<u64>,
@@ -116,6 +119,10 @@ pub struct Observation {
     pub cameras: BTreeMap<String, CameraFrame>,
     #[serde(default)]
     pub reward: Option<f64>,
+    /// After a step: the OSC controller's goal, world-frame position (3) and axis-angle
+    /// orientation (3), i.e. the absolute form of the action just taken.
+    #[serde(default)]
+    pub goal: Option<Vec<f64>>,
 }
 
 impl Observation {

@@ -17,6 +17,9 @@ pub struct StepRecord {
     pub action: [f64; 7],
     pub stage: Option<Stage>,
     pub roi_box: Option<[f32; 4]>,
+    /// The controller's goal after the action (world-frame position and axis-angle), as the
+    /// server reported it.
+    pub goal: Option<[f64; 6]>,
 }
 
 /// A finished episode.
@@ -68,11 +71,16 @@ pub fn rollout_rendering(
         for (k, action) in out.actions.into_iter().enumerate() {
             let needed = render_all || (render && k + history >= n);
             let next = client.step(&action, needed)?;
+            let goal = next
+                .goal
+                .as_deref()
+                .and_then(|g| <[f64; 6]>::try_from(g).ok());
             steps.push(StepRecord {
                 obs,
                 action,
                 stage: out.stage,
                 roi_box: out.roi_box,
+                goal,
             });
             obs = next;
             held = if obs.success { held + 1 } else { 0 };

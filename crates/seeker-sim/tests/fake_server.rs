@@ -36,6 +36,7 @@ fn observation(step: usize) -> Observation {
         objects,
         cameras: BTreeMap::new(),
         reward: Some(0.0),
+        goal: None,
     }
 }
 

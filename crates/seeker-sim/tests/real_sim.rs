@@ -252,3 +252,89 @@ fn an_existing_dataset_that_is_not_ours_is_never_replaced() {
     );
     assert!(std::fs::read(&out).unwrap() == before, "untouched");
 }
+
+/// `actions_abs` is the absolute form of the expert's deltas: replayed from the same seed by a
+/// policy that says its actions are absolute (so `evaluate` makes the environment with
+/// `control_delta = false`), it drives the arm along the recorded trajectory and succeeds.
+#[test]
+fn absolute_actions_replay_the_demo_in_an_absolute_environment() {
+    use seeker_sim::eval::{evaluate, EvalConfig};
+    use seeker_sim::{Observation, Policy, PolicyOutput};
+    use std::sync::{Arc, Mutex};
+
+    struct Replay {
+        actions: Vec<[f64; 7]>,
+        eef: Vec<[f64; 3]>,
+        next: usize,
+        worst: Arc<Mutex<f64>>,
+    }
+    impl Policy for Replay {
+        fn reset(&mut self, _seed: u64) {
+            self.next = 0;
+        }
+        fn act(&mut self, obs: &Observation) -> seeker_sim::Result<PolicyOutput> {
+            let i = self.next.min(self.actions.len() - 1);
+            if self.next < self.eef.len() {
+                let d = (0..3)
+                    .map(|k| (obs.eef_pos[k] - self.eef[i][k]).abs())
+                    .fold(0.0, f64::max);
+                let mut w = self.worst.lock().unwrap();
+                *w = w.max(d);
+            }
+            self.next += 1;
+            Ok(PolicyOutput {
+                actions: vec![self.actions[i]],
+                roi_box: None,
+                stage: None,
+            })
+        }
+        fn absolute(&self) -> bool {
+            true
+        }
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("lift.hdf5");
+    let mut config = CollectConfig::new(Task::Lift, 1, out.clone());
+    config.image_size = 32;
+    config.cameras = vec!["agentview".into()];
+    collect(&config, &server(), &()).unwrap();
+    let ds = Dataset::open(&out).unwrap();
+    let seed = ds.demo_int_attr(0, "seed").unwrap() as u64;
+    let abs = rows(&ds, 0, seeker_sim::collect::ACTIONS_ABS);
+    let eef = rows(&ds, 0, "obs/robot0_eef_pos");
+    let t = ds.demos()[0].len;
+    assert_eq!(abs.len(), t * 7);
+    let actions: Vec<[f64; 7]> = abs
+        .chunks(7)
+        .map(|c| std::array::from_fn(|k| c[k] as f64))
+        .collect();
+    let eef: Vec<[f64; 3]> = eef
+        .chunks(3)
+        .map(|c| std::array::from_fn(|k| c[k] as f64))
+        .collect();
+    let worst = Arc::new(Mutex::new(0.0f64));
+    let mut eval = EvalConfig::new(Task::Lift, 1);
+    eval.seed = seed;
+    eval.image_size = 32;
+    let w = worst.clone();
+    let make = move || -> Box<dyn Policy> {
+        Box::new(Replay {
+            actions: actions.clone(),
+            eef: eef.clone(),
+            next: 0,
+            worst: w.clone(),
+        })
+    };
+    let report = evaluate(&eval, &server(), "replay", &make, &|_| {}).unwrap();
+    let worst = *worst.lock().unwrap();
+    // f32 storage of the goals; the paths agree to well under a centimetre (0.45 mm seen).
+    assert!(
+        worst < 5e-3,
+        "the absolute replay left the recorded path by {worst} m"
+    );
+    assert_eq!(
+        report.groups[0].successes, 1,
+        "the absolute replay did not succeed"
+    );
+}
