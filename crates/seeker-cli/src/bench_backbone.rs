@@ -16,7 +16,7 @@ use crate::bench::{run_reference, script_path, torch_python};
 
 #[derive(Args, Debug)]
 pub struct BackboneArgs {
-    /// dinov3-vits16 | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
+    /// dinov3-vits16 | dinov3-vits16plus (the authors') | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
     #[arg(long, default_value = "dinov3-vits16")]
     pub backbone: String,
     /// Weights (safetensors). Default: the ViTs use the seeded parity-fixture weights

@@ -11,7 +11,7 @@ use seeker_vision::{Backbone, BackboneKind};
 
 #[derive(Args, Debug)]
 pub struct EmbedArgs {
-    /// dinov3-vits16 | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
+    /// dinov3-vits16 | dinov3-vits16plus (the authors') | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
     #[arg(long)]
     pub backbone: String,
     /// Weights in the HuggingFace (ViTs) or lukemelas EfficientNet (CNN) safetensors layout.

@@ -22,7 +22,7 @@ pub struct FeaturesArgs {
     /// Camera whose `obs/<camera>_image` frames are embedded.
     #[arg(long, default_value = "agentview")]
     pub camera: String,
-    /// dinov3-vits16 | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
+    /// dinov3-vits16 | dinov3-vits16plus (the authors') | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg | efficientnet-lite0
     #[arg(long, default_value = "efficientnet-lite0")]
     pub backbone: String,
     /// Weights (safetensors).

@@ -20,6 +20,8 @@ use crate::weights::Weights;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum BackboneKind {
     Dinov3Vits16,
+    /// DINOv3 ViT-S+/16, the authors' Seeker backbone.
+    Dinov3Vits16Plus,
     Dinov3Vitb16,
     Dinov2Vits14,
     Dinov2Vits14Reg,
@@ -27,8 +29,9 @@ pub enum BackboneKind {
 }
 
 impl BackboneKind {
-    pub const ALL: [BackboneKind; 5] = [
+    pub const ALL: [BackboneKind; 6] = [
         BackboneKind::Dinov3Vits16,
+        BackboneKind::Dinov3Vits16Plus,
         BackboneKind::Dinov3Vitb16,
         BackboneKind::Dinov2Vits14,
         BackboneKind::Dinov2Vits14Reg,
@@ -38,6 +41,7 @@ impl BackboneKind {
     pub fn name(&self) -> &'static str {
         match self {
             BackboneKind::Dinov3Vits16 => "dinov3-vits16",
+            BackboneKind::Dinov3Vits16Plus => "dinov3-vits16plus",
             BackboneKind::Dinov3Vitb16 => "dinov3-vitb16",
             BackboneKind::Dinov2Vits14 => "dinov2-vits14",
             BackboneKind::Dinov2Vits14Reg => "dinov2-vits14-reg",
@@ -48,6 +52,7 @@ impl BackboneKind {
     pub fn vit_config(&self) -> Option<VitConfig> {
         match self {
             BackboneKind::Dinov3Vits16 => Some(VitConfig::dinov3_vits16()),
+            BackboneKind::Dinov3Vits16Plus => Some(VitConfig::dinov3_vits16plus()),
             BackboneKind::Dinov3Vitb16 => Some(VitConfig::dinov3_vitb16()),
             BackboneKind::Dinov2Vits14 => Some(VitConfig::dinov2_vits14()),
             BackboneKind::Dinov2Vits14Reg => Some(VitConfig::dinov2_vits14_reg()),

@@ -11,7 +11,9 @@
 //! | LayerNorm ε | 1e-6 | 1e-6 | 1e-5 |
 //!
 //! Each block: `x += γ₁ · Attn(LN₁(x))`, `x += γ₂ · MLP(LN₂(x))` (LayerScale γ, exact
-//! GELU), then a final LayerNorm. Weights load from the HuggingFace hub layout
+//! GELU), then a final LayerNorm. DINOv3 ViT-S+/16 (`dinov3_vits16plus`, the authors'
+//! Seeker backbone) is ViT-S/16 with a gated MLP instead: `down(SiLU(gate(x)) ⊙ up(x))`,
+//! hidden 1 536 (⌊2/3 · 6 · 384⌋; the official `SwiGLUFFN`'s w1, w2, w3). Weights load from the HuggingFace hub layout
 //! (`embeddings.*`, `encoder.layer.N.*` / `layer.N.*`, `layernorm` / `norm`); the
 //! official `facebookresearch/dinov3` names go through [`dinov3_official_key`].
 
@@ -43,6 +45,8 @@ pub struct VitConfig {
     pub eps: f32,
     /// Hub layout: `encoder.layer.N` + `layernorm` (DINOv2) or `layer.N` + `norm` (DINOv3).
     pub dinov3_layout: bool,
+    /// A gated SiLU MLP (`gate_proj`, `up_proj`, `down_proj`: the "+" DINOv3 models).
+    pub gated_mlp: bool,
 }
 
 impl VitConfig {
@@ -60,6 +64,16 @@ impl VitConfig {
             key_bias: false,
             eps: 1e-5,
             dinov3_layout: true,
+            gated_mlp: false,
+        }
+    }
+    /// `dinov3_vits16plus` (`facebook/dinov3-vits16plus-pretrain-lvd1689m`).
+    pub fn dinov3_vits16plus() -> Self {
+        VitConfig {
+            name: "dinov3-vits16plus",
+            mlp: 1536,
+            gated_mlp: true,
+            ..Self::dinov3_vits16()
         }
     }
     /// `facebook/dinov3-vitb16-pretrain-lvd1689m`.
@@ -86,6 +100,7 @@ impl VitConfig {
             key_bias: true,
             eps: 1e-6,
             dinov3_layout: false,
+            gated_mlp: false,
         }
     }
     /// `facebook/dinov2-with-registers-small`.
@@ -112,6 +127,8 @@ struct Block {
     proj: Linear,
     ls1: Vec<f32>,
     norm2: LayerNorm,
+    /// The gated MLP's gate (SiLU); `None`: a GELU MLP.
+    gate: Option<Linear>,
     fc1: Linear,
     fc2: Linear,
     ls2: Vec<f32>,
@@ -284,12 +301,18 @@ impl Vit {
                     linear(&l.pp("mlp"), "fc2", d, config.mlp, true)?,
                 )
             };
+            let gate = if config.gated_mlp {
+                Some(linear(&l.pp("mlp"), "gate_proj", config.mlp, d, true)?)
+            } else {
+                None
+            };
             blocks.push(Block {
                 norm1: layer_norm(&l, "norm1", d, config.eps)?,
                 qkv: Linear::concat(&[q, k, v]),
                 proj: o,
                 ls1: l.pp("layer_scale1").get("lambda1", &[d])?,
                 norm2: layer_norm(&l, "norm2", d, config.eps)?,
+                gate,
                 fc1,
                 fc2,
                 ls2: l.pp("layer_scale2").get("lambda1", &[d])?,
@@ -381,6 +404,11 @@ impl Vit {
         let mut attn = vec![0.0f32; rows * d];
         let mut qkv = vec![0.0f32; rows * 3 * d];
         let mut mid = vec![0.0f32; rows * c.mlp];
+        let mut gated = if c.gated_mlp {
+            vec![0.0f32; rows * c.mlp]
+        } else {
+            Vec::new()
+        };
         let mut out = vec![0.0f32; rows * d];
         for blk in &self.blocks {
             kernels::layer_norm(
@@ -407,7 +435,15 @@ impl Vit {
                 &mut h,
             );
             blk.fc1.forward_into(&h, rows, &mut mid);
-            kernels::gelu_inplace(&mut mid);
+            match &blk.gate {
+                Some(gate) => {
+                    gate.forward_into(&h, rows, &mut gated);
+                    for (m, g) in mid.iter_mut().zip(&gated) {
+                        *m *= g / (1.0 + (-g).exp());
+                    }
+                }
+                None => kernels::gelu_inplace(&mut mid),
+            }
             blk.fc2.forward_into(&mid, rows, &mut out);
             add_scaled(&mut x, &out, &blk.ls2);
         }
@@ -679,6 +715,13 @@ pub fn dinov3_official_key(key: &str) -> Option<OfficialKey> {
         "mlp.fc1.bias" => format!("{l}.mlp.up_proj.bias"),
         "mlp.fc2.weight" => format!("{l}.mlp.down_proj.weight"),
         "mlp.fc2.bias" => format!("{l}.mlp.down_proj.bias"),
+        // SwiGLUFFN (the "+" models): out = w3(SiLU(w1 x) ⊙ w2 x).
+        "mlp.w1.weight" => format!("{l}.mlp.gate_proj.weight"),
+        "mlp.w1.bias" => format!("{l}.mlp.gate_proj.bias"),
+        "mlp.w2.weight" => format!("{l}.mlp.up_proj.weight"),
+        "mlp.w2.bias" => format!("{l}.mlp.up_proj.bias"),
+        "mlp.w3.weight" => format!("{l}.mlp.down_proj.weight"),
+        "mlp.w3.bias" => format!("{l}.mlp.down_proj.bias"),
         "attn.qkv.bias_mask" => return Some(Drop),
         "attn.qkv.weight" => {
             return Some(SplitQkv {

@@ -86,6 +86,13 @@ fn dinov3_vits16_matches_transformers() {
 }
 
 #[test]
+fn dinov3_vits16plus_matches_transformers_with_its_gated_mlp() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = write_manifest_weights("dinov3-vits16plus", dir.path());
+    check_backbone(BackboneKind::Dinov3Vits16Plus, &w);
+}
+
+#[test]
 fn dinov3_vitb16_matches_transformers() {
     let dir = tempfile::tempdir().unwrap();
     let w = write_manifest_weights("dinov3-vitb16", dir.path());
@@ -158,11 +165,28 @@ fn to_official(
             ("norm2.bias", "norm2.bias"),
             ("ls1.gamma", "layer_scale1.lambda1"),
             ("ls2.gamma", "layer_scale2.lambda1"),
-            ("mlp.fc1.weight", "mlp.up_proj.weight"),
-            ("mlp.fc1.bias", "mlp.up_proj.bias"),
-            ("mlp.fc2.weight", "mlp.down_proj.weight"),
-            ("mlp.fc2.bias", "mlp.down_proj.bias"),
         ] {
+            out.insert(format!("{b}.{from}"), take(&format!("{l}.{to}")));
+        }
+        // The "+" models' SwiGLUFFN is w1 (gate), w2 (up), w3 (down); the others' Mlp fc1, fc2.
+        let mlp: &[(&str, &str)] = if hf.contains_key(&format!("{l}.mlp.gate_proj.weight")) {
+            &[
+                ("mlp.w1.weight", "mlp.gate_proj.weight"),
+                ("mlp.w1.bias", "mlp.gate_proj.bias"),
+                ("mlp.w2.weight", "mlp.up_proj.weight"),
+                ("mlp.w2.bias", "mlp.up_proj.bias"),
+                ("mlp.w3.weight", "mlp.down_proj.weight"),
+                ("mlp.w3.bias", "mlp.down_proj.bias"),
+            ]
+        } else {
+            &[
+                ("mlp.fc1.weight", "mlp.up_proj.weight"),
+                ("mlp.fc1.bias", "mlp.up_proj.bias"),
+                ("mlp.fc2.weight", "mlp.down_proj.weight"),
+                ("mlp.fc2.bias", "mlp.down_proj.bias"),
+            ]
+        };
+        for (from, to) in mlp {
             out.insert(format!("{b}.{from}"), take(&format!("{l}.{to}")));
         }
     }
@@ -180,6 +204,21 @@ fn dinov3_official_checkpoint_loads_through_the_key_mapping() {
     let hf_path = dir.path().join("hf.safetensors");
     write_f32(&hf_path, &converted).unwrap();
     check_backbone(BackboneKind::Dinov3Vits16, &hf_path);
+}
+
+#[test]
+fn dinov3_vits16plus_official_checkpoint_loads_through_the_key_mapping() {
+    // The layout of the authors' `.weights/dinov3_vits16plus.pth` (after convert_pth.py).
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = Manifest::read(&fixtures().join("dinov3-vits16plus/manifest.json")).unwrap();
+    let official = to_official(&manifest.tensors(), 12, 384);
+    assert!(official.contains_key("blocks.0.mlp.w1.weight"));
+    let official_path = dir.path().join("official.safetensors");
+    write_f32(&official_path, &official).unwrap();
+    let converted = convert_dinov3_official(&Weights::open(&official_path).unwrap()).unwrap();
+    let hf_path = dir.path().join("hf.safetensors");
+    write_f32(&hf_path, &converted).unwrap();
+    check_backbone(BackboneKind::Dinov3Vits16Plus, &hf_path);
 }
 
 #[test]
