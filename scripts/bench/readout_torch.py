@@ -4,7 +4,10 @@
 and thread count. Prints one JSON line.
 
 usage: readout_torch.py SPEC.json
-SPEC: {"batch": 64, "token_dim": 112, "down_dims": [256, 512, 1024], "steps": 5, "threads": 2}
+SPEC: {"batch": 64, "token_dim": 112, "down_dims": [256, 512, 1024], "steps": 5, "threads": 2,
+       "attention": "softmax" | "entmax"}
+With "entmax" the attention is the `entmax` package's entmax_bisect (alpha 1.3) over the
+unscaled scores, as the authors' Seeker has it.
 """
 import json
 import math
@@ -29,8 +32,10 @@ class Film(nn.Module):
 
 
 class Readout(nn.Module):
-    def __init__(self, token_dim, state_dim, task_dim, dim=384, heads=6, steps=2, hidden=256, grid=14):
+    def __init__(self, token_dim, state_dim, task_dim, dim=384, heads=6, steps=2, hidden=256, grid=14,
+                 attention="softmax"):
         super().__init__()
+        self.attention = attention
         dh = dim // heads
         self.k, self.v = nn.Linear(token_dim, dim), nn.Linear(token_dim, dim)
         self.task, self.q = nn.Linear(task_dim, dim), nn.Linear(dim, dim)
@@ -52,7 +57,11 @@ class Readout(nn.Module):
         q = self.film_s(state, self.task(task))
         for _ in range(self.steps):
             qs = self.q(q).view(b, h, 1, dh)
-            a = torch.softmax(qs @ k.transpose(2, 3) / math.sqrt(dh), -1)
+            if self.attention == "entmax":
+                from entmax import entmax_bisect
+                a = entmax_bisect(qs @ k.transpose(2, 3), alpha=1.3, dim=-1)
+            else:
+                a = torch.softmax(qs @ k.transpose(2, 3) / math.sqrt(dh), -1)
             ctx = (a @ v).view(b, h, dh)
             w = torch.softmax((ctx * self.gate(qs.view(b, h, dh).mean(1))[:, None]).sum(-1), -1)
             context = self.o((ctx * w[..., None]).sum(1))
@@ -117,7 +126,7 @@ def main():
     torch.set_num_threads(spec["threads"])
     torch.manual_seed(0)
     b, td, dims = spec["batch"], spec["token_dim"], spec["down_dims"]
-    readout = Readout(td, 5, 384)
+    readout = Readout(td, 5, 384, attention=spec.get("attention", "softmax"))
     task_proj = nn.Linear(384, 64)
     head = Unet(7, 2 * (384 + 5) + 64, dims)
     params = list(readout.parameters()) + list(task_proj.parameters()) + list(head.parameters())

@@ -13,7 +13,7 @@ use clap::Args;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use seeker_model::diffusion_head::Objective;
-use seeker_model::readout::ReadoutConfig;
+use seeker_model::readout::{AttentionKind, ReadoutConfig};
 use seeker_model::roi::{self, CellGeometry, RoiConfig, ViewCrop};
 use seeker_model::scheduler::{DdpmScheduler, NoiseSchedule};
 use seeker_model::seeker::{Batch, SeekerConfig};
@@ -32,6 +32,10 @@ pub struct ReadoutArgs {
     /// Timed training steps (after one warm-up step).
     #[arg(long, default_value_t = 5)]
     pub steps: usize,
+    /// The readout's attention: softmax (the paper's text) or entmax (α-entmax, α = 1.3, the
+    /// authors'; the reference then uses the `entmax` package's `entmax_bisect`).
+    #[arg(long, value_enum, default_value_t = Attention::Softmax)]
+    pub attention: Attention,
     /// Python with torch for the reference (default: $SEEKER_TORCH_PYTHON, else
     /// .venv-ref/bin/python).
     #[arg(long)]
@@ -44,9 +48,17 @@ pub struct ReadoutArgs {
     pub json: bool,
 }
 
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Attention {
+    Softmax,
+    Entmax,
+}
+
 #[derive(Debug, serde::Serialize)]
 struct Report {
     batch: usize,
+    attention: Attention,
     token_dim: usize,
     down_dims: Vec<usize>,
     train_step_ms: f64,
@@ -64,7 +76,11 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
     }
     let device = seeker_model::device::training();
     device.seed(0);
-    let readout = ReadoutConfig::new(args.token_dim, 14, 14, 5, 384);
+    let readout =
+        ReadoutConfig::new(args.token_dim, 14, 14, 5, 384).with_attention(match args.attention {
+            Attention::Softmax => AttentionKind::Softmax,
+            Attention::Entmax => AttentionKind::Entmax,
+        });
     let cfg = SeekerConfig::new(readout, 7).with_down_dims(args.down_dims.clone());
     let mut model = cfg.init(&device);
     let mut optim = seeker_model::optim::adamw(&seeker_model::optim::OptimConfig::default());
@@ -76,6 +92,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         tokens: Tensor::<4>::random([b, 2, 196, args.token_dim], normal, &device),
         task: Tensor::<2>::random([b, 384], normal, &device),
         state: Tensor::<3>::random([b, 2, 5], normal, &device),
+        head_state: None,
         actions: Tensor::<3>::random(
             [b, 16, 7],
             burn::tensor::Distribution::Uniform(-1.0, 1.0),
@@ -103,7 +120,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
     let task = Tensor::<2>::random([b, 384], normal, &cpu);
     let state = Tensor::<3>::random([b, 2, 5], normal, &cpu);
     let t = Instant::now();
-    let (out, _) = plain.observe(tokens, task, state, None, None)?;
+    let (out, _) = plain.observe(tokens, task, state, None, None, None)?;
     let read = |t: Tensor<3>| {
         t.into_data()
             .try_to_vec::<f32>()
@@ -141,7 +158,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         std::fs::write(
             &spec,
             serde_json::to_vec(
-                &serde_json::json!({"batch": b, "token_dim": args.token_dim, "down_dims": args.down_dims, "steps": args.steps, "threads": threads}),
+                &serde_json::json!({"batch": b, "token_dim": args.token_dim, "down_dims": args.down_dims, "steps": args.steps, "threads": threads, "attention": args.attention}),
             )?,
         )?;
         eprintln!("  PyTorch reference ({}) …", python.display());
@@ -157,6 +174,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
     }
     let report = Report {
         batch: b,
+        attention: args.attention,
         token_dim: args.token_dim,
         down_dims: args.down_dims,
         train_step_ms,
@@ -171,8 +189,8 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         println!(
-            "seeker bench readout: batch {b}, tokens 196 x {}, U-Net {:?}, {}",
-            report.token_dim, report.down_dims, report.backend
+            "seeker bench readout: batch {b}, tokens 196 x {}, U-Net {:?}, {:?} attention, {}",
+            report.token_dim, report.down_dims, report.attention, report.backend
         );
         println!(
             "  training step (forward + backward + AdamW): {:.1} ms",

@@ -16,7 +16,7 @@ use seeker_data::{Dataset, KeyTarget, Provenance, RoiDemo, RoiWriter};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::SeekerError;
 use seeker_model::extract::{DemoRois, Extractor};
-use seeker_model::proprio::proprioception;
+use seeker_model::proprio;
 use seeker_model::roi::ViewCrop;
 use seeker_vision::cache::{self, FeatureCache, ViewSpec};
 use seeker_vision::{Backbone, BackboneKind};
@@ -119,7 +119,8 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     let no_textures = TextureBank::procedural(1, 8, 0)?;
     for (i, demo) in ds.demos().iter().enumerate() {
         seeker_data::atomic::check_interrupt()?;
-        let state = proprioception(&ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
+        let m = &ckpt.config.model;
+        let (state, _) = proprio::states(&ds, i, &ckpt.normalizers, m.proprio, m.rotation)?;
         let rois: DemoRois = match &source {
             Source::Cache(cache) => {
                 let tokens = cache.demo(&demo.name)?;

@@ -22,7 +22,7 @@ use seeker_data::stage_rule::{StageTracker, StateFrame};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::tensor_vec;
 use seeker_model::extract::Extractor;
-use seeker_model::proprio::{lowdim_keys, ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_model::proprio::{ProprioKind, RawProprio, ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
 use seeker_model::roi::ViewCrop;
 use seeker_model::run::RunDir;
 use seeker_model::scheduler::{NoiseSchedule, Scheduler};
@@ -284,6 +284,7 @@ struct LiveSeeker {
     backbone: Backbone,
     normalizers: seeker_data::Normalizers,
     rotation: bool,
+    proprio: ProprioKind,
 }
 
 impl LiveSeeker {
@@ -305,6 +306,7 @@ impl LiveSeeker {
             extractor: Extractor::new(&ckpt, entry.embedding.clone())?,
             backbone,
             rotation: ckpt.config.model.rotation,
+            proprio: ckpt.config.model.proprio,
             normalizers: ckpt.normalizers.clone(),
         })
     }
@@ -318,12 +320,14 @@ impl LiveSeeker {
             crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
         }
         let tokens = self.backbone.embed(&[crop])?.patches;
-        let mut state = Vec::new();
-        for key in &lowdim_keys(self.rotation)[1..] {
-            let mut v = raw_state(obs, key)?;
-            self.normalizers.get(key)?.normalize(&mut v);
-            state.extend(v);
-        }
+        let raw = RawProprio {
+            eef_pos: raw_state(obs, EEF_POS)?,
+            eef_quat: raw_state(obs, EEF_QUAT)?,
+            fingers: raw_state(obs, GRIPPER)?,
+            // The simulator server runs a Panda.
+            one_hot: [1.0, 0.0],
+        };
+        let (state, _) = raw.states(&self.normalizers, self.proprio, self.rotation)?;
         let view = ViewCrop {
             top: top as f32,
             left: left as f32,
@@ -935,6 +939,7 @@ fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Resul
         objects: Default::default(),
         cameras,
         reward: None,
+        goal: None,
     })
 }
 

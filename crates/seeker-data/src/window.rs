@@ -108,6 +108,9 @@ pub struct WindowIndex {
 pub struct WindowSampler {
     windows: Vec<WindowIndex>,
     seed: u64,
+    /// Task-balanced sampling: the windows of each source, sample `i` drawn from source
+    /// `i mod S` (the authors' `task_balanced` sampler, in a fixed interleave).
+    by_source: Option<Vec<Vec<WindowIndex>>>,
 }
 
 impl WindowSampler {
@@ -127,7 +130,34 @@ impl WindowSampler {
                 "window sampler: the datasets hold no frames to sample".into(),
             ));
         }
-        Ok(WindowSampler { windows, seed })
+        Ok(WindowSampler {
+            windows,
+            seed,
+            by_source: None,
+        })
+    }
+
+    /// The same windows, sampled task-balanced: sample `i` comes from source `i mod S`, each
+    /// source's windows in their own shuffled epochs, so every source is drawn equally often
+    /// whatever its number of frames.
+    pub fn balanced(mut self) -> Result<Self> {
+        let sources = self
+            .windows
+            .iter()
+            .map(|w| w.source)
+            .max()
+            .map_or(0, |m| m + 1);
+        let mut by: Vec<Vec<WindowIndex>> = vec![Vec::new(); sources];
+        for w in &self.windows {
+            by[w.source].push(*w);
+        }
+        if let Some(s) = by.iter().position(|v| v.is_empty()) {
+            return Err(DataError::Invalid(format!(
+                "window sampler: source {s} holds no frames to sample"
+            )));
+        }
+        self.by_source = Some(by);
+        Ok(self)
     }
 
     /// Windows per epoch.
@@ -152,6 +182,19 @@ impl WindowSampler {
     /// Convenient for step-based training loops; computes the epoch's order each call, so
     /// iterate [`WindowSampler::epoch`] in hot loops.
     pub fn nth(&self, i: u64) -> WindowIndex {
+        if let Some(by) = &self.by_source {
+            let s = (i % by.len() as u64) as usize;
+            let j = i / by.len() as u64;
+            let mut order = by[s].clone();
+            let n = order.len() as u64;
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                self.seed
+                    ^ (j / n).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ (s as u64 + 1).wrapping_mul(0xD6E8_FEB8_6659_FD93),
+            );
+            order.shuffle(&mut rng);
+            return order[(j % n) as usize];
+        }
         let n = self.windows.len() as u64;
         self.epoch(i / n)[(i % n) as usize]
     }
@@ -160,6 +203,34 @@ impl WindowSampler {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn balanced_sampling_draws_every_source_equally() {
+        let c = WindowConfig::default();
+        // Source 0 has 3 × more frames than source 1.
+        let s = WindowSampler::new(&c, &[vec![60, 60, 60], vec![60]], 4).unwrap();
+        let plain: usize = (0..4000).filter(|&i| s.nth(i).source == 1).count();
+        assert!(
+            (800..1200).contains(&plain),
+            "uniform over windows: {plain} of 4000"
+        );
+        let b = WindowSampler::new(&c, &[vec![60, 60, 60], vec![60]], 4)
+            .unwrap()
+            .balanced()
+            .unwrap();
+        let ones: Vec<WindowIndex> = (0..4000)
+            .map(|i| b.nth(i))
+            .filter(|w| w.source == 1)
+            .collect();
+        assert_eq!(ones.len(), 2000);
+        // each source's epochs still visit every one of its windows once
+        let n = c.positions(60);
+        let mut first: Vec<usize> = ones[..n].iter().map(|w| w.t).collect();
+        first.sort();
+        first.dedup();
+        assert_eq!(first.len(), n);
+        assert_eq!(b.nth(17), b.nth(17), "deterministic");
+    }
 
     #[test]
     fn windows_pad_by_repeating_edge_frames() {

@@ -151,6 +151,24 @@ pub fn write(
     w.commit(2, &stages)
 }
 
+/// Writes a checkpoint that holds a readout only (no training state: it extracts, it does
+/// not resume), as an imported model has.
+pub fn write_readout(
+    run: &RunDir,
+    meta: &CheckpointMeta,
+    config: &TrainConfig,
+    normalizers: &Normalizers,
+    readout: &Readout,
+) -> Result<PathBuf> {
+    let toml = config.to_toml()?;
+    let w = run.begin(meta.step)?;
+    w.safetensors("readout.safetensors", readout)?;
+    w.json("meta.json", meta)?;
+    w.text("config.toml", &toml)?;
+    w.normalizers(normalizers)?;
+    w.commit(2, &[])
+}
+
 /// A finished checkpoint, opened for reading.
 pub struct Checkpoint {
     pub dir: PathBuf,
@@ -177,7 +195,8 @@ impl Checkpoint {
                 ),
             ));
         }
-        let config = TrainConfig::load(&folder.path("config.toml"))?;
+        let config =
+            crate::error::load_toml(&folder.path("config.toml"), TrainConfig::validate_model)?;
         let normalizers = folder.normalizers()?;
         Ok(Checkpoint {
             dir: folder.dir.clone(),
@@ -327,6 +346,7 @@ mod tests {
             tokens: r([3, 2, 4 * 8]).reshape([3, 2, 4, 8]),
             task: r([3, 1, 4]).reshape([3, 4]),
             state: r([3, 2, 3]),
+            head_state: None,
             actions: r([3, 4, 2]),
             first_view: None,
         }

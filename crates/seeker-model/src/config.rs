@@ -9,8 +9,12 @@ use serde::{Deserialize, Serialize};
 pub use crate::diffusion_head::Objective;
 pub use crate::error::ConfigError;
 pub use crate::optim::OptimConfig;
+pub use crate::proprio::{ActionKind, ProprioKind};
 use crate::readout::ReadoutConfig;
+pub use crate::readout::{AttentionKind, ComposerKind, ContextKind, GatingKind};
+pub use crate::roi::BoxShape;
 use crate::roi::RoiConfig;
+pub use crate::seeker::ConditionKind;
 use crate::seeker::SeekerConfig;
 
 /// One task's demonstrations: the robomimic file, its feature cache and the task string the
@@ -47,7 +51,7 @@ pub struct FirstViewSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PixelSection {
-    /// dinov3-vits16 (the paper's) | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg |
+    /// dinov3-vits16 (the paper's) | dinov3-vits16plus (the authors') | dinov3-vitb16 | dinov2-vits14 | dinov2-vits14-reg |
     /// efficientnet-lite0 (the one whose weights this machine has).
     pub backbone: String,
     /// The backbone's safetensors.
@@ -95,6 +99,29 @@ pub struct ModelSection {
     /// Train both branches with the last round's context pooled only from the tokens inside
     /// the ROI box (straight through; `Readout::set_bottleneck`). Off in the paper.
     pub box_bottleneck: bool,
+    /// softmax (the paper's text) | entmax (the authors' code, α-entmax over unscaled scores).
+    pub attention: AttentionKind,
+    /// α of `attention = "entmax"`, in (1, 2]; the authors': 1.3.
+    pub entmax_alpha: f32,
+    /// dot (the paper's text) | cosine (the authors').
+    pub gating: GatingKind,
+    /// model: C̃ = φo(Σ ω_h C_h) in D dims (the paper's text) | head: Σ ω_h C_h in D/H (the authors').
+    pub context: ContextKind,
+    /// paper | authors: the query composer and refiner FiLM (`readout` module docs).
+    pub composer: ComposerKind,
+    /// paper: the head's condition concatenated | authors: one linear map to `cond_width`.
+    pub condition: ConditionKind,
+    pub cond_width: usize,
+    /// The U-Net's diffusion-step embedding (DP: 256, the authors' Seeker head: 128).
+    pub step_embed_dim: usize,
+    /// paper: eef position + fingers | authors: eef position, gripper opening and embodiment
+    /// one-hot for the query, position + 6-D rotation + fingers + one-hot for the head.
+    pub proprio: ProprioKind,
+    /// Gaussian noise σ on the query's state in training (the authors: 0.005).
+    pub proprio_noise: f32,
+    /// delta: robomimic's OSC deltas | absolute: the `actions_abs` goals as position, 6-D
+    /// rotation, gripper (the authors', as Diffusion Policy converts them).
+    pub actions: ActionKind,
 }
 
 impl Default for ModelSection {
@@ -113,6 +140,17 @@ impl Default for ModelSection {
             objective: Objective::Diffusion,
             imle_samples: 8,
             box_bottleneck: false,
+            attention: AttentionKind::Softmax,
+            entmax_alpha: 1.3,
+            gating: GatingKind::Dot,
+            context: ContextKind::Model,
+            composer: ComposerKind::Paper,
+            condition: ConditionKind::Paper,
+            cond_width: 128,
+            step_embed_dim: 256,
+            proprio: ProprioKind::Paper,
+            proprio_noise: 0.0,
+            actions: ActionKind::Delta,
         }
     }
 }
@@ -126,6 +164,9 @@ pub struct ScheduleSection {
     pub seed: u64,
     /// Train on the cache's augmented views (random crop + Random Overlay); view 0 only if false.
     pub augmented_views: bool,
+    /// Draw every dataset (task) equally often, whatever its number of frames (the authors'
+    /// `task_balanced` sampler); false: uniform over all windows, as Diffusion Policy.
+    pub task_balanced: bool,
     pub log_every: usize,
     pub checkpoint_every: usize,
 }
@@ -136,6 +177,7 @@ impl Default for ScheduleSection {
             steps: 20_000,
             seed: 0,
             augmented_views: true,
+            task_balanced: false,
             log_every: 50,
             checkpoint_every: 1_000,
         }
@@ -164,6 +206,21 @@ pub struct TrimSection {
     /// Leave a frame out of `L_trim` while its coarse top-p box holds at most this many cells
     /// (0: never). Bounds the coarse box the way `min_box_cells` bounds the fine one.
     pub stop_below_cells: usize,
+    /// paper: `Σ_h ω_h KL` over every head against the fine box | authors: the mean KL over
+    /// the coarse map's top heads against the fine stage's square box padded by 8 px and one
+    /// cell (their `stage_consistency_loss`).
+    pub target: TrimTarget,
+    /// Average the coarse and fine action losses once the fine branch trains, as the authors
+    /// do (false: their sum).
+    pub average_branches: bool,
+}
+
+/// What `L_trim` pulls the coarse maps towards.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrimTarget {
+    Paper,
+    Authors,
 }
 
 impl TrimSection {
@@ -189,6 +246,8 @@ impl Default for TrimSection {
             min_box_cells: 0,
             stop_when_inside: false,
             stop_below_cells: 0,
+            target: TrimTarget::Paper,
+            average_branches: false,
         }
     }
 }
@@ -199,6 +258,8 @@ impl Default for TrimSection {
 pub struct RoiSection {
     pub top_p: f32,
     pub drop_heads: usize,
+    /// tight (the paper's text) | square (the authors' `get_square_box`).
+    pub shape: BoxShape,
 }
 
 impl Default for RoiSection {
@@ -207,6 +268,7 @@ impl Default for RoiSection {
         RoiSection {
             top_p: d.top_p,
             drop_heads: d.drop_heads,
+            shape: d.shape,
         }
     }
 }
@@ -216,6 +278,7 @@ impl RoiSection {
         RoiConfig {
             top_p: self.top_p,
             drop_heads: self.drop_heads,
+            shape: self.shape,
         }
     }
 }
@@ -256,6 +319,64 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The authors' Seeker (github zheyu-zhuang/seeker: `seeker_default_params.yaml`,
+    /// `train_visual_focus_seeker.yaml`, `seeker_model.py`, `seeker_training_encoder.py`,
+    /// `seeker_training_policy.py`) at this config's default length of 20 000 steps: their
+    /// stage stride `s` (5 000 / n_demo epochs, 1/6 of their 300 epochs) is 1/6 of the run, the
+    /// trimming weight ramps to 1 over s/2 from 2s, EMA off (`ema_max_decay = 0`). Their
+    /// backbone, DINOv3 ViT-S+/16, is a `[pixels]`/feature-cache choice; this machine has
+    /// EfficientNet-Lite0 weights only. `configs/seeker.toml` spells this out;
+    /// `configs/seeker-authors.toml` is the same at their full GPU length.
+    pub fn authors() -> Self {
+        let steps = 20_000;
+        let stride = steps / 6;
+        TrainConfig {
+            model: ModelSection {
+                steps: 3,
+                // their ViT tokens carry position (RoPE inside the backbone); no embedding added
+                position_embedding: false,
+                n_obs: 1,
+                task_proj_dim: 16,
+                down_dims: vec![128, 256, 512],
+                step_embed_dim: 128,
+                attention: AttentionKind::Entmax,
+                entmax_alpha: 1.3,
+                gating: GatingKind::Cosine,
+                context: ContextKind::Head,
+                composer: ComposerKind::Authors,
+                condition: ConditionKind::Authors,
+                cond_width: 128,
+                proprio: ProprioKind::Authors,
+                proprio_noise: 0.005,
+                actions: ActionKind::Absolute,
+                ..ModelSection::default()
+            },
+            optim: OptimConfig {
+                batch_size: 128,
+                ema_max_decay: 0.0,
+                ..OptimConfig::default()
+            },
+            schedule: ScheduleSection {
+                steps,
+                task_balanced: true,
+                ..ScheduleSection::default()
+            },
+            trim: TrimSection {
+                tau_steps: stride,
+                weight: 1.0,
+                ramp_steps: stride / 2,
+                target: TrimTarget::Authors,
+                average_branches: true,
+                ..TrimSection::default()
+            },
+            roi: RoiSection {
+                shape: BoxShape::Square,
+                ..RoiSection::default()
+            },
+            ..TrainConfig::default()
+        }
+    }
+
     /// Reads a TOML file; relative paths inside it are taken relative to the working directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         crate::error::load_toml(path, TrainConfig::validate)
@@ -268,10 +389,16 @@ impl TrainConfig {
 
     /// Checks what serde cannot: ranges and the relations between fields.
     pub fn validate(&self) -> Result<(), String> {
-        let m = &self.model;
         if self.datasets.is_empty() {
             return Err("no [[datasets]]: give at least one (path, features, task)".into());
         }
+        self.validate_model()
+    }
+
+    /// [`TrainConfig::validate`] without the datasets: what a checkpoint's config must pass
+    /// (an imported checkpoint was trained on data this machine never saw).
+    pub fn validate_model(&self) -> Result<(), String> {
+        let m = &self.model;
         if m.heads == 0 || !m.dim.is_multiple_of(m.heads) {
             return Err(format!(
                 "model.dim {} must be a multiple of model.heads {}",
@@ -337,16 +464,39 @@ impl TrainConfig {
         if m.objective == Objective::Imle && m.imle_samples == 0 {
             return Err("model.imle_samples must be at least 1".into());
         }
+        if m.attention == AttentionKind::Entmax && !(m.entmax_alpha > 1.0 && m.entmax_alpha <= 2.0)
+        {
+            return Err(format!(
+                "model.entmax_alpha must be in (1, 2] for attention = \"entmax\", found {}",
+                m.entmax_alpha
+            ));
+        }
+        if !(m.proprio_noise.is_finite() && m.proprio_noise >= 0.0) {
+            return Err(format!(
+                "model.proprio_noise must be a finite number >= 0, found {}",
+                m.proprio_noise
+            ));
+        }
+        if m.condition == ConditionKind::Authors && m.cond_width == 0 {
+            return Err("model.cond_width must be at least 1 for condition = \"authors\"".into());
+        }
+        if self.trim.target == TrimTarget::Authors && self.roi.shape != BoxShape::Square {
+            return Err(
+                "trim.target = \"authors\" pads the fine stage's square box: set roi.shape = \"square\""
+                    .into(),
+            );
+        }
         Ok(())
     }
 
-    /// Width of Seeker's proprioception: eef translation (3) + gripper (2) [+ rotation (4)].
+    /// Width of the query's proprioception ([`crate::proprio::state_dim`]).
     pub fn state_dim(&self) -> usize {
-        if self.model.rotation {
-            9
-        } else {
-            5
-        }
+        crate::proprio::state_dim(self.model.proprio, self.model.rotation)
+    }
+
+    /// Width of the head's own proprioception (0: it reads the query's).
+    pub fn head_state_dim(&self) -> usize {
+        crate::proprio::head_state_dim(self.model.proprio)
     }
 
     /// The model for tokens of width `token_dim` on a `grid`, task embeddings of `task_dim`.
@@ -364,13 +514,22 @@ impl TrainConfig {
             .with_heads(m.heads)
             .with_steps(m.steps)
             .with_film_hidden(m.film_hidden)
-            .with_position_embedding(m.position_embedding);
+            .with_position_embedding(m.position_embedding)
+            .with_attention(m.attention)
+            .with_entmax_alpha(m.entmax_alpha)
+            .with_gating(m.gating)
+            .with_context(m.context)
+            .with_composer(m.composer);
         SeekerConfig::new(readout, action_dim)
             .with_horizon(m.horizon)
             .with_n_obs(m.n_obs)
             .with_task_proj_dim(m.task_proj_dim)
             .with_down_dims(m.down_dims.clone())
             .with_first_view_dim(first_view_dim)
+            .with_head_state_dim(self.head_state_dim())
+            .with_condition(m.condition)
+            .with_cond_width(m.cond_width)
+            .with_step_embed_dim(m.step_embed_dim)
     }
 }
 
@@ -426,6 +585,57 @@ mod tests {
         assert!(cfg.validate().unwrap_err().contains("datasets"));
     }
     #[test]
+    fn the_authors_keys_parse_and_bad_ones_are_refused_by_name() {
+        let text = "[[datasets]]\npath = \"a.hdf5\"\nfeatures = \"a.features\"\ntask = \"stack\"\n";
+        let cfg: TrainConfig = toml::from_str(&format!(
+            "{text}[model]\nattention = \"entmax\"\ngating = \"cosine\"\ncontext = \"head\"\ncomposer = \"authors\"\ncondition = \"authors\"\nproprio = \"authors\"\nactions = \"absolute\"\n[roi]\nshape = \"square\"\n[trim]\ntarget = \"authors\"\n"
+        ))
+        .unwrap();
+        cfg.validate().unwrap();
+        assert_eq!(cfg.model.attention, AttentionKind::Entmax);
+        assert_eq!((cfg.state_dim(), cfg.head_state_dim()), (6, 13));
+        let sc = cfg.seeker_config(112, (14, 14), 384, 10, 0);
+        assert_eq!(sc.readout.context_dim(), 64);
+        assert_eq!(sc.cond_dim(), 128);
+        assert_eq!(sc.parts_dim(), 2 * (64 + 13) + 64);
+        // An unknown attention kind names the valid ones.
+        let err =
+            toml::from_str::<TrainConfig>(&format!("{text}[model]\nattention = \"sparse\"\n"))
+                .unwrap_err()
+                .to_string();
+        assert!(err.contains("softmax") && err.contains("entmax"), "{err}");
+        let mut bad = cfg.clone();
+        bad.model.entmax_alpha = 2.5;
+        assert!(bad.validate().unwrap_err().contains("model.entmax_alpha"));
+        let mut bad = cfg.clone();
+        bad.roi.shape = BoxShape::Tight;
+        assert!(bad.validate().unwrap_err().contains("roi.shape"));
+        let mut bad = cfg;
+        bad.model.proprio_noise = f32::NAN;
+        assert!(bad.validate().unwrap_err().contains("model.proprio_noise"));
+    }
+
+    #[test]
+    fn resuming_with_another_attention_is_refused_naming_the_key() {
+        let saved = TrainConfig::default();
+        let mut given = saved.clone();
+        given.model.attention = AttentionKind::Entmax;
+        given.schedule.steps = 5;
+        let err =
+            crate::run::check_resume(&saved, &given, std::path::Path::new("runs/x"), |s, g| {
+                s.schedule.steps = g.schedule.steps
+            })
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("model.attention: saved \"softmax\", given \"entmax\""),
+            "{err}"
+        );
+        assert!(!err.contains("schedule.steps: saved"), "{err}");
+        assert!(!err.contains('\n'), "one line: {err}");
+    }
+
+    #[test]
     fn the_trimming_weight_starts_at_two_tau_and_ramps() {
         let mut t = TrimSection {
             tau_steps: 10,
@@ -457,17 +667,31 @@ mod tests {
     }
 
     #[test]
-    fn the_shipped_config_loads_with_the_papers_values() {
-        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/seeker.toml");
-        let cfg = TrainConfig::load(&p).unwrap();
-        let defaults = TrainConfig {
+    fn the_shipped_configs_carry_the_authors_values() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let cfg = TrainConfig::load(&dir.join("seeker.toml")).unwrap();
+        let authors = TrainConfig {
             datasets: cfg.datasets.clone(),
-            ..TrainConfig::default()
+            ..TrainConfig::authors()
         };
         assert_eq!(
-            cfg, defaults,
-            "configs/seeker.toml must spell out the defaults"
+            cfg, authors,
+            "configs/seeker.toml must spell out TrainConfig::authors()"
         );
         assert_eq!(cfg.datasets.len(), 2);
+        // The full-length schedule: 300 epochs of 100 000 samples at batch 128, stride s =
+        // 50 epochs for 100 demos; everything else the same.
+        let full = TrainConfig::load(&dir.join("seeker-authors.toml")).unwrap();
+        assert_eq!(full.schedule.steps, 300 * 100_000 / 128);
+        assert_eq!(full.trim.tau_steps, 50 * 100_000 / 128);
+        assert_eq!(full.trim.ramp_steps, full.trim.tau_steps / 2);
+        let mut same = full.clone();
+        same.schedule = cfg.schedule.clone();
+        same.trim = cfg.trim.clone();
+        same.run_dir = cfg.run_dir.clone();
+        assert_eq!(
+            same, cfg,
+            "seeker-authors.toml differs from seeker.toml only in length"
+        );
     }
 }

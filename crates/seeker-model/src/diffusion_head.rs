@@ -47,6 +47,9 @@ pub struct DiffusionHeadConfig {
     pub horizon: usize,
     #[config(default = "vec![256, 512, 1024]")]
     pub down_dims: Vec<usize>,
+    /// Width of the diffusion-step embedding (DP: 256; the authors' Seeker head: 128).
+    #[config(default = 256)]
+    pub step_embed_dim: usize,
 }
 
 impl DiffusionHeadConfig {
@@ -54,6 +57,7 @@ impl DiffusionHeadConfig {
         DiffusionHead {
             unet: UnetConfig::new(self.action_dim, self.cond_dim)
                 .with_down_dims(self.down_dims.clone())
+                .with_step_embed_dim(self.step_embed_dim)
                 .init(device),
             horizon: self.horizon,
             action_dim: self.action_dim,

@@ -13,7 +13,7 @@ use seeker_vision::cache::FeatureCache;
 use crate::checkpoint::Checkpoint;
 use crate::error::{tensor_vec, Result, SeekerError};
 use crate::keyframes;
-use crate::proprio::proprioception;
+use crate::proprio;
 use crate::readout::{Readout, ReadoutOutput};
 use crate::roi::{self, CellGeometry, RoiConfig, ViewCrop};
 
@@ -237,7 +237,8 @@ pub fn first_view_contexts(
     let extractor = Extractor::new(ckpt, entry.embedding.clone())?;
     let mut out = Vec::with_capacity(ds.demos().len());
     for (i, d) in ds.demos().iter().enumerate() {
-        let state = proprioception(ds, i, &ckpt.normalizers, ckpt.config.model.rotation)?;
+        let m = &ckpt.config.model;
+        let (state, _) = proprio::states(ds, i, &ckpt.normalizers, m.proprio, m.rotation)?;
         let tokens = cache.demo(&d.name)?;
         out.push(extractor.contexts(
             d.len,

@@ -11,7 +11,19 @@
 //!   Q ← FiLM(Q, C̃) = (1 + γ(C̃)) ⊙ Q + β(C̃)
 //! ```
 //! Outputs after step T: context `C̃ [B, D]`, fused map `Ã [B, Np]`, per-head maps
-//! `A [B, H, Np]` and head weights `ω [B, H]`. `forward` computes this without forming K
+//! `A [B, H, Np]` and head weights `ω [B, H]`.
+//!
+//! The authors' code (github zheyu-zhuang/seeker, `seeker/model/seeker_model.py`) departs from
+//! this text in four places, each one config key here so that it can be measured alone:
+//! - `attention = entmax`: α-entmax (α = 1.3) over the unscaled `Q*_h K_hᵀ` ([`crate::nn::entmax`]);
+//! - `gating = cosine`: `ω = softmax_h(⟨normalize(C_h), normalize(φg(mean_h Q*_h))⟩)`;
+//! - `context = head`: `C̃ = Σ_h ω_h C_h` in D/H dimensions, without φo;
+//! - `composer = authors`: `Z = MLP_GELU,2×(task)`; `FiLM(Z, s)` with `tanh`-bounded (γ, β) from
+//!   a GELU MLP of 2·D hidden; `Q* = φq(LayerNorm(Q))`; the query update from
+//!   `LayerNorm(C̃)` through a GELU MLP of 4·D/H hidden with `tanh`; every linear layer drawn
+//!   from N(0, 0.02²) with zero bias.
+//!
+//! The last round never updates the query (its update would not reach any output). `forward` computes this without forming K
 //! and V (see there); `forward_direct` is the line-by-line form above. The FiLM generators
 //! start at zero, so the first query is the task embedding itself. With a box bottleneck
 //! set (training option `model.box_bottleneck`, off in the paper), the last round's context
@@ -19,13 +31,45 @@
 //! maps' gradient. The position embedding is fixed, not learned: CNN tokens carry little
 //! absolute position, and a learned one would be one more thing for the action loss to move.
 
-use burn::nn::{Linear, LinearConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::softmax;
+use burn::tensor::activation::{gelu, softmax};
+use serde::{Deserialize, Serialize};
 
 use crate::error::{self, tensor_vec, SeekerError};
-use crate::nn::mish;
+pub use crate::nn::entmax::AttentionKind;
+use crate::nn::{entmax::entmax, mish};
 use crate::roi::{roi_cells, RoiConfig};
+
+/// How the head weights ω are scored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GatingKind {
+    /// `⟨C_h, φg(mean_h Q*_h)⟩` (the paper's text).
+    Dot,
+    /// The cosine of the same two vectors (the authors' code).
+    Cosine,
+}
+
+/// Width of the context `C̃`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ContextKind {
+    /// `φo(Σ_h ω_h C_h)` in D dimensions (the paper's text).
+    Model,
+    /// `Σ_h ω_h C_h` in D/H dimensions (the authors' code).
+    Head,
+}
+
+/// How the query is composed and updated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ComposerKind {
+    /// One linear map of the task, Mish FiLM generators whose last layer starts at zero.
+    Paper,
+    /// The authors' query composer and refiner FiLM (module docs).
+    Authors,
+}
 
 /// Readout shape; the defaults are the paper's (D = 384, H = 6, T = 2).
 #[derive(Config, Debug)]
@@ -54,32 +98,83 @@ pub struct ReadoutConfig {
     /// Add the fixed 2-D sin-cos position embedding to K and V.
     #[config(default = true)]
     pub position_embedding: bool,
+    #[config(default = "AttentionKind::Softmax")]
+    pub attention: AttentionKind,
+    /// α of `attention = entmax`, in (1, 2].
+    #[config(default = 1.3)]
+    pub entmax_alpha: f32,
+    #[config(default = "GatingKind::Dot")]
+    pub gating: GatingKind,
+    #[config(default = "ContextKind::Model")]
+    pub context: ContextKind,
+    #[config(default = "ComposerKind::Paper")]
+    pub composer: ComposerKind,
 }
 
-/// A two-layer MLP producing `(γ, β)`; its last layer starts at zero.
+/// A linear layer drawn as the authors draw theirs: N(0, 0.02²) weights, zero bias.
+fn linear_authors(input: usize, output: usize, device: &Device) -> Linear {
+    let l = LinearConfig::new(input, output)
+        .with_initializer(Initializer::Normal {
+            mean: 0.0,
+            std: 0.02,
+        })
+        .init(device);
+    Linear {
+        weight: l.weight,
+        bias: l.bias.map(|b| b.map(|t| t.zeros_like())),
+    }
+}
+
+/// A linear layer of the given composer's initialisation.
+fn linear(input: usize, output: usize, composer: ComposerKind, device: &Device) -> Linear {
+    match composer {
+        ComposerKind::Paper => LinearConfig::new(input, output).init(device),
+        ComposerKind::Authors => linear_authors(input, output, device),
+    }
+}
+
+/// A two-layer MLP producing `(γ, β)`: Mish with its last layer at zero (the paper's
+/// composer), or GELU then `tanh` (the authors').
 #[derive(Module, Debug)]
 pub struct FilmGenerator {
     hidden: Linear,
     out: Linear,
+    #[module(skip)]
+    composer: ComposerKind,
 }
 
 impl FilmGenerator {
-    fn new(input: usize, hidden: usize, dim: usize, device: &Device) -> Self {
-        let out = LinearConfig::new(hidden, 2 * dim).init(device);
-        let out = Linear {
-            weight: out.weight.map(|w| w.zeros_like()),
-            bias: out.bias.map(|b| b.map(|t| t.zeros_like())),
+    fn new(
+        input: usize,
+        hidden: usize,
+        dim: usize,
+        composer: ComposerKind,
+        device: &Device,
+    ) -> Self {
+        let out = match composer {
+            ComposerKind::Paper => {
+                let out = LinearConfig::new(hidden, 2 * dim).init(device);
+                Linear {
+                    weight: out.weight.map(|w| w.zeros_like()),
+                    bias: out.bias.map(|b| b.map(|t| t.zeros_like())),
+                }
+            }
+            ComposerKind::Authors => linear_authors(hidden, 2 * dim, device),
         };
         FilmGenerator {
-            hidden: LinearConfig::new(input, hidden).init(device),
+            hidden: linear(input, hidden, composer, device),
             out,
+            composer,
         }
     }
 
     /// cond `[B, I]`, x `[B, D]` → `(1 + γ) ⊙ x + β`.
     fn apply(&self, cond: Tensor<2>, x: Tensor<2>) -> Tensor<2> {
         let d = x.dims()[1];
-        let gb = self.out.forward(mish(self.hidden.forward(cond)));
+        let gb = match self.composer {
+            ComposerKind::Paper => self.out.forward(mish(self.hidden.forward(cond))),
+            ComposerKind::Authors => self.out.forward(gelu(self.hidden.forward(cond))).tanh(),
+        };
         let gamma = gb.clone().narrow(1, 0, d);
         let beta = gb.narrow(1, d, d);
         (gamma + 1.0) * x + beta
@@ -91,10 +186,17 @@ impl FilmGenerator {
 pub struct Readout {
     key: Linear,
     value: Linear,
+    /// The authors' composer: the task MLP's first layer (task_dim → 2·D), before `task`.
+    task_hidden: Option<Linear>,
     task: Linear,
+    /// The authors' LayerNorm before φq.
+    norm_query: Option<LayerNorm>,
     query: Linear,
     gate: Linear,
-    out: Linear,
+    /// φo; absent with `context = head`.
+    out: Option<Linear>,
+    /// The authors' LayerNorm of the context before the query update.
+    norm_context: Option<LayerNorm>,
     film_state: FilmGenerator,
     film_context: FilmGenerator,
     heads: usize,
@@ -102,6 +204,12 @@ pub struct Readout {
     grid_h: usize,
     grid_w: usize,
     position_embedding: bool,
+    #[module(skip)]
+    attention: AttentionKind,
+    #[module(skip)]
+    entmax_alpha: f32,
+    #[module(skip)]
+    gating: GatingKind,
     /// The box bottleneck: the ROI box (drawn as extraction draws it) the last round pools
     /// from, straight through: the forward uses the maps masked to the box and renormalised
     /// per head, the backward the gradient of the unmasked maps, so a token outside the box
@@ -115,7 +223,7 @@ pub struct Readout {
 /// Everything the readout produces for a batch.
 #[derive(Debug, Clone)]
 pub struct ReadoutOutput {
-    /// `[B, D]`
+    /// `[B, D]`, or `[B, D/H]` with `context = head`.
     pub context: Tensor<2>,
     /// `[B, Np]`, sums to 1 per row.
     pub fused: Tensor<2>,
@@ -131,22 +239,43 @@ impl ReadoutConfig {
             self.dim.is_multiple_of(self.heads),
             "dim must be a multiple of heads"
         );
-        let dh = self.dim / self.heads;
+        let (d, dh, c) = (self.dim, self.dim / self.heads, self.composer);
+        let authors = c == ComposerKind::Authors;
+        // The authors' hidden widths: 2·D for the task MLP and the state FiLM, 4·D/H for the
+        // context FiLM; the paper's composer uses `film_hidden` for both generators.
+        let (state_hidden, context_hidden) = match c {
+            ComposerKind::Paper => (self.film_hidden, self.film_hidden),
+            ComposerKind::Authors => (2 * d, 4 * dh),
+        };
         Readout {
-            key: LinearConfig::new(self.token_dim, self.dim).init(device),
-            value: LinearConfig::new(self.token_dim, self.dim).init(device),
-            task: LinearConfig::new(self.task_dim, self.dim).init(device),
-            query: LinearConfig::new(self.dim, self.dim).init(device),
-            gate: LinearConfig::new(dh, dh).init(device),
-            out: LinearConfig::new(dh, self.dim).init(device),
-            film_state: FilmGenerator::new(self.state_dim, self.film_hidden, self.dim, device),
-            film_context: FilmGenerator::new(self.dim, self.film_hidden, self.dim, device),
+            key: linear(self.token_dim, d, c, device),
+            value: linear(self.token_dim, d, c, device),
+            task_hidden: authors.then(|| linear_authors(self.task_dim, 2 * d, device)),
+            task: linear(if authors { 2 * d } else { self.task_dim }, d, c, device),
+            norm_query: authors.then(|| LayerNormConfig::new(d).init(device)),
+            query: linear(d, d, c, device),
+            gate: linear(dh, dh, c, device),
+            out: (self.context == ContextKind::Model).then(|| linear(dh, d, c, device)),
+            norm_context: authors.then(|| LayerNormConfig::new(self.context_dim()).init(device)),
+            film_state: FilmGenerator::new(self.state_dim, state_hidden, d, c, device),
+            film_context: FilmGenerator::new(self.context_dim(), context_hidden, d, c, device),
             heads: self.heads,
             steps: self.steps,
             grid_h: self.grid_h,
             grid_w: self.grid_w,
             position_embedding: self.position_embedding,
+            attention: self.attention,
+            entmax_alpha: self.entmax_alpha,
+            gating: self.gating,
             bottleneck: None,
+        }
+    }
+
+    /// Width of the context `C̃`: D, or D/H with `context = head`.
+    pub fn context_dim(&self) -> usize {
+        match self.context {
+            ContextKind::Model => self.dim,
+            ContextKind::Head => self.dim / self.heads,
         }
     }
 }
@@ -177,19 +306,48 @@ fn key_bias(key_mask: Option<Tensor<2>>, b: usize, np: usize) -> Option<Tensor<3
     key_mask.map(|m| ((m - 1.0) * 1e9).reshape([b, 1, np]))
 }
 
-/// Scaled, masked softmax over the tokens: scores `[B, H, Np]` (unscaled `Q*_h · K_h`), bias
-/// `[B, 1, Np]` → `A [B, H, Np]`.
-fn attention(scores: Tensor<3>, bias: Option<Tensor<3>>, dh: usize) -> Tensor<3> {
-    let mut scores = scores * (1.0 / (dh as f64).sqrt());
+/// Masked attention over the tokens: scores `[B, H, Np]` (unscaled `Q*_h · K_h`), bias
+/// `[B, 1, Np]` → `A [B, H, Np]`: softmax of the scores over √d_h, or α-entmax of the
+/// unscaled scores (as the authors' code).
+fn attention(
+    scores: Tensor<3>,
+    bias: Option<Tensor<3>>,
+    dh: usize,
+    kind: AttentionKind,
+    alpha: f32,
+) -> Tensor<3> {
+    let mut scores = match kind {
+        AttentionKind::Softmax => scores * (1.0 / (dh as f64).sqrt()),
+        AttentionKind::Entmax => scores,
+    };
     if let Some(bias) = bias {
         scores = scores + bias;
     }
-    softmax(scores, 2)
+    match kind {
+        AttentionKind::Softmax => softmax(scores, 2),
+        AttentionKind::Entmax => entmax(scores, alpha),
+    }
+}
+
+/// `x / max(‖x‖, 1e-6)` over the last dimension.
+fn normalize<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let norm = x
+        .clone()
+        .powf_scalar(2.0)
+        .sum_dim(D - 1)
+        .sqrt()
+        .clamp_min(1e-6);
+    x / norm
 }
 
 impl Readout {
     pub fn heads(&self) -> usize {
         self.heads
+    }
+
+    /// The attention kind and its α, as the checkpoint was trained.
+    pub fn attention(&self) -> (AttentionKind, f32) {
+        (self.attention, self.entmax_alpha)
     }
 
     /// Pool the last round from the ROI box only (training); `None` restores the paper's form.
@@ -250,7 +408,8 @@ impl Readout {
     /// Attention is computed without forming K and V (`[B, Np, D]` each): with
     /// `K_h = x W_k,h + b_k,h + P_h`, the scores are `x (W_k,h Q*_h) + P_h Q*_h` (the
     /// `b_k·Q*` term is the same for every token, so softmax drops it), and since the
-    /// attention sums to 1, `C_h = (A_h x) W_v,h + b_v,h + A_h P_h`. The token tensor is
+    /// attention sums to 1, `C_h = (A_h x) W_v,h + b_v,h + A_h P_h`. Both attention kinds are
+    /// unchanged by a shift common to all tokens, so the dropped term never matters. The token tensor is
     /// touched by two small batched products per round instead of two `D_in × D`
     /// projections of every token; the outputs equal [`Readout::forward_direct`]'s.
     pub fn forward(
@@ -293,7 +452,7 @@ impl Readout {
             if let Some(p) = &pos {
                 scores = scores + qh.matmul(p.clone().swap_dims(1, 2)).swap_dims(0, 1);
             }
-            attention(scores, bias.clone(), dh)
+            attention(scores, bias.clone(), dh, self.attention, self.entmax_alpha)
         };
         let pool = |attn: Tensor<3>| -> Tensor<3> {
             let pooled = attn.clone().matmul(tokens.clone()); // [B, H, D_in]
@@ -336,7 +495,7 @@ impl Readout {
         let attend = |qs: Tensor<3>| -> Tensor<3> {
             let qs = qs.reshape([b, h, 1, dh]);
             let scores = qs.matmul(kh.clone().swap_dims(2, 3)).reshape([b, h, np]);
-            attention(scores, bias.clone(), dh)
+            attention(scores, bias.clone(), dh, self.attention, self.entmax_alpha)
         };
         let pool = |attn: Tensor<3>| -> Tensor<3> {
             attn.reshape([b, h, 1, np])
@@ -344,6 +503,20 @@ impl Readout {
                 .reshape([b, h, dh])
         };
         self.refine(b, task, state, &attend, &pool)
+    }
+
+    /// Head weights ω `[B, H]` from the per-head queries `Q*` `[B, H, dh]` and contexts
+    /// `C` `[B, H, dh]`: softmax over heads of the dot product, or of the cosine, of each
+    /// context with `φg(mean_h Q*_h)`.
+    fn head_weights(&self, qs: &Tensor<3>, ctx: &Tensor<3>) -> Tensor<2> {
+        let [b, h, dh] = ctx.dims();
+        let qbar = qs.clone().mean_dim(1).reshape([b, dh]);
+        let g = self.gate.forward(qbar).reshape([b, 1, dh]);
+        let logits = match self.gating {
+            GatingKind::Dot => (ctx.clone() * g).sum_dim(2),
+            GatingKind::Cosine => (normalize(ctx.clone()) * normalize(g)).sum_dim(2),
+        };
+        softmax(logits.reshape([b, h]), 1)
     }
 
     /// The T rounds of query refinement around `attend(Q* [B, H, dh]) → A [B, H, Np]` and
@@ -356,18 +529,23 @@ impl Readout {
         attend: &dyn Fn(Tensor<3>) -> Tensor<3>,
         pool: &dyn Fn(Tensor<3>) -> Tensor<3>,
     ) -> error::Result<ReadoutOutput> {
-        let z = self.task.forward(task);
+        let z = match &self.task_hidden {
+            Some(hidden) => self.task.forward(gelu(hidden.forward(task))),
+            None => self.task.forward(task),
+        };
         let d = z.dims()[1];
         let (h, dh) = (self.heads, d / self.heads);
         let mut q = self.film_state.apply(state, z);
         let mut last = None;
         for round in 0..self.steps {
-            let qs = self.query.forward(q.clone()).reshape([b, h, dh]);
+            let q_in = match &self.norm_query {
+                Some(norm) => norm.forward(q.clone()),
+                None => q.clone(),
+            };
+            let qs = self.query.forward(q_in).reshape([b, h, dh]);
             let maps = attend(qs.clone());
             let mut ctx = pool(maps.clone());
-            let qbar = qs.mean_dim(1).reshape([b, dh]);
-            let g = self.gate.forward(qbar).reshape([b, 1, dh]);
-            let weights = softmax((ctx.clone() * g).sum_dim(2).reshape([b, h]), 1); // [B, H]
+            let weights = self.head_weights(&qs, &ctx); // [B, H]
             if let (Some(roi), true) = (&self.bottleneck, round + 1 == self.steps) {
                 // Straight through: the box-masked maps forward, the full maps' gradient back.
                 let np = maps.dims()[2];
@@ -379,12 +557,21 @@ impl Readout {
             let fused_ctx = (ctx * weights.clone().reshape([b, h, 1]))
                 .sum_dim(1)
                 .reshape([b, dh]);
-            let context = self.out.forward(fused_ctx);
+            let context = match &self.out {
+                Some(out) => out.forward(fused_ctx),
+                None => fused_ctx,
+            };
             let np = maps.dims()[2];
             let fused = (maps.clone() * weights.clone().reshape([b, h, 1]))
                 .sum_dim(1)
                 .reshape([b, np]);
-            q = self.film_context.apply(context.clone(), q);
+            if round + 1 < self.steps {
+                let film_in = match &self.norm_context {
+                    Some(norm) => norm.forward(context.clone()),
+                    None => context.clone(),
+                };
+                q = self.film_context.apply(film_in, q);
+            }
             last = Some(ReadoutOutput {
                 context,
                 fused,

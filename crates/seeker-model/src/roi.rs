@@ -4,14 +4,30 @@
 //! head weights, fuse their maps, keep the smallest set of patches holding `top_p` (0.8)
 //! of the mass, and take the tight box around them in pixels of the stored image.
 //! Hard head dropping happens here only; training keeps soft weights.
+//!
+//! With `shape = square` (the authors' `get_square_box`) the box is a square of whole cells
+//! instead: its side the larger extent of the tight box, centred on it (rounded down), moved
+//! inside the grid.
 
 use seeker_data::image::BoxPx;
+use serde::{Deserialize, Serialize};
+
+/// The box drawn around the kept patches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxShape {
+    /// The tight box (the paper's text).
+    Tight,
+    /// A square of whole cells around it (the authors' code).
+    Square,
+}
 
 /// Extraction settings; the defaults are the paper's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RoiConfig {
     pub top_p: f32,
     pub drop_heads: usize,
+    pub shape: BoxShape,
 }
 
 impl Default for RoiConfig {
@@ -19,6 +35,7 @@ impl Default for RoiConfig {
         RoiConfig {
             top_p: 0.8,
             drop_heads: 2,
+            shape: BoxShape::Tight,
         }
     }
 }
@@ -247,15 +264,40 @@ pub(crate) fn cell_rectangle(b: (usize, usize, usize, usize), grid: (usize, usiz
 /// The cells of the grid rectangle spanned by a patch mask (its tight box in cell units):
 /// `[h·w]` → `[h·w]`. An empty mask gives the whole grid.
 pub fn box_cells(mask: &[bool], grid: (usize, usize)) -> Vec<bool> {
-    match cell_bounds(mask, grid) {
-        Some(b) => cell_rectangle(b, grid),
-        None => vec![true; grid.0 * grid.1],
+    shaped_box_cells(mask, grid, BoxShape::Tight)
+}
+
+/// [`box_cells`] of the given shape: the tight rectangle, or the square around it.
+pub fn shaped_box_cells(mask: &[bool], grid: (usize, usize), shape: BoxShape) -> Vec<bool> {
+    match (cell_bounds(mask, grid), shape) {
+        (Some(b), BoxShape::Tight) => cell_rectangle(b, grid),
+        (Some(b), BoxShape::Square) => cell_rectangle(square_bounds(b, grid), grid),
+        (None, _) => vec![true; grid.0 * grid.1],
     }
 }
 
+/// The square of whole cells around inclusive bounds `(r0, r1, c0, c1)`: side the larger
+/// extent (at most the grid's smaller side), top-left at `floor(centre − side / 2)`, moved
+/// inside the grid.
+pub fn square_bounds(
+    b: (usize, usize, usize, usize),
+    grid: (usize, usize),
+) -> (usize, usize, usize, usize) {
+    let (r0, r1, c0, c1) = b;
+    let side = (r1 - r0 + 1).max(c1 - c0 + 1).min(grid.0.min(grid.1));
+    let start = |lo: usize, hi: usize, n: usize| -> usize {
+        // centre (lo + hi + 1) / 2 in cell units; the start is floor(centre − side / 2).
+        let twice = (lo + hi + 1) as i64 - side as i64;
+        let s = twice.div_euclid(2).max(0) as usize;
+        s.min(n - side)
+    };
+    let (r, c) = (start(r0, r1, grid.0), start(c0, c1, grid.1));
+    (r, r + side - 1, c, c + side - 1)
+}
+
 /// The ROI box in cells (`[h·w]`) of one frame's head maps `[H·Np]` and weights `[H]`, as
-/// [`extract`] draws it: the `drop_heads` lowest heads dropped, the top-p patch set, its tight
-/// box.
+/// [`extract`] draws it: the `drop_heads` lowest heads dropped, the top-p patch set, its box
+/// of the configured shape.
 pub fn roi_cells(
     maps: &[f32],
     weights: &[f32],
@@ -264,7 +306,7 @@ pub fn roi_cells(
 ) -> Result<Vec<bool>, RoiError> {
     let fused = fuse_heads(maps, weights, grid.0 * grid.1, cfg.drop_heads)?;
     let (mask, _) = top_p_mask(&fused, cfg.top_p)?;
-    Ok(box_cells(&mask, grid))
+    Ok(shaped_box_cells(&mask, grid, cfg.shape))
 }
 
 /// The whole extraction for one frame. maps `[H, h·w]`, weights `[H]`.
@@ -278,7 +320,8 @@ pub fn extract(
     let patches = geometry.grid.0 * geometry.grid.1;
     let fused = fuse_heads(maps, weights, patches, cfg.drop_heads)?;
     let (mask, mass) = top_p_mask(&fused, cfg.top_p)?;
-    let in_box = mask_box(&mask, geometry).ok_or(RoiError::NoMass)?;
+    let cells = shaped_box_cells(&mask, geometry.grid, cfg.shape);
+    let in_box = mask_box(&cells, geometry).ok_or(RoiError::NoMass)?;
     Ok(Roi {
         mask,
         fused,
@@ -290,6 +333,26 @@ pub fn extract(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn square_boxes_take_the_larger_side_centred_and_stay_on_the_grid() {
+        // rows 2..=3, cols 4..=8: side 5, rows centred at (2+3+1)/2 = 3 → start 3 − 2.5 → 0.
+        assert_eq!(square_bounds((2, 3, 4, 8), (14, 14)), (0, 4, 4, 8));
+        // one cell stays one cell
+        assert_eq!(square_bounds((5, 5, 7, 7), (14, 14)), (5, 5, 7, 7));
+        // at the bottom-right edge the square is moved inside
+        assert_eq!(square_bounds((12, 13, 10, 13), (14, 14)), (10, 13, 10, 13));
+        // wider than the grid is tall: capped at the smaller side, centred on the columns
+        assert_eq!(square_bounds((0, 1, 0, 5), (3, 6)), (0, 2, 1, 3));
+        // even extents: rows 4..=5 in a side-4 square start at floor(5 − 2) = 3
+        assert_eq!(square_bounds((4, 5, 2, 5), (14, 14)), (3, 6, 2, 5));
+        let mut m = vec![false; 16];
+        m[5] = true; // (1, 1)
+        m[7] = true; // (1, 3)
+        let sq = shaped_box_cells(&m, (4, 4), BoxShape::Square);
+        assert_eq!(sq.iter().filter(|v| **v).count(), 9, "a 3 x 3 square");
+        assert!(sq[5] && sq[7]);
+    }
 
     #[test]
     fn box_cells_fill_the_rectangle() {

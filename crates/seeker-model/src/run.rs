@@ -313,7 +313,7 @@ impl CheckpointDir {
 
 /// Refuses to resume a run with another experiment than its checkpoint's (`dir`): only the
 /// total step count may change, which `align` copies from `given` into the saved config.
-pub fn check_resume<T: PartialEq + Clone>(
+pub fn check_resume<T: PartialEq + Clone + Serialize>(
     saved: &T,
     given: &T,
     dir: &Path,
@@ -322,12 +322,54 @@ pub fn check_resume<T: PartialEq + Clone>(
     let mut saved = saved.clone();
     align(&mut saved, given);
     if saved != *given {
+        let (a, b) = (serde_json::to_value(&saved), serde_json::to_value(given));
+        let mut diffs = Vec::new();
+        if let (Ok(a), Ok(b)) = (&a, &b) {
+            differing_keys(a, b, String::new(), &mut diffs);
+        }
+        let shown: Vec<String> = diffs.iter().take(3).cloned().collect();
         return Err(SeekerError::file(
             dir.join("config.toml"),
-            "differs from the config given (only schedule.steps may change on --resume)",
+            format!(
+                "differs from the config given{} (only schedule.steps may change on --resume)",
+                if shown.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {}", shown.join("; "))
+                }
+            ),
         ));
     }
     Ok(())
+}
+
+/// The dotted keys where two JSON values differ, as `key: saved A, given B`.
+fn differing_keys(a: &serde_json::Value, b: &serde_json::Value, at: String, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            for k in keys {
+                let path = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                match (x.get(k), y.get(k)) {
+                    (Some(va), Some(vb)) => differing_keys(va, vb, path, out),
+                    (va, vb) => out.push(format!(
+                        "{path}: saved {}, given {}",
+                        va.map_or("nothing".into(), |v| v.to_string()),
+                        vb.map_or("nothing".into(), |v| v.to_string())
+                    )),
+                }
+            }
+        }
+        _ if a != b => out.push(format!("{at}: saved {a}, given {b}")),
+        _ => {}
+    }
 }
 
 /// `RUN/metrics.jsonl`, appended one JSON line per logged step.

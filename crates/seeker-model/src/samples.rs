@@ -21,7 +21,7 @@ use seeker_vision::{Backbone, BackboneKind};
 use crate::checkpoint::{FirstViewInfo, TokenInfo};
 use crate::config::{DatasetSpec, PixelSection, TrainConfig};
 use crate::error::{Result, SeekerError};
-use crate::proprio::{lowdim_keys, proprioception, ACTIONS};
+use crate::proprio::{self, keys_for};
 use crate::seeker::Batch;
 
 /// The frozen first-view Seeker a second view's head conditions on (sequential multi-view,
@@ -39,6 +39,8 @@ struct DemoData {
     tokens: Option<DemoTokens>,
     /// `[T, S]`, normalised.
     state: Vec<f32>,
+    /// `[T, S_h]`: the head's own proprioception (empty when it reads `state`).
+    head_state: Vec<f32>,
     /// `[T, A]`, normalised.
     actions: Vec<f32>,
     /// `[T, D₁]`: the frozen first-view Seeker's contexts (empty for a single view).
@@ -164,8 +166,12 @@ pub struct TrainingSet {
     /// Cached views per frame (the fewest over the datasets); 0 on the pixel path.
     pub views: usize,
     pub state_dim: usize,
+    /// Width of the head's own proprioception (0: the head reads `state`).
+    pub head_state_dim: usize,
     pub action_dim: usize,
     pub task_dim: usize,
+    /// σ of the Gaussian noise on the query's state (`model.proprio_noise`).
+    proprio_noise: f32,
     window: WindowConfig,
     sampler: WindowSampler,
     seed: u64,
@@ -218,7 +224,25 @@ impl TrainingSet {
                 if first.is_some() { "" } else { "not " }
             )));
         }
-        let keys = lowdim_keys(cfg.model.rotation);
+        let m = &cfg.model;
+        let keys = keys_for(m.actions, m.proprio, m.rotation);
+        for (spec, ds, _) in &opened {
+            for key in &keys {
+                if ds.demos().first().is_some() && ds.array(0, key).is_err() {
+                    return Err(SeekerError::file(
+                        &spec.path,
+                        format!(
+                            "no `{key}` in demo 0{}",
+                            if *key == proprio::ACTIONS_ABS {
+                                "; model.actions = \"absolute\" needs the controller goals that `seeker sim collect` records"
+                            } else {
+                                ""
+                            }
+                        ),
+                    ));
+                }
+            }
+        }
         let normalizers = match normalizers {
             Some(n) => n,
             None => {
@@ -226,18 +250,9 @@ impl TrainingSet {
                 Normalizers::fit(&all, &keys)?
             }
         };
-        let action_dim = normalizers.get(ACTIONS)?.dim();
-        let state_dim: usize = keys[1..]
-            .iter()
-            .map(|k| normalizers.get(k).map(|n| n.dim()))
-            .sum::<std::result::Result<usize, _>>()?;
-        if state_dim != cfg.state_dim() {
-            return Err(SeekerError::Invalid(format!(
-                "proprioception has {state_dim} values per frame ({}), expected {}",
-                keys[1..].join(" + "),
-                cfg.state_dim()
-            )));
-        }
+        let action_dim = proprio::action_dim(m.actions);
+        let state_dim = cfg.state_dim();
+        let head_state_dim = cfg.head_state_dim();
         let mut tasks = Vec::with_capacity(opened.len());
         let mut task_dim = 0;
         let mut views = usize::MAX;
@@ -265,12 +280,25 @@ impl TrainingSet {
             };
             let mut contexts = contexts.into_iter();
             for (i, d) in ds.demos().iter().enumerate() {
-                let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
-                normalizers.get(ACTIONS)?.normalize(&mut actions);
+                let actions = proprio::actions(ds, i, &normalizers, m.actions)?;
+                let (state, head_state) =
+                    proprio::states(ds, i, &normalizers, m.proprio, m.rotation)?;
+                if state.len() != d.len * state_dim || head_state.len() != d.len * head_state_dim {
+                    return Err(SeekerError::file(
+                        &spec.path,
+                        format!(
+                            "demo {i}: proprioception of {} + {} values for {} frames, expected {state_dim} + {head_state_dim} per frame",
+                            state.len(),
+                            head_state.len(),
+                            d.len
+                        ),
+                    ));
+                }
                 demos.push(DemoData {
                     len: d.len,
                     tokens: cache.as_ref().map(|c| c.demo(&d.name)).transpose()?,
-                    state: proprioception(ds, i, &normalizers, cfg.model.rotation)?,
+                    state,
+                    head_state,
                     actions,
                     first_view: contexts.next().unwrap_or_default(),
                 });
@@ -295,7 +323,10 @@ impl TrainingSet {
             .iter()
             .map(|t| t.demos.iter().map(|d| d.len).collect())
             .collect();
-        let sampler = WindowSampler::new(&window, &episodes, cfg.schedule.seed)?;
+        let mut sampler = WindowSampler::new(&window, &episodes, cfg.schedule.seed)?;
+        if cfg.schedule.task_balanced {
+            sampler = sampler.balanced()?;
+        }
         Ok(TrainingSet {
             tasks,
             env_names,
@@ -303,8 +334,10 @@ impl TrainingSet {
             tokens,
             views: if views == usize::MAX { 0 } else { views },
             state_dim,
+            head_state_dim,
             action_dim,
             task_dim,
+            proprio_noise: m.proprio_noise,
             window,
             sampler,
             seed: cfg.schedule.seed,
@@ -346,6 +379,7 @@ impl TrainingSet {
         let mut images = Vec::new();
         let mut task = Vec::with_capacity(batch_size * self.task_dim);
         let mut state = Vec::with_capacity(batch_size * to * self.state_dim);
+        let mut head_state = Vec::with_capacity(batch_size * to * self.head_state_dim);
         let mut actions = Vec::with_capacity(batch_size * h * self.action_dim);
         let d1 = self.first_view_dim();
         let mut first = Vec::with_capacity(batch_size * to * d1);
@@ -388,6 +422,15 @@ impl TrainingSet {
                 }
                 let s = self.state_dim;
                 state.extend_from_slice(&demo.state[f * s..(f + 1) * s]);
+                if self.proprio_noise > 0.0 {
+                    // The authors' σ = 0.005 on the query's proprioception in training.
+                    let n = state.len();
+                    for v in &mut state[n - s..] {
+                        *v += self.proprio_noise * gaussian(&mut rng);
+                    }
+                }
+                let sh = self.head_state_dim;
+                head_state.extend_from_slice(&demo.head_state[f * sh..(f + 1) * sh]);
                 if d1 > 0 {
                     first.extend_from_slice(&demo.first_view[f * d1..(f + 1) * d1]);
                 }
@@ -410,6 +453,13 @@ impl TrainingSet {
                 to,
                 self.state_dim,
             ]),
+            head_state: (self.head_state_dim > 0).then(|| {
+                Tensor::<1>::from_floats(head_state.as_slice(), device).reshape([
+                    batch_size,
+                    to,
+                    self.head_state_dim,
+                ])
+            }),
             actions: Tensor::<1>::from_floats(actions.as_slice(), device).reshape([
                 batch_size,
                 h,
@@ -425,6 +475,13 @@ impl TrainingSet {
     pub fn from_pixels(&self) -> bool {
         self.pixels.is_some()
     }
+}
+
+/// One standard normal draw (Box–Muller).
+fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// A dataset and its feature cache (if it has one), checked against each other.

@@ -7,15 +7,31 @@
 //! first-view Seeker's `[C̃¹_{t−1}, C̃¹_t]` when this one learns a second view (§4). The head is DP's
 //! conditional U-Net trained with the DDPM ε-prediction loss; it exists only to train the
 //! readout and is dropped after training.
+//!
+//! With `condition = authors` (their `seeker_training_encoder.py`), the same parts, with the
+//! head's own proprioception (eef position, 6-D rotation, fingers, embodiment one-hot) in
+//! place of the readout's state, go through one linear map to 128 dimensions.
 
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use rand::Rng;
 
+use serde::{Deserialize, Serialize};
+
 use crate::diffusion_head::{DiffusionHead, DiffusionHeadConfig, Objective};
 use crate::error;
 use crate::readout::{Readout, ReadoutConfig, ReadoutOutput};
 use crate::scheduler::Scheduler;
+
+/// How the head's global condition is formed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConditionKind {
+    /// The parts concatenated (Diffusion Policy's global conditioning).
+    Paper,
+    /// The parts through one linear map to `cond_width` (the authors' code: 128).
+    Authors,
+}
 
 /// A whole Seeker (readout + action head); defaults are the paper's / DP's.
 #[derive(Config, Debug)]
@@ -36,12 +52,26 @@ pub struct SeekerConfig {
     /// (sequential multi-view training, §4); 0 for a single-view Seeker.
     #[config(default = 0)]
     pub first_view_dim: usize,
+    /// Width of the head's own proprioception per frame (`Batch::head_state`); 0: the head
+    /// reads the readout's state.
+    #[config(default = 0)]
+    pub head_state_dim: usize,
+    #[config(default = "ConditionKind::Paper")]
+    pub condition: ConditionKind,
+    /// Width of the condition after the linear map of `condition = authors`.
+    #[config(default = 128)]
+    pub cond_width: usize,
+    /// Width of the U-Net's diffusion-step embedding.
+    #[config(default = 256)]
+    pub step_embed_dim: usize,
 }
 
 #[derive(Module, Debug)]
 pub struct Seeker {
     pub readout: Readout,
     task_proj: Linear,
+    /// The linear map of `condition = authors`.
+    cond_proj: Option<Linear>,
     pub head: DiffusionHead,
     n_obs: usize,
 }
@@ -55,6 +85,9 @@ pub struct Batch {
     pub task: Tensor<2>,
     /// `[B, n_obs, S]` Seeker's proprioception (eef translation, gripper).
     pub state: Tensor<3>,
+    /// `[B, n_obs, S_h]`: the head's own proprioception, when it differs from the readout's
+    /// (`condition = authors`); `None`: the head reads `state`.
+    pub head_state: Option<Tensor<3>>,
     /// `[B, horizon, A]`, normalised to [-1, 1].
     pub actions: Tensor<3>,
     /// `[B, n_obs, D₁]`: the frozen first-view Seeker's contexts (sequential multi-view);
@@ -63,11 +96,23 @@ pub struct Batch {
 }
 
 impl SeekerConfig {
-    /// Width of the head's condition: per observation frame the context, the state and the
-    /// first view's context, plus the projected task.
+    /// Width of the parts of the head's condition: per observation frame the context, the
+    /// state and the first view's context, plus the projected task.
+    pub fn parts_dim(&self) -> usize {
+        let state = if self.head_state_dim > 0 {
+            self.head_state_dim
+        } else {
+            self.readout.state_dim
+        };
+        self.n_obs * (self.readout.context_dim() + state + self.first_view_dim) + self.task_proj_dim
+    }
+
+    /// Width of the condition the U-Net reads.
     pub fn cond_dim(&self) -> usize {
-        self.n_obs * (self.readout.dim + self.readout.state_dim + self.first_view_dim)
-            + self.task_proj_dim
+        match self.condition {
+            ConditionKind::Paper => self.parts_dim(),
+            ConditionKind::Authors => self.cond_width,
+        }
     }
 
     /// A new Seeker; its parameters are drawn from the device generator in declaration order.
@@ -75,9 +120,12 @@ impl SeekerConfig {
         crate::optim::materialise(Seeker {
             readout: self.readout.init(device),
             task_proj: LinearConfig::new(self.readout.task_dim, self.task_proj_dim).init(device),
+            cond_proj: (self.condition == ConditionKind::Authors)
+                .then(|| LinearConfig::new(self.parts_dim(), self.cond_width).init(device)),
             head: DiffusionHeadConfig::new(self.action_dim, self.cond_dim())
                 .with_horizon(self.horizon)
                 .with_down_dims(self.down_dims.clone())
+                .with_step_embed_dim(self.step_embed_dim)
                 .init(device),
             n_obs: self.n_obs,
         })
@@ -86,14 +134,16 @@ impl SeekerConfig {
 
 impl Seeker {
     /// Readout over every observation frame. tokens `[B, n_obs, Np, D_in]`, task `[B, E]`,
-    /// state `[B, n_obs, S]`, key_mask (optional `[B·n_obs, Np]`: the fine branch's token
-    /// set), first_view (optional `[B, n_obs, D₁]`) → (outputs for frames flattened
+    /// state `[B, n_obs, S]`, head_state (optional `[B, n_obs, S_h]`, the head's own
+    /// proprioception), key_mask (optional `[B·n_obs, Np]`: the fine branch's token set),
+    /// first_view (optional `[B, n_obs, D₁]`) → (outputs for frames flattened
     /// `[B·n_obs, …]`, the head's condition `[B, cond]`).
     pub fn observe(
         &self,
         tokens: Tensor<4>,
         task: Tensor<2>,
         state: Tensor<3>,
+        head_state: Option<Tensor<3>>,
         first_view: Option<Tensor<3>>,
         key_mask: Option<Tensor<2>>,
     ) -> error::Result<(ReadoutOutput, Tensor<2>)> {
@@ -112,16 +162,23 @@ impl Seeker {
             key_mask,
         )?;
         let d = out.context.dims()[1];
+        let head_state = head_state.unwrap_or(state);
+        let sh = head_state.dims()[2];
         let mut parts = vec![
             out.context.clone().reshape([b, to * d]),
-            state.reshape([b, to * s]),
+            head_state.reshape([b, to * sh]),
             self.task_proj.forward(task),
         ];
         if let Some(c) = first_view {
             let [_, _, d1] = c.dims();
             parts.push(c.reshape([b, to * d1]));
         }
-        Ok((out, Tensor::cat(parts, 1)))
+        let cond = Tensor::cat(parts, 1);
+        let cond = match &self.cond_proj {
+            Some(proj) => proj.forward(cond),
+            None => cond,
+        };
+        Ok((out, cond))
     }
 
     /// The configured objective's loss on a batch, with timesteps drawn from `rng` and noise
@@ -140,6 +197,7 @@ impl Seeker {
             batch.tokens.clone(),
             batch.task.clone(),
             batch.state.clone(),
+            batch.head_state.clone(),
             batch.first_view.clone(),
             key_mask,
         )?;
@@ -156,16 +214,18 @@ impl Seeker {
 
     /// An action chunk for observations (arguments as in [`Seeker::observe`]) →
     /// `[B, horizon, A]`, normalised. Sampled on the device with `scheduler`.
+    #[allow(clippy::too_many_arguments)]
     pub fn predict_action(
         &self,
         objective: Objective,
         tokens: Tensor<4>,
         task: Tensor<2>,
         state: Tensor<3>,
+        head_state: Option<Tensor<3>>,
         first_view: Option<Tensor<3>>,
         scheduler: &dyn Scheduler,
     ) -> error::Result<Tensor<3>> {
-        let (_, cond) = self.observe(tokens, task, state, first_view, None)?;
+        let (_, cond) = self.observe(tokens, task, state, head_state, first_view, None)?;
         Ok(self.head.predict_action(objective, cond, scheduler))
     }
 
@@ -213,6 +273,7 @@ mod tests {
                 tokens: Tensor::<4>::zeros([16, 2, 4, 4], &device),
                 task: Tensor::<2>::ones([16, 4], &device),
                 state: Tensor::<3>::zeros([16, 2, 3], &device),
+                head_state: None,
                 actions: Tensor::<1>::from_floats(act.as_slice(), &device).reshape([16, 4, 2]),
                 first_view: (dim > 0).then(|| {
                     Tensor::<1>::from_floats(first.as_slice(), &device).reshape([16, 2, 5])
@@ -255,6 +316,7 @@ mod tests {
                 Tensor::<4>::zeros([3, 2, 4, 4], &device),
                 Tensor::<2>::ones([3, 4], &device),
                 state,
+                None,
                 Some(first),
                 None,
             )
@@ -274,6 +336,7 @@ mod tests {
                 Tensor::<4>::zeros([3, 2, 4, 4], &device),
                 Tensor::<2>::ones([3, 4], &device),
                 Tensor::<3>::zeros([3, 2, 3], &device),
+                None,
                 Some(Tensor::<3>::zeros([3, 2, 5], &device)),
                 &DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100),
             )

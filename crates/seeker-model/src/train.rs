@@ -12,7 +12,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::checkpoint::{self, Checkpoint, CheckpointMeta, FirstViewInfo};
-use crate::config::{DatasetSpec, TrainConfig};
+use crate::config::{DatasetSpec, TrainConfig, TrimTarget};
 use crate::error::{tensor_vec, Result, SeekerError};
 use crate::extract::first_view_contexts;
 use crate::optim::{adamw, apply, ema_update};
@@ -132,7 +132,7 @@ impl Trainer {
                         checkpoint: c.dir.clone(),
                         step: c.meta.step,
                         camera: c.meta.tokens.camera.clone(),
-                        context_dim: c.config.model.dim,
+                        context_dim: c.seeker_config().readout.context_dim(),
                     },
                     ckpt: c,
                 })
@@ -243,7 +243,19 @@ impl Trainer {
             ..StepLog::default()
         };
         let total = match self.trimming(&batch, &out, &coarse_cells, &mut rng, &mut log)? {
-            Some(extra) => loss + extra,
+            Some((fine, trim)) => {
+                // trim.average_branches: the two action losses averaged (the authors'
+                // `loss /= 2`), L_trim added after.
+                let actions = if self.cfg.trim.average_branches {
+                    (loss + fine) / 2.0
+                } else {
+                    loss + fine
+                };
+                match trim {
+                    Some(t) => actions + t,
+                    None => actions,
+                }
+            }
             None => loss,
         };
         self.diagnostics(&out, &coarse_cells, &mut log)?;
@@ -293,7 +305,8 @@ impl Trainer {
 
     /// Coarse-to-fine trimming (App. A.2): from τ the fine branch learns on the tokens inside
     /// the coarse box; from 2τ `L_trim` pulls the coarse maps into the fine box. Returns the
-    /// loss terms it adds (`None` before τ or with trimming off) and logs them.
+    /// fine branch's action loss and the weighted `L_trim` (`None` before τ or with trimming
+    /// off; no `L_trim` before 2τ) and logs them.
     pub fn trimming(
         &self,
         batch: &Batch,
@@ -301,7 +314,7 @@ impl Trainer {
         coarse_cells: &[bool],
         rng: &mut ChaCha8Rng,
         log: &mut StepLog,
-    ) -> Result<Option<Tensor<1>>> {
+    ) -> Result<Option<(Tensor<1>, Option<Tensor<1>>)>> {
         let cfg = &self.cfg;
         let tau = cfg.trim.tau_steps;
         let stage = if tau == 0 {
@@ -332,33 +345,60 @@ impl Trainer {
         log.fine_loss = Some(fine_loss.clone().into_scalar::<f32>());
         log.stage = "coarse+fine".into();
         if stage != Stage::Trimming {
-            return Ok(Some(fine_loss));
+            return Ok(Some((fine_loss, None)));
         }
         let (fine_box, fine_cells) =
             box_masks(&fine_out, grid, &cfg.roi.config(), cfg.trim.min_box_cells)?;
-        let fine_box = Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
-        let rows = trim::active_rows(
-            coarse_cells,
-            &fine_cells,
-            np,
-            cfg.trim.stop_when_inside,
-            cfg.trim.stop_below_cells,
-        )
-        .map(|keep| {
-            log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
-            Tensor::<1>::from_floats(keep.as_slice(), &self.device)
-        });
-        let trim = trim::trim_loss(
-            coarse_out.head_maps.clone(),
-            coarse_out.head_weights.clone(),
-            fine_box,
-            rows,
-        );
         let weight = cfg.trim.weight_at(self.step);
+        let trim = match cfg.trim.target {
+            TrimTarget::Paper => {
+                let fine_box =
+                    Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
+                let rows = trim::active_rows(
+                    coarse_cells,
+                    &fine_cells,
+                    np,
+                    cfg.trim.stop_when_inside,
+                    cfg.trim.stop_below_cells,
+                )
+                .map(|keep| {
+                    log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
+                    Tensor::<1>::from_floats(keep.as_slice(), &self.device)
+                });
+                trim::trim_loss(
+                    coarse_out.head_maps.clone(),
+                    coarse_out.head_weights.clone(),
+                    fine_box,
+                    rows,
+                )
+            }
+            TrimTarget::Authors => {
+                let mut target = Vec::with_capacity(n * np);
+                for cells in fine_cells.chunks(np) {
+                    let b = roi::cell_bounds(cells, grid).unwrap_or((0, grid.0 - 1, 0, grid.1 - 1));
+                    let t = trim::authors_target_box(b, grid, 224.0, 8.0);
+                    target.extend(
+                        roi::cell_rectangle(t, grid)
+                            .into_iter()
+                            .map(|v| v as u8 as f32),
+                    );
+                }
+                let target =
+                    Tensor::<1>::from_floats(target.as_slice(), &self.device).reshape([n, np]);
+                let weights = tensor_vec(coarse_out.head_weights.clone())?;
+                let keep = self.meta_heads() - cfg.roi.drop_heads;
+                trim::trim_loss_authors(coarse_out.head_maps.clone(), &weights, target, keep)
+            }
+        };
         log.trim_loss = Some(trim.clone().into_scalar::<f32>());
         log.trim_weight = Some(weight as f32);
         log.stage = "trimming".into();
-        Ok(Some(fine_loss + trim * weight as f32))
+        Ok(Some((fine_loss, Some(trim * weight as f32))))
+    }
+
+    /// Heads of the readout.
+    fn meta_heads(&self) -> usize {
+        self.coarse.readout.heads()
     }
 
     /// ROI diagnostics of the coarse maps on the batch's current frames (the last

@@ -10,6 +10,12 @@
 //! The head weights ω enter as constants (detached): otherwise the gate could lower the
 //! loss by moving weight between heads instead of moving attention. After training only
 //! the coarse branch is kept.
+//!
+//! The authors' code (`stage_consistency_loss` in `seeker_training_encoder.py`) differs:
+//! the target box is the fine stage's square box padded by 8 px and then by one more cell
+//! and squared again from its top-left corner ([`authors_target_box`]); only the coarse map's
+//! `k` highest-weighted heads take part, unweighted; the student map is clamped at 1e-4;
+//! and the KL is averaged over heads *and tokens* ([`trim_loss_authors`]).
 
 use burn::prelude::*;
 
@@ -77,6 +83,74 @@ pub fn trim_loss(
         Some(r) => (per_row * r).mean(),
         None => per_row.mean(),
     }
+}
+
+/// The authors' `L_trim` target box, in inclusive cell bounds `(r0, r1, c0, c1)`, from the
+/// fine stage's square box: in pixels of the `input_px` input (cells of `input_px / S`), padded by
+/// `margin_px` (8) and clamped to `[0, input_px − 1]`, padded by one more cell and clamped to
+/// `[0, input_px]`, rounded out to cells, then made square from its top-left corner and
+/// clipped at the grid's edge (`box_px_to_grid_mask`).
+pub fn authors_target_box(
+    b: (usize, usize, usize, usize),
+    grid: (usize, usize),
+    input_px: f32,
+    margin_px: f32,
+) -> (usize, usize, usize, usize) {
+    let (r0, r1, c0, c1) = b;
+    let axis = |lo: usize, hi: usize, n: usize| -> (i64, i64) {
+        let cell = input_px / n as f32;
+        let x1 = (lo as f32 * cell - margin_px).max(0.0);
+        let x2 = ((hi + 1) as f32 * cell + margin_px).min(input_px - 1.0);
+        let x1 = (x1 - cell).clamp(0.0, input_px);
+        let x2 = (x2 + cell).clamp(0.0, input_px);
+        let g1 = (x1 / input_px * n as f32).floor() as i64;
+        let g2 = (x2 / input_px * n as f32).ceil() as i64; // exclusive
+        (g1, g2)
+    };
+    let (y1, y2) = axis(r0, r1, grid.0);
+    let (x1, x2) = axis(c0, c1, grid.1);
+    let side = (x2 - x1).max(y2 - y1);
+    let x2 = (x1 + side).min(grid.1 as i64).max(x1 + 1);
+    let y2 = (y1 + side).min(grid.0 as i64).max(y1 + 1);
+    (
+        y1 as usize,
+        (y2 - 1) as usize,
+        x1 as usize,
+        (x2 - 1) as usize,
+    )
+}
+
+/// The authors' `L_trim`: maps `[B, H, Np]` (coarse, last round), weights `[B, H]`, box_mask
+/// `[B, Np]` (1 inside [`authors_target_box`]), `keep` heads per row (their
+/// `select_n_heads`, 4) → scalar `[1]`: the mean over rows, kept heads and tokens of
+/// `q (ln q − ln p)`, with `q` the box-masked map renormalised (a constant) and `p` the map
+/// renormalised and clamped at 1e-4.
+pub fn trim_loss_authors(
+    maps: Tensor<3>,
+    weights: &[f32],
+    box_mask: Tensor<2>,
+    keep: usize,
+) -> Tensor<1> {
+    let [b, h, np] = maps.dims();
+    let keep = keep.clamp(1, h);
+    let mut selected = vec![0.0f32; b * h];
+    for (row, w) in selected.chunks_mut(h).zip(weights.chunks(h)) {
+        let mut order: Vec<usize> = (0..h).collect();
+        order.sort_by(|&x, &y| w[y].total_cmp(&w[x]).then(x.cmp(&y)));
+        for &i in &order[..keep] {
+            row[i] = 1.0;
+        }
+    }
+    let device = maps.device();
+    let selected = Tensor::<1>::from_floats(selected.as_slice(), &device).reshape([b, h, 1]);
+    let eps = 1e-8;
+    let masked = maps.clone().detach() * box_mask.reshape([b, 1, np]);
+    let q = masked.clone() / (masked.sum_dim(2) + eps);
+    let p = (maps.clone() / (maps.sum_dim(2) + eps)).clamp_min(1e-4);
+    // q ln q is 0 where q is 0 (torch's kl_div: xlogy).
+    let q_log_q = (q.clone() * (q.clone() + 1e-30).log()).mask_fill(q.clone().equal_elem(0.0), 0.0);
+    let kl = q_log_q - q * p.log();
+    (kl * selected).sum() / (b * keep * np) as f32
 }
 
 /// Whether each row's coarse box lies inside its fine box (both `[B·Np]` cells, row-major):
@@ -203,6 +277,43 @@ mod tests {
         assert_eq!(
             active_rows(&coarse, &fine, 4, true, 3),
             Some(vec![0.0, 0.0, 0.0])
+        );
+    }
+
+    #[test]
+    fn the_authors_target_box_grows_two_cells_and_squares_from_the_corner() {
+        // 14 × 14 cells of 16 px: 8 px + one cell round out to two cells a side.
+        assert_eq!(
+            authors_target_box((5, 6, 5, 6), (14, 14), 224.0, 8.0),
+            (3, 8, 3, 8)
+        );
+        // clipped at the top-left, then squared from the corner
+        assert_eq!(
+            authors_target_box((0, 0, 4, 8), (14, 14), 224.0, 8.0),
+            (0, 8, 2, 10)
+        );
+        // at the bottom-right the square is clipped, not moved
+        assert_eq!(
+            authors_target_box((12, 13, 11, 13), (14, 14), 224.0, 8.0),
+            (10, 13, 9, 13)
+        );
+    }
+
+    #[test]
+    fn the_authors_loss_is_a_mean_over_kept_heads_and_tokens() {
+        let device = Device::flex();
+        // Two heads; head 0 (weight 0.9) is kept, head 1 is not.
+        let maps = Tensor::<1>::from_floats([0.5, 0.5, 0.0, 0.0, 0.25, 0.25, 0.25, 0.25], &device)
+            .reshape([1, 2, 4]);
+        let mask = Tensor::<2>::from_floats([[1.0, 0.0, 0.0, 0.0]], &device);
+        let l = trim_loss_authors(maps.clone(), &[0.9, 0.1], mask.clone(), 1).into_scalar::<f32>();
+        // q = (1, 0, 0, 0), p = (0.5, 0.5, 1e-4, 1e-4): KL = ln 2, averaged over 4 tokens.
+        assert!((l - 2f32.ln() / 4.0).abs() < 1e-6, "{l}");
+        let both = trim_loss_authors(maps, &[0.9, 0.1], mask, 2).into_scalar::<f32>();
+        // head 1: q = (1, 0, 0, 0), p = 0.25 each: ln 4; mean over 2 heads × 4 tokens.
+        assert!(
+            (both - (2f32.ln() + 4f32.ln()) / 8.0).abs() < 1e-6,
+            "{both}"
         );
     }
 

@@ -4,7 +4,7 @@
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use seeker_model::readout::ReadoutConfig;
+use seeker_model::readout::{AttentionKind, ComposerKind, ContextKind, GatingKind, ReadoutConfig};
 
 fn tiny(token_dim: usize, grid: usize) -> ReadoutConfig {
     ReadoutConfig::new(token_dim, grid, grid, 3, 6)
@@ -13,14 +13,62 @@ fn tiny(token_dim: usize, grid: usize) -> ReadoutConfig {
         .with_film_hidden(16)
 }
 
+/// The same readout as the authors build theirs: α-entmax, three rounds, cosine gating, a
+/// head-sized context and their query composer.
+fn tiny_authors(token_dim: usize, grid: usize) -> ReadoutConfig {
+    tiny(token_dim, grid)
+        .with_attention(AttentionKind::Entmax)
+        .with_steps(3)
+        .with_gating(GatingKind::Cosine)
+        .with_context(ContextKind::Head)
+        .with_composer(ComposerKind::Authors)
+}
+
 fn values(t: Tensor<2>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 #[test]
 fn outputs_have_their_shapes_and_sum_to_one() {
+    outputs_check(tiny(5, 3), 16);
+}
+
+#[test]
+fn the_authors_readout_has_its_shapes_sums_and_exact_zeros() {
+    outputs_check(tiny_authors(5, 3), 4);
+    // The authors' N(0, 0.02²) weights give nearly equal scores on unit tokens; on tokens
+    // 1000× larger the scores spread by several units and α-entmax puts exact zeros on the
+    // tokens more than 1/(α − 1) below the best (the module's own tests set it against
+    // softmax).
     let device = Device::flex();
-    let r = tiny(5, 3).init(&device);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let tok: Vec<f32> = (0..2 * 9 * 5)
+        .map(|_| rng.random_range(-1000.0..1000.0))
+        .collect();
+    let tokens = Tensor::<1>::from_floats(tok.as_slice(), &device).reshape([2, 9, 5]);
+    let task = Tensor::<2>::ones([2, 6], &device);
+    let state = Tensor::<2>::zeros([2, 3], &device);
+    let out = tiny_authors(5, 3)
+        .init(&device)
+        .forward(tokens, task, state, None)
+        .unwrap();
+    let maps: Vec<f32> = out.head_maps.into_data().try_to_vec().unwrap();
+    let zeros = maps.iter().filter(|v| **v == 0.0).count();
+    assert!(
+        zeros > 0 && zeros < maps.len(),
+        "{zeros} exact zeros of {}",
+        maps.len()
+    );
+    for row in maps.chunks(9) {
+        let s: f32 = row.iter().sum();
+        assert!((s - 1.0).abs() < 1e-5, "{s}");
+    }
+}
+
+/// Shapes, sums and key masking of one readout; returns its unmasked fused map.
+fn outputs_check(cfg: ReadoutConfig, context_dim: usize) -> Vec<f32> {
+    let device = Device::flex();
+    let r = cfg.init(&device);
     let tokens = Tensor::<3>::random(
         [2, 9, 5],
         burn::tensor::Distribution::Normal(0.0, 1.0),
@@ -39,7 +87,8 @@ fn outputs_have_their_shapes_and_sum_to_one() {
     let out = r
         .forward(tokens.clone(), task.clone(), state.clone(), None)
         .unwrap();
-    assert_eq!(out.context.dims(), [2, 16]);
+    assert_eq!(out.context.dims(), [2, context_dim]);
+    let unmasked = values(out.fused.clone());
     assert_eq!(out.fused.dims(), [2, 9]);
     assert_eq!(out.head_maps.dims(), [2, 4, 9]);
     assert_eq!(out.head_weights.dims(), [2, 4]);
@@ -64,17 +113,25 @@ fn outputs_have_their_shapes_and_sum_to_one() {
         (f[9 + 4] - 1.0).abs() < 1e-5,
         "a single kept key takes all the mass"
     );
+    unmasked
 }
 
 #[test]
 fn autodiff_gradient_matches_finite_differences() {
+    gradient_check(tiny(4, 2));
+    // Through α-entmax's Jacobian, three rounds, cosine gating and the authors' composer.
+    gradient_check(tiny_authors(4, 2));
+}
+
+fn gradient_check(cfg: ReadoutConfig) {
     let device = Device::flex().autodiff();
-    let r = tiny(4, 2).init(&device);
+    let cdim = cfg.context_dim();
+    let r = cfg.init(&device);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let tok: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
     let task = Tensor::<2>::from_floats([[0.3, -0.2, 0.5, 0.1, -0.4, 0.2]], &device);
     let state = Tensor::<2>::from_floats([[0.1, 0.7, -0.3]], &device);
-    let probe_c: Vec<f32> = (0..16).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let probe_c: Vec<f32> = (0..cdim).map(|_| rng.random_range(-1.0..1.0)).collect();
     let probe_a: Vec<f32> = (0..4).map(|_| rng.random_range(-1.0..1.0)).collect();
     let objective = |tok: &[f32], grad: bool| {
         let mut t = Tensor::<1>::from_floats(tok, &device).reshape([1, 4, 4]);
@@ -85,7 +142,7 @@ fn autodiff_gradient_matches_finite_differences() {
             .forward(t.clone(), task.clone(), state.clone(), None)
             .unwrap();
         let loss = (out.context
-            * Tensor::<1>::from_floats(probe_c.as_slice(), &device).reshape([1, 16]))
+            * Tensor::<1>::from_floats(probe_c.as_slice(), &device).reshape([1, cdim]))
         .sum()
             + (out.fused * Tensor::<1>::from_floats(probe_a.as_slice(), &device).reshape([1, 4]))
                 .sum()
@@ -123,8 +180,20 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
     let device = Device::flex().autodiff();
     device.seed(11);
     let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
-    for (grid, masked) in [(3, false), (3, true), (2, true)] {
-        let r = tiny(5, 3).with_steps(2).init(&device);
+    for (grid, masked, authors) in [
+        (3, false, false),
+        (3, true, false),
+        (2, true, false),
+        (3, false, true),
+        (3, true, true),
+    ] {
+        let cfg = if authors {
+            tiny_authors(5, 3)
+        } else {
+            tiny(5, 3).with_steps(2)
+        };
+        let cdim = cfg.context_dim();
+        let r = cfg.init(&device);
         let np = grid * grid; // a 2×2 grid on a 3×3 readout: no position embedding
         let mk = |shape: [usize; 2]| Tensor::<2>::random(shape, normal, &device);
         let tokens = Tensor::<3>::random([3, np, 5], normal, &device);
@@ -133,7 +202,7 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
             let m: Vec<f32> = (0..3 * np).map(|i| ((i % 3) != 1) as u8 as f32).collect();
             Tensor::<1>::from_floats(m.as_slice(), &device).reshape([3, np])
         });
-        let probe_c = mk([3, 16]);
+        let probe_c = mk([3, cdim]);
         let probe_a = mk([3, np]);
         let run = |fast: bool| {
             let (t, z, s) = (
@@ -186,7 +255,7 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
                 .fold(0.0f32, f32::max);
             assert!(
                 worst < 1e-5,
-                "grid {grid} mask {masked}: {} differs by {worst}",
+                "grid {grid} mask {masked} authors {authors}: {} differs by {worst}",
                 what[i]
             );
         }
@@ -221,6 +290,7 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     let bn = RoiConfig {
         top_p: 0.2,
         drop_heads: 0,
+        ..RoiConfig::default()
     };
     let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
     let weights = values(plain.head_weights.clone());

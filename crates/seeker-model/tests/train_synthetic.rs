@@ -58,6 +58,7 @@ fn synthetic_batch(b: usize, rng: &mut ChaCha8Rng, device: &Device) -> (Batch, V
         tokens: Tensor::<1>::from_floats(tok.as_slice(), device).reshape([b, 2, np, d]),
         task: Tensor::<2>::ones([b, 6], device),
         state: Tensor::<3>::zeros([b, 2, 3], device),
+        head_state: None,
         actions: Tensor::<1>::from_floats(act.as_slice(), device).reshape([b, 4, 2]),
         first_view: None,
     };
@@ -82,7 +83,7 @@ struct Stats {
 fn roi_stats(model: &seeker_model::seeker::Seeker, rng: &mut ChaCha8Rng, device: &Device) -> Stats {
     let (batch, cells) = synthetic_batch(64, rng, device);
     let (out, _) = model
-        .observe(batch.tokens, batch.task, batch.state, None, None)
+        .observe(batch.tokens, batch.task, batch.state, None, None, None)
         .unwrap();
     let fused: Vec<f32> = out.fused.into_data().try_to_vec::<f32>().unwrap();
     let maps: Vec<f32> = out.head_maps.into_data().try_to_vec::<f32>().unwrap();

@@ -2,6 +2,7 @@
 //! norm of the U-Net. Nothing here knows Seeker.
 
 mod conv1d;
+pub mod entmax;
 
 pub use conv1d::{conv1d, conv_transpose1d, group_norm};
 
