@@ -7,6 +7,7 @@ mod embed;
 mod eval_roi;
 mod extract;
 mod features;
+mod import;
 mod inspect;
 mod policy;
 mod roi;
@@ -40,6 +41,12 @@ enum Command {
     Extract(extract::ExtractArgs),
     /// ROI quality against the simulator's oracle boxes, beside no-learning reference boxes.
     EvalRoi(eval_roi::EvalRoiArgs),
+    /// The authors' released checkpoint (seeker_mimicgen_v1.0.pth) as a run folder that
+    /// `seeker extract` reads.
+    ImportAuthors(import::ImportArgs),
+    /// A PyTorch checkpoint as safetensors (the official DINOv3 layout optionally mapped to
+    /// the HF one), read without executing its pickle.
+    ConvertWeights(import::ConvertArgs),
     /// ROI files that need no learning: the oracle's boxes, or a fixed box (whole image,
     /// centred, on the end-effector).
     #[command(subcommand)]
@@ -91,6 +98,8 @@ fn main() -> ExitCode {
         Command::Train(args) => train::run(args),
         Command::Extract(args) => extract::run(args),
         Command::EvalRoi(args) => eval_roi::run(args),
+        Command::ImportAuthors(args) => import::run(args),
+        Command::ConvertWeights(args) => import::convert(args),
         Command::Roi(cmd) => roi::run(cmd),
         Command::Policy(cmd) => policy::run(cmd),
         Command::Viz(args) => viz::run(args),

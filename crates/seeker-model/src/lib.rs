@@ -6,7 +6,7 @@
 //!
 //! | layer | file | paper |
 //! | --- | --- | --- |
-//! | 0 building blocks | [`nn`] | Mish, the U-Net's channels-last GEMM convolutions and group norm |
+//! | 0 building blocks | [`nn`] | Mish, α-entmax with its exact backward, the U-Net's channels-last GEMM convolutions and group norm |
 //! | | [`device`] | the one place that picks burn's device (CPU `flex`; `cuda`/`wgpu` features) |
 //! | | [`optim`] | DP's AdamW, cosine schedule with warm-up, EMA — for any model |
 //! | | [`scheduler`] | DDPM and DDIM over device tensors (the `Scheduler` trait) |
@@ -15,13 +15,15 @@
 //! | | [`trim`] | App. A.2 coarse-to-fine attention trimming: stages, box mask, `L_trim` |
 //! | | [`keyframes`] | keyframe score: cosine distance between consecutive contexts |
 //! | | [`proprio`] | the proprioception Seeker reads, normalised |
-//! | 1 networks | [`readout`] | §3 "Robot-conditioned query", "Iterative gated readout": FiLM query, T = 2 rounds of gated multi-head cross-attention |
+//! | | [`pth`] | PyTorch checkpoints read without executing their pickle |
+//! | 1 networks | [`readout`] | §3 "Robot-conditioned query", "Iterative gated readout": FiLM query, T = 2 rounds of gated multi-head cross-attention; the authors' variant one key each |
 //! | | [`unet`] | DP's conditional 1-D U-Net |
 //! | 2 action head | [`diffusion_head`] | the U-Net with a scheduler: `compute_loss`, `conditional_sample`, `predict_action`; the §6 ablation objectives |
 //! | 3 model | [`seeker`] | readout + head over two observation frames |
 //! | 4 experiment | [`config`] | the `seeker train` experiment file (TOML), paper defaults |
 //! | 5 run | [`run`] | a run folder for any model: atomic checkpoints, resume, metrics |
 //! | | [`checkpoint`] | what a Seeker checkpoint holds: EMA readout, meta, normalisers, state |
+//! | | [`authors`] | the authors' released `.pth`: their stage's keys onto our readout, their normaliser |
 //! | 6 data and inference | [`samples`] | training windows from the feature cache, several tasks at once |
 //! | | [`extract`] | §5: the ROI of every frame of a demo with a trained readout |
 //! | 7 training | [`train`] | the training loop: loss, trimming, diagnostics, update |
@@ -33,6 +35,7 @@ pub mod error;
 pub mod keyframes;
 pub mod optim;
 pub mod proprio;
+pub mod pth;
 pub mod roi;
 pub mod roi_metrics;
 pub mod scheduler;
@@ -47,6 +50,7 @@ pub mod seeker;
 
 pub mod config;
 
+pub mod authors;
 pub mod checkpoint;
 pub mod run;
 

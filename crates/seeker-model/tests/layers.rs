@@ -16,6 +16,7 @@ const LAYERS: &[(usize, &[&str])] = &[
             "keyframes",
             "optim",
             "proprio",
+            "pth",
             "roi",
             "roi_metrics",
             "scheduler",
@@ -26,7 +27,7 @@ const LAYERS: &[(usize, &[&str])] = &[
     (2, &["diffusion_head"]),
     (3, &["seeker"]),
     (4, &["config"]),
-    (5, &["run", "checkpoint"]),
+    (5, &["run", "checkpoint", "authors"]),
     (6, &["extract", "samples"]),
     (7, &["train"]),
 ];
