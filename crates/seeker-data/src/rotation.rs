@@ -161,8 +161,9 @@ mod tests {
         let vs = [
             [0.3, -0.2, 0.9],
             [0.0, 0.0, 0.0],
-            [3.14159, 0.0, 0.0],
-            [0.0, -3.1415, 0.01],
+            // just below π, where the antisymmetric part carries few digits
+            [std::f64::consts::PI - 2.6e-6, 0.0, 0.0],
+            [0.0, -(std::f64::consts::PI - 1e-4), 0.01],
             [std::f64::consts::PI, 0.0, 0.0],
             [0.0, -2.0, 2.2],
             [1e-7, 0.0, 0.0],

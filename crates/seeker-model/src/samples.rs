@@ -228,7 +228,7 @@ impl TrainingSet {
         let keys = keys_for(m.actions, m.proprio, m.rotation);
         for (spec, ds, _) in &opened {
             for key in &keys {
-                if ds.demos().first().is_some() && ds.array(0, key).is_err() {
+                if !ds.demos().is_empty() && ds.array(0, key).is_err() {
                     return Err(SeekerError::file(
                         &spec.path,
                         format!(
