@@ -202,15 +202,9 @@ impl SimClient {
         depth: bool,
         render: bool,
     ) -> Result<EnvInfo> {
-        self.call(&Request::Make {
-            task: task.into(),
-            seed,
-            cameras: cameras.to_vec(),
-            image_size,
-            depth,
-            render,
-            control_delta: true,
-        })
+        self.call(&make_request(
+            task, seed, cameras, image_size, depth, render, true,
+        ))
     }
 
     /// [`SimClient::make`] without depth, whose step actions are absolute OSC goals
@@ -223,15 +217,9 @@ impl SimClient {
         image_size: u32,
         render: bool,
     ) -> Result<EnvInfo> {
-        self.call(&Request::Make {
-            task: task.into(),
-            seed,
-            cameras: cameras.to_vec(),
-            image_size,
-            depth: false,
-            render,
-            control_delta: false,
-        })
+        self.call(&make_request(
+            task, seed, cameras, image_size, false, render, false,
+        ))
     }
 
     pub fn reset(&mut self, seed: Option<u64>, render: bool) -> Result<Observation> {
@@ -301,5 +289,26 @@ impl SimClient {
 impl Drop for SimClient {
     fn drop(&mut self) {
         self.kill();
+    }
+}
+
+/// The `make` request of [`SimClient::make`] and [`SimClient::make_absolute`].
+fn make_request(
+    task: &str,
+    seed: Option<u64>,
+    cameras: &[String],
+    image_size: u32,
+    depth: bool,
+    render: bool,
+    control_delta: bool,
+) -> Request {
+    Request::Make {
+        task: task.into(),
+        seed,
+        cameras: cameras.to_vec(),
+        image_size,
+        depth,
+        render,
+        control_delta,
     }
 }
