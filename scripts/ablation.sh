@@ -13,15 +13,15 @@
 # Every row trains on the same cached tokens, then its held-out ROIs are extracted and scored
 # (seeker eval-roi); the table is printed at the end and written to $OUT/table.md.
 #
-#   DATA=data/quality STEPS=8000 scripts/ablation.sh    # the issue's scale (100 + 100 demos)
+#   DATA=data/authors STEPS=8000 scripts/ablation.sh    # the issue's scale (100 + 100 demos)
 #   DATA=data/abl STEPS=2000 scripts/ablation.sh        # the scaled run in docs/experiments.md
 #
-# DATA holds {Stack,NutAssemblySquare}_{train,test}.hdf5 and their .features caches (collected
-# with `seeker sim collect`, which records actions_abs; see data/abl/make.sh in
-# docs/experiments.md for the commands). ROWS picks rows; every step resumes.
+# DATA holds {Stack,NutAssemblySquare}_{train,test}.hdf5 and their .features caches, as
+# scripts/ablation_data.sh makes them (`seeker sim collect` records the actions_abs the
+# absolute rows need). ROWS picks rows; every step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-DATA=${DATA:-data/quality}; STEPS=${STEPS:-8000}; OUT=${OUT:-runs/ablation}
+DATA=${DATA:-data/authors}; STEPS=${STEPS:-8000}; OUT=${OUT:-runs/ablation}
 ROWS=${ROWS:-"base entmax absolute iters trim all"}
 S=target/release/seeker
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
