@@ -100,13 +100,15 @@ pub struct AuthorsCheckpoint {
     reader: PytorchReader,
     /// The wrapper prefix their loader strips (`module.`, `seeker.`, …), if every key has it.
     prefix: String,
+    /// The top-level key the weights sit under (`state_dict`, `model`, …), if any.
+    top: Option<&'static str>,
 }
 
 impl AuthorsCheckpoint {
     /// Opens a `.pth` (any `torch.save` container); a `state_dict`/`model` wrapper and the
     /// prefixes their loader accepts are seen through.
     pub fn open(path: &Path) -> Result<Self> {
-        let reader = crate::pth::open(path)?;
+        let (reader, top) = crate::pth::open_wrapped(path)?;
         let keys = reader.keys();
         let prefix = [
             "module.",
@@ -122,6 +124,7 @@ impl AuthorsCheckpoint {
             path: path.to_path_buf(),
             reader,
             prefix,
+            top,
         })
     }
 
@@ -273,6 +276,9 @@ impl AuthorsCheckpoint {
         // The remapping renames the stage's tensors to our paths; the rest of the file (the fine
         // stage, other views, the normaliser) stays unused.
         let mut store = PytorchStore::from_file(&self.path).allow_partial(false);
+        if let Some(top) = self.top {
+            store = store.with_top_level_key(top);
+        }
         for (ours, theirs) in MAP {
             store = store.with_key_remapping(
                 format!("^{}{}", regex_escape(&stage), regex_escape(theirs)),

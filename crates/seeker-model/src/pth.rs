@@ -75,15 +75,21 @@ pub fn read_all(path: &Path) -> Result<NamedTensors> {
 
 /// Opens a checkpoint, seeing through a `state_dict`/`model`/`model_state_dict` wrapper.
 pub fn open(path: &Path) -> Result<PytorchReader> {
+    open_wrapped(path).map(|(reader, _)| reader)
+}
+
+/// [`open`], and the wrapper key it saw through, if any.
+pub fn open_wrapped(path: &Path) -> Result<(PytorchReader, Option<&'static str>)> {
     let err = |e: String| SeekerError::file(path, e);
     let reader = PytorchReader::new(path)
         .map_err(|e| err(format!("not a readable PyTorch checkpoint: {e}").replace('\n', " ")))?;
     for top in ["state_dict", "model", "model_state_dict"] {
         let p = format!("{top}.");
         if !reader.is_empty() && reader.keys().iter().all(|k| k.starts_with(&p)) {
-            return PytorchReader::with_top_level_key(path, top)
-                .map_err(|e| err(format!("reading its `{top}`: {e}")));
+            let inner = PytorchReader::with_top_level_key(path, top)
+                .map_err(|e| err(format!("reading its `{top}`: {e}")))?;
+            return Ok((inner, Some(top)));
         }
     }
-    Ok(reader)
+    Ok((reader, None))
 }

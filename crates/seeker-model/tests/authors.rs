@@ -129,6 +129,31 @@ fn the_released_layout_loads_and_matches_the_pytorch_stage() {
 }
 
 #[test]
+fn a_wrapped_and_prefixed_checkpoint_loads_the_same_stage() {
+    // {"state_dict": {"seeker.view_branches…": …}}, as a trainer's checkpoint holds it.
+    let device = Device::flex();
+    let plain = AuthorsCheckpoint::open(&fixture("seeker_tiny.pth")).unwrap();
+    let wrapped = AuthorsCheckpoint::open(&fixture("wrapped.pth")).unwrap();
+    assert_eq!(wrapped.views(), ["agentview"]);
+    let run = |c: &AuthorsCheckpoint| -> Vec<f32> {
+        c.readout("agentview", (4, 4), &device)
+            .unwrap()
+            .forward(
+                Tensor::<3>::ones([1, 16, 48], &device),
+                Tensor::<2>::ones([1, 16], &device),
+                Tensor::<2>::zeros([1, 6], &device),
+                None,
+            )
+            .unwrap()
+            .head_maps
+            .into_data()
+            .try_to_vec()
+            .unwrap()
+    };
+    assert_eq!(run(&plain), run(&wrapped));
+}
+
+#[test]
 fn a_broken_checkpoint_is_refused_naming_the_key() {
     let err = |name: &str| {
         let c = AuthorsCheckpoint::open(&fixture(name)).unwrap();
