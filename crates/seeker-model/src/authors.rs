@@ -77,6 +77,12 @@ impl StageDims {
                 (format!("{name}.bias"), vec![o]),
             ]
         };
+        let norm = |name: &str, n: usize| {
+            [
+                (format!("{name}.weight"), vec![n]),
+                (format!("{name}.bias"), vec![n]),
+            ]
+        };
         let mut out = Vec::new();
         out.extend(lin("to_k", d, i));
         out.extend(lin("to_v", d, i));
@@ -84,10 +90,10 @@ impl StageDims {
         out.extend(lin("query_composer.task_proj.2", d, 2 * d));
         out.extend(lin("query_composer.proprio_film.0", 2 * d, s));
         out.extend(lin("query_composer.proprio_film.2", 2 * d, 2 * d));
-        out.extend(lin("refiner.norm_q", d, 0).map(|(k, _)| (k, vec![d])));
+        out.extend(norm("refiner.norm_q", d));
         out.extend(lin("refiner.query_proj", d, d));
         out.extend(lin("refiner.intent_proj", dh, dh));
-        out.extend(lin("refiner.norm_dh", dh, 0).map(|(k, _)| (k, vec![dh])));
+        out.extend(norm("refiner.norm_dh", dh));
         out.extend(lin("refiner.film.0", 4 * dh, dh));
         out.extend(lin("refiner.film.2", 2 * d, 4 * dh));
         out

@@ -22,6 +22,24 @@ fn npy(name: &str) -> (Vec<usize>, Vec<f32>) {
     (a.shape.clone(), a.data)
 }
 
+/// The head maps `[B·H·Np]` of a readout on tokens `[B, Np, 48]`, one task row `[16]` for
+/// every sample and a zero state.
+fn head_maps(r: &seeker_model::readout::Readout, tokens: Tensor<3>, task: &[f32]) -> Vec<f32> {
+    let device = tokens.device();
+    let b = tokens.dims()[0];
+    r.forward(
+        tokens,
+        Tensor::<1>::from_floats(task.repeat(b).as_slice(), &device).reshape([b, 16]),
+        Tensor::<2>::zeros([b, 6], &device),
+        None,
+    )
+    .unwrap()
+    .head_maps
+    .into_data()
+    .try_to_vec()
+    .unwrap()
+}
+
 fn worst(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -136,19 +154,8 @@ fn a_wrapped_and_prefixed_checkpoint_loads_the_same_stage() {
     let wrapped = AuthorsCheckpoint::open(&fixture("wrapped.pth")).unwrap();
     assert_eq!(wrapped.views(), ["agentview"]);
     let run = |c: &AuthorsCheckpoint| -> Vec<f32> {
-        c.readout("agentview", (4, 4), &device)
-            .unwrap()
-            .forward(
-                Tensor::<3>::ones([1, 16, 48], &device),
-                Tensor::<2>::ones([1, 16], &device),
-                Tensor::<2>::zeros([1, 6], &device),
-                None,
-            )
-            .unwrap()
-            .head_maps
-            .into_data()
-            .try_to_vec()
-            .unwrap()
+        let r = c.readout("agentview", (4, 4), &device).unwrap();
+        head_maps(&r, Tensor::<3>::ones([1, 16, 48], &device), &[1.0; 16])
     };
     assert_eq!(run(&plain), run(&wrapped));
 }
@@ -245,18 +252,8 @@ fn an_imported_checkpoint_extracts_what_the_stage_computes() {
     let direct = ckpt.readout("agentview", (4, 4), &device).unwrap();
     let (ts, tokens) = npy("tokens.npy");
     let run = |r: &seeker_model::readout::Readout| -> Vec<f32> {
-        r.forward(
-            Tensor::<1>::from_floats(tokens.as_slice(), &device).reshape([ts[0], ts[1], ts[2]]),
-            Tensor::<1>::from_floats(entry.embedding.repeat(ts[0]).as_slice(), &device)
-                .reshape([ts[0], 16]),
-            Tensor::<2>::zeros([ts[0], 6], &device),
-            None,
-        )
-        .unwrap()
-        .head_maps
-        .into_data()
-        .try_to_vec()
-        .unwrap()
+        let t = Tensor::<1>::from_floats(tokens.as_slice(), &device).reshape([ts[0], ts[1], ts[2]]);
+        head_maps(r, t, &entry.embedding)
     };
     assert_eq!(
         run(&saved),
