@@ -205,6 +205,8 @@ class Server:
             "eef_pos": sim.data.site_xpos[eef_site].tolist(),
             "eef_quat": _xyzw(sim.data.get_body_xquat(robot.robot_model.eef_name)),
             "gripper_qpos": sim.data.qpos[qpos_idx].tolist(),
+            "joint_pos": sim.data.qpos[robot._ref_joint_pos_indexes].tolist(),
+            "joint_vel": sim.data.qvel[robot._ref_joint_vel_indexes].tolist(),
             "state": sim.get_state().flatten().tolist(),
             "success": bool(env._check_success()),
             "objects": {},

@@ -66,6 +66,10 @@ pub struct FeaturesArgs {
     /// Side of the backbone's input for a policy view (the 76 px view is resized to it).
     #[arg(long, default_value_t = 112)]
     pub encoder_px: usize,
+    /// MirrorAug's mirrored policy cache: every frame flipped left–right (`--view whole`
+    /// only; the policy pairs it with reflected proprioception and actions).
+    #[arg(long)]
+    pub flip: bool,
 }
 
 /// Every demo's boxes, by demo name.
@@ -77,6 +81,9 @@ fn policy_spec(
     dataset: &Dataset,
 ) -> Result<Option<(PolicySpec, Option<DemoBoxes>)>> {
     let Some(mode) = &args.view else {
+        if args.flip {
+            anyhow::bail!("--flip is for a policy cache: give --view whole");
+        }
         if args.rois.is_some() {
             anyhow::bail!("--rois is for a policy cache: give --view whole|crop|low-res-crop");
         }
@@ -111,11 +118,17 @@ fn policy_spec(
         ),
         None => (None, None),
     };
+    if args.flip && (mode.crops() || rois.is_some()) {
+        anyhow::bail!(
+            "--flip makes MirrorAug's mirrored whole view: use it with --view whole and no --rois"
+        );
+    }
     Ok(Some((
         PolicySpec {
             view: PolicyView::with_mode(mode),
             encoder_px: args.encoder_px,
             rois,
+            flip: args.flip,
         },
         boxes,
     )))

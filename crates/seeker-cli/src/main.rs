@@ -11,6 +11,7 @@ mod import;
 mod inspect;
 mod policy;
 mod roi;
+mod rvt2;
 mod sim;
 mod train;
 mod viz;
@@ -55,6 +56,10 @@ enum Command {
     /// train it on policy caches, evaluate it in closed loop.
     #[command(subcommand)]
     Policy(policy::PolicyCommand),
+    /// The RVT2-Crop baseline: a keyframe heat-map predictor over the same tokens, and its
+    /// ROI file (a fixed-size square on the predicted peak).
+    #[command(subcommand)]
+    Rvt2(rvt2::Rvt2Command),
     /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
     Viz(viz::VizArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
@@ -102,6 +107,7 @@ fn main() -> ExitCode {
         Command::ConvertWeights(args) => import::convert(args),
         Command::Roi(cmd) => roi::run(cmd),
         Command::Policy(cmd) => policy::run(cmd),
+        Command::Rvt2(cmd) => rvt2::run(cmd),
         Command::Viz(args) => viz::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),

@@ -17,14 +17,16 @@ use burn::prelude::*;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_data::image::{BoxPx, Image, Jitter};
+use seeker_data::rotation::{matrix_to_axis_angle, rotation_6d_to_matrix};
 use seeker_data::stage::oracle_box;
 use seeker_data::stage_rule::{StageTracker, StateFrame};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::tensor_vec;
 use seeker_model::extract::Extractor;
-use seeker_model::proprio::{ProprioKind, RawProprio, ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_model::proprio::{ActionKind, ProprioKind, RawProprio, EEF_POS, EEF_QUAT, GRIPPER};
 use seeker_model::roi::ViewCrop;
 use seeker_model::run::RunDir;
+use seeker_model::rvt2_train::{Rvt2Checkpoint, Rvt2Extractor};
 use seeker_model::scheduler::{NoiseSchedule, Scheduler};
 use seeker_policy::samples::ViewInfo;
 use seeker_policy::{
@@ -88,6 +90,10 @@ pub struct EvalArgs {
     /// The Seeker checkpoint for rows whose boxes came from Seeker (`seeker extract`).
     #[arg(long)]
     pub seeker: Option<PathBuf>,
+    /// The RVT2 run for the RVT2-Crop row (boxes from `seeker rvt2 extract`); its backbone
+    /// weights are --seeker-weights or --weights.
+    #[arg(long)]
+    pub rvt2: Option<PathBuf>,
     /// The backbone weights (the policy's backbone, and the Seeker's when it is the same).
     #[arg(long, default_value = "weights/efficientnet-lite0.safetensors")]
     pub weights: PathBuf,
@@ -194,6 +200,8 @@ enum BoxSource {
     },
     /// The privileged stage-aware oracle from the simulator's state.
     Oracle,
+    /// RVT2-Crop's heat-map predictor on the live agentview.
+    Rvt2 { run: PathBuf, weights: PathBuf },
 }
 
 /// Everything a worker needs to build its own policy (loaded on its first decision).
@@ -203,6 +211,8 @@ struct LiveSpec {
     weights: PathBuf,
     boxes: BoxSource,
     task: Task,
+    /// The row's actions: absolute goals drive an environment made with absolute control.
+    actions: ActionKind,
 }
 
 /// The refusals: another task, another ROI source, another camera set.
@@ -234,6 +244,44 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
         }
     }
     let source = meta.agentview.roi_source.as_deref();
+    let weights = args
+        .seeker_weights
+        .clone()
+        .unwrap_or_else(|| args.weights.clone());
+    match (source, &args.rvt2) {
+        (Some("heatmap"), Some(r)) if args.seeker.is_none() => {
+            let c = Rvt2Checkpoint::open(r)?;
+            if c.meta.tokens.camera != "agentview" {
+                bail!(
+                    "{}: an RVT2 run of camera {}, not agentview",
+                    r.display(),
+                    c.meta.tokens.camera
+                );
+            }
+            return Ok(LiveSpec {
+                checkpoint: ckpt.dir.clone(),
+                weights: args.weights.clone(),
+                boxes: BoxSource::Rvt2 {
+                    run: c.dir.clone(),
+                    weights,
+                },
+                task,
+                actions: ckpt.config.model.actions,
+            });
+        }
+        (Some("heatmap"), _) => bail!(
+            "{}: trained on RVT2-Crop boxes ({}); pass --rvt2 with that RVT2 run",
+            ckpt.dir.display(),
+            meta.agentview.spec.rois.as_deref().unwrap_or("?")
+        ),
+        (s, Some(r)) => bail!(
+            "{}: trained on {} boxes, so --rvt2 {} would change its ROI source",
+            ckpt.dir.display(),
+            s.unwrap_or("no"),
+            r.display()
+        ),
+        _ => {}
+    }
     let boxes = match (source, &args.seeker) {
         (None, None) => BoxSource::None,
         (Some("seeker"), Some(p)) => {
@@ -247,10 +295,7 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
             }
             BoxSource::Seeker {
                 checkpoint: s.dir.clone(),
-                weights: args
-                    .seeker_weights
-                    .clone()
-                    .unwrap_or_else(|| args.weights.clone()),
+                weights,
             }
         }
         (Some("seeker"), None) => bail!(
@@ -275,6 +320,7 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
         weights: args.weights.clone(),
         boxes,
         task,
+        actions: ckpt.config.model.actions,
     })
 }
 
@@ -340,6 +386,57 @@ impl LiveSeeker {
     }
 }
 
+/// RVT2-Crop's predictor running on the live agentview.
+struct LiveRvt2 {
+    extractor: Rvt2Extractor,
+    backbone: Backbone,
+}
+
+impl LiveRvt2 {
+    fn load(run: &Path, weights: &Path, task: Task) -> Result<Self> {
+        let ckpt = Rvt2Checkpoint::open(run)?;
+        let kind: BackboneKind = ckpt.meta.tokens.backbone.parse()?;
+        let backbone = Backbone::load(kind, weights)?;
+        if backbone.weights_sha256() != ckpt.meta.tokens.weights_sha256 {
+            bail!(
+                "{}: its tokens came from weights {}, {} is {}",
+                run.display(),
+                ckpt.meta.tokens.weights_sha256,
+                weights.display(),
+                backbone.weights_sha256()
+            );
+        }
+        Ok(LiveRvt2 {
+            extractor: Rvt2Extractor::new(&ckpt, Some(task.description()), Some(task.name()))?,
+            backbone,
+        })
+    }
+
+    /// The RVT2 box of a live frame, in its pixels: the predictor on the centre crop's tokens.
+    fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
+        let side = crop_side(frame.height().min(frame.width()));
+        let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
+        let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
+        if side != 224 {
+            crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
+        }
+        let tokens = self.backbone.embed(&[crop])?.patches;
+        let g = raw_state(obs, GRIPPER)?;
+        if g.len() != 2 {
+            bail!("gripper_qpos has {} values, expected 2", g.len());
+        }
+        let map = self.extractor.heatmaps(&tokens, &[(g[0] - g[1]).abs()])?;
+        let view = ViewCrop {
+            top: top as f32,
+            left: left as f32,
+            side: side as f32,
+        };
+        Ok(self
+            .extractor
+            .box_of(&map, &view, [frame.height(), frame.width()]))
+    }
+}
+
 /// One proprioception key of a live observation, checked to be finite.
 fn raw_state(obs: &Observation, key: &str) -> Result<Vec<f32>> {
     let v: Vec<f32> = match key {
@@ -376,6 +473,7 @@ struct Loaded {
     film: bool,
     backbone: Backbone,
     seeker: Option<LiveSeeker>,
+    rvt2: Option<LiveRvt2>,
     device: Device,
 }
 
@@ -414,6 +512,10 @@ impl LivePolicy {
                 } => Some(LiveSeeker::load(checkpoint, weights, spec.task)?),
                 _ => None,
             };
+            let rvt2 = match &spec.boxes {
+                BoxSource::Rvt2 { run, weights } => Some(LiveRvt2::load(run, weights, spec.task)?),
+                _ => None,
+            };
             self.loaded = Some(Loaded {
                 policy: ckpt.policy(&device)?,
                 scheduler: ckpt
@@ -427,6 +529,7 @@ impl LivePolicy {
                 film: ckpt.config.model.film,
                 backbone,
                 seeker,
+                rvt2,
                 device,
             });
         }
@@ -489,6 +592,10 @@ impl LivePolicy {
                 Some(s) => Some(s.roi(&agent, obs)?),
                 None => bail!("the Seeker did not load"),
             },
+            BoxSource::Rvt2 { .. } => match &l.rvt2 {
+                Some(r) => Some(r.roi(&agent, obs)?),
+                None => bail!("the RVT2 predictor did not load"),
+            },
         };
         let view = &l.agentview.spec.view;
         let none: Jitter = view.no_jitter();
@@ -538,6 +645,7 @@ impl LivePolicy {
                 [f.clone(), f]
             }
         };
+        let kind = self.spec.actions;
         let l = self.loaded()?;
         let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
         let to = frames.len();
@@ -568,20 +676,8 @@ impl LivePolicy {
                 .reshape([1, to, s]),
         };
         let chunk = l.policy.predict_action(obs_t, l.scheduler.as_ref())?;
-        let mut v = tensor_vec(chunk)?;
-        let norm = l.normalizers.get(ACTIONS)?;
-        norm.unnormalize(&mut v);
-        let dim = norm.dim();
-        let actions = v
-            .chunks_exact(dim)
-            .map(|c| {
-                let mut a = [0.0f64; 7];
-                for (o, x) in a.iter_mut().zip(c) {
-                    *o = f64::from(*x);
-                }
-                a
-            })
-            .collect();
+        let v = tensor_vec(chunk)?;
+        let actions = env_actions(&v, l.normalizers.get(kind.key())?, kind)?;
         Ok(PolicyOutput {
             actions,
             roi_box: frames[1]
@@ -590,6 +686,47 @@ impl LivePolicy {
             stage: None,
         })
     }
+}
+
+/// The environment's 7-D actions of a predicted chunk: deltas unnormalised, or absolute goals
+/// `[pos 3, 6-D rotation, gripper]` as unnormalised position, axis-angle and gripper.
+fn env_actions(
+    v: &[f32],
+    norm: &seeker_data::MinMaxNormalizer,
+    kind: ActionKind,
+) -> Result<Vec<[f64; 7]>> {
+    let dim = seeker_model::proprio::action_dim(kind);
+    if norm.dim() != 7 || v.len() % dim != 0 {
+        bail!(
+            "the policy predicts {} values for {dim}-wide actions, with a {}-wide normaliser",
+            v.len(),
+            norm.dim()
+        );
+    }
+    v.chunks_exact(dim)
+        .map(|c| {
+            let mut raw = [0.0f32; 7];
+            match kind {
+                ActionKind::Delta => raw.copy_from_slice(c),
+                ActionKind::Absolute => {
+                    raw[..3].copy_from_slice(&c[..3]);
+                    raw[6] = c[9];
+                }
+            }
+            norm.unnormalize(&mut raw);
+            let mut a = raw.map(f64::from);
+            if kind == ActionKind::Absolute {
+                let r6: [f64; 6] = std::array::from_fn(|i| f64::from(c[3 + i]));
+                let m = rotation_6d_to_matrix(&r6);
+                let aa = matrix_to_axis_angle(&m);
+                if !aa.iter().all(|x| x.is_finite()) {
+                    bail!("the policy predicted a degenerate 6-D rotation {r6:?}");
+                }
+                a[3..6].copy_from_slice(&aa);
+            }
+            Ok(a)
+        })
+        .collect()
 }
 
 /// The state the stage rule reads, from a live observation.
@@ -629,6 +766,10 @@ impl Policy for LivePolicy {
 
     fn history(&self) -> usize {
         2
+    }
+
+    fn absolute(&self) -> bool {
+        self.spec.actions == ActionKind::Absolute
     }
 
     fn observe(&mut self, obs: &Observation) -> seeker_sim::Result<()> {
@@ -934,6 +1075,8 @@ fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Resul
         eef_pos: p3(row(EEF_POS)?)?,
         eef_quat: q4(row(EEF_QUAT)?)?,
         gripper_qpos: row(GRIPPER)?,
+        joint_pos: Vec::new(),
+        joint_vel: Vec::new(),
         state: Vec::new(),
         success: false,
         objects: Default::default(),
@@ -966,6 +1109,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         workers: 1,
         video: None,
         seeker: args.seeker.clone(),
+        rvt2: None,
         weights: args.weights.clone(),
         seeker_weights: None,
         out: None,
@@ -1114,6 +1258,7 @@ mod tests {
                 view: PolicyView::with_mode(mode),
                 encoder_px: 112,
                 rois: source.map(|s| format!("r.hdf5 ({s})")),
+                flip: false,
             },
             roi_source: source.map(str::to_string),
         };
@@ -1136,11 +1281,14 @@ mod tests {
                 agentview: "a".into(),
                 eye_in_hand: "e".into(),
                 film_rois: None,
+                agentview_mirror: None,
+                eye_in_hand_mirror: None,
             }],
             model: PolicyModel::default(),
             optim: Default::default(),
             schedule: PolicySchedule::default(),
             inference: seeker_model::scheduler::SchedulerConfig::ddim(),
+            mirror: Default::default(),
         };
         std::fs::create_dir_all(dir).unwrap();
         std::fs::write(dir.join("meta.json"), serde_json::to_vec(&meta).unwrap()).unwrap();
@@ -1161,6 +1309,7 @@ mod tests {
             workers: 1,
             video: None,
             seeker: seeker.map(Path::to_path_buf),
+            rvt2: None,
             weights: "w.safetensors".into(),
             seeker_weights: None,
             out: None,

@@ -18,11 +18,13 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use seeker_data::camera::{image_size, read_cameras_sized};
 use seeker_data::image::BoxPx;
+use seeker_data::keyframe_rule::{demo_keyframes, KeyframeRule};
 use seeker_data::reference::{self, FixedRule};
 use seeker_data::roi_file::{ImageSize, Source};
 use seeker_data::stage::{read_boxes, DemoStages};
 use seeker_data::stage_rule;
 use seeker_data::{Dataset, KeyTarget, Provenance, RoiDemo, RoiWriter};
+use seeker_model::keyframes::{match_within, peaks, top_peaks, Match};
 
 #[derive(Subcommand, Debug)]
 pub enum RoiCommand {
@@ -34,6 +36,26 @@ pub enum RoiCommand {
     /// How often the state-based stage rule (what the online Oracle ROI uses in closed loop)
     /// agrees with the stages collection labelled from the expert's phase.
     Stages(StagesArgs),
+    /// Keyframes from an ROI file's keyframe score (peaks of the cosine distance between
+    /// consecutive Seeker contexts) against PerAct's heuristic keyframes and the stage
+    /// changes: precision and recall within ±tolerance frames.
+    Keyframes(KeyframesArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct KeyframesArgs {
+    /// The dataset (with `obs/robot0_joint_vel` and `obs/stage`).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// An ROI file with `roi/keyframe` (`seeker extract`).
+    #[arg(long)]
+    pub rois: PathBuf,
+    /// Frames either side within which two keyframes agree.
+    #[arg(long, default_value_t = 3)]
+    pub tolerance: usize,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -108,6 +130,7 @@ pub fn run(cmd: RoiCommand) -> Result<ExitCode> {
         RoiCommand::Oracle(a) => oracle(&a)?,
         RoiCommand::Fixed(a) => fixed(&a)?,
         RoiCommand::Stages(a) => return stages(&a),
+        RoiCommand::Keyframes(a) => return keyframes(&a),
     };
     eprintln!("roi: -> {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -219,6 +242,117 @@ fn eef_boxes(
 }
 
 /// The state rule against the stored labels, over every frame of the dataset.
+/// What `seeker roi keyframes` reports for one dataset.
+#[derive(serde::Serialize)]
+struct KeyframeReport {
+    dataset: String,
+    rois: String,
+    tolerance: usize,
+    demos: usize,
+    frames: usize,
+    /// Per demo, mean.
+    heuristic_per_demo: f64,
+    stage_changes_per_demo: f64,
+    /// The viz rule's peaks (at least max(T/8, 3) frames apart) against the heuristic and
+    /// against the stage changes.
+    peaks_per_demo: f64,
+    peaks_vs_heuristic: Match,
+    peaks_vs_stages: Match,
+    /// As many of the highest peaks as the heuristic has keyframes in each demo.
+    top_k_vs_heuristic: Match,
+    top_k_vs_stages: Match,
+    /// The heuristic itself against the stage changes.
+    heuristic_vs_stages: Match,
+}
+
+fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
+    let ds = open(&a.dataset)?;
+    let rois = seeker_data::RoiFile::open(&a.rois)?;
+    let rule = KeyframeRule::default();
+    let (mut heur_n, mut stage_n, mut peak_n, mut frames) = (0usize, 0usize, 0usize, 0usize);
+    let mut m = [Match::default(); 5];
+    for (i, d) in ds.demos().iter().enumerate() {
+        let heur: Vec<usize> = demo_keyframes(&ds, i, &rule)?.iter().map(|k| k.t).collect();
+        let stages = DemoStages::read(&ds, i)?.stages;
+        let changes: Vec<usize> = (1..stages.len())
+            .filter(|&t| stages[t] != stages[t - 1])
+            .collect();
+        let j = rois
+            .demo_index(&d.name)
+            .with_context(|| format!("{}: no ROIs for {}", a.rois.display(), d.name))?;
+        let score = rois.demo(j)?.keyframe.with_context(|| {
+            format!(
+                "{}: {} has no roi/keyframe (an ROI file from `seeker extract` has it)",
+                a.rois.display(),
+                d.name
+            )
+        })?;
+        let found = peaks(&score, 0.0, (score.len() / 8).max(3));
+        let top = top_peaks(&score, heur.len(), a.tolerance.max(1));
+        m[0].add(match_within(&found, &heur, a.tolerance));
+        m[1].add(match_within(&found, &changes, a.tolerance));
+        m[2].add(match_within(&top, &heur, a.tolerance));
+        m[3].add(match_within(&top, &changes, a.tolerance));
+        m[4].add(match_within(&heur, &changes, a.tolerance));
+        heur_n += heur.len();
+        stage_n += changes.len();
+        peak_n += found.len();
+        frames += d.len;
+    }
+    let n = ds.demos().len().max(1) as f64;
+    let r = KeyframeReport {
+        dataset: a.dataset.display().to_string(),
+        rois: a.rois.display().to_string(),
+        tolerance: a.tolerance,
+        demos: ds.demos().len(),
+        frames,
+        heuristic_per_demo: heur_n as f64 / n,
+        stage_changes_per_demo: stage_n as f64 / n,
+        peaks_per_demo: peak_n as f64 / n,
+        peaks_vs_heuristic: m[0],
+        peaks_vs_stages: m[1],
+        top_k_vs_heuristic: m[2],
+        top_k_vs_stages: m[3],
+        heuristic_vs_stages: m[4],
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{}: {} demos, {} frames; per demo {:.1} heuristic keyframes, {:.1} stage changes, {:.1} context peaks (within ±{} frames)",
+        r.dataset, r.demos, r.frames, r.heuristic_per_demo, r.stage_changes_per_demo, r.peaks_per_demo, r.tolerance
+    );
+    println!("| found | against | precision | recall |");
+    println!("| --- | --- | ---: | ---: |");
+    for (what, against, m) in [
+        (
+            "context peaks",
+            "heuristic keyframes",
+            &r.peaks_vs_heuristic,
+        ),
+        ("context peaks", "stage changes", &r.peaks_vs_stages),
+        (
+            "top-k context peaks",
+            "heuristic keyframes",
+            &r.top_k_vs_heuristic,
+        ),
+        ("top-k context peaks", "stage changes", &r.top_k_vs_stages),
+        (
+            "heuristic keyframes",
+            "stage changes",
+            &r.heuristic_vs_stages,
+        ),
+    ] {
+        println!(
+            "| {what} | {against} | {:.2} | {:.2} |",
+            m.precision(),
+            m.recall()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 fn stages(a: &StagesArgs) -> Result<ExitCode> {
     let ds = open(&a.dataset)?;
     let (mut rule, mut labels) = (Vec::new(), Vec::new());

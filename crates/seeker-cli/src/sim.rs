@@ -18,6 +18,24 @@ pub enum SimCommand {
     Collect(CollectArgs),
     /// Closed-loop rollouts of a policy; reports the success rate per seed group and mean ± std.
     Eval(EvalArgs),
+    /// Add the arm's joint positions and velocities (`obs/robot0_joint_pos`, `_vel`) to a
+    /// dataset collected before `sim collect` recorded them, by replaying its states.
+    Annotate(AnnotateArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct AnnotateArgs {
+    /// The robomimic .hdf5 to rewrite (atomically).
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Replace joint keys that are already there.
+    #[arg(long)]
+    pub overwrite: bool,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -120,7 +138,33 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
     match cmd {
         SimCommand::Collect(args) => collect_cmd(args),
         SimCommand::Eval(args) => eval_cmd(args),
+        SimCommand::Annotate(args) => annotate_cmd(args),
     }
+}
+
+fn annotate_cmd(args: AnnotateArgs) -> Result<ExitCode> {
+    let demos = seeker_data::Dataset::open(&args.dataset)?.demos().len();
+    let bar = ProgressBar::new(demos as u64).with_style(
+        ProgressStyle::with_template("  joints {bar:30} {pos}/{len} demos [{elapsed_precise}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let report = seeker_sim::collect::annotate_joints(
+        &args.dataset,
+        &args.server.config(),
+        &Bar(bar.clone()),
+        args.overwrite,
+    )
+    .with_context(|| format!("adding joint states to {}", args.dataset.display()))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: joint positions and velocities of {} demos ({} frames) in {:.1} s",
+            report.dataset, report.demos, report.frames, report.seconds
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {

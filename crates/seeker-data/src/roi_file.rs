@@ -1,7 +1,7 @@
 //! One typed format for per-frame ROIs, whoever made them: a trained Seeker (`seeker
-//! extract`), the simulator's oracle or a fixed rule (`seeker roi`), or a future keyframe
-//! heat-map predictor. Everything that reads ROIs (`seeker eval-roi`, `seeker viz`) reads
-//! them through [`RoiFile`].
+//! extract`), the simulator's oracle or a fixed rule (`seeker roi`), or the RVT2-Crop
+//! keyframe heat-map predictor (`seeker rvt2 extract`). Everything that reads ROIs
+//! (`seeker eval-roi`, `seeker viz`) reads them through [`RoiFile`].
 //!
 //! Layout, per demo `data/demo_<i>` (of a sidecar with the dataset's demo groups, or of the
 //! dataset itself):
@@ -77,8 +77,17 @@ pub enum Source {
         width_px: f32,
         height_px: f32,
     },
-    /// A keyframe heat-map predictor (reserved; nothing writes it yet).
-    Heatmap { model: String },
+    /// A keyframe heat-map predictor (`seeker rvt2 extract`): its peak's fixed-size square.
+    Heatmap {
+        /// `rvt2`.
+        model: String,
+        checkpoint: String,
+        step: u64,
+        backbone: String,
+        task: String,
+        /// The box side is the image's side over this (the authors' `keypoint_box_zoom`).
+        zoom: f32,
+    },
 }
 
 impl Source {

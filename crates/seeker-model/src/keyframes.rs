@@ -43,9 +43,74 @@ pub fn peaks(scores: &[f32], min_score: f32, min_gap: usize) -> Vec<usize> {
     kept
 }
 
+/// How two sets of frames agree within ±`tolerance` frames.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Match {
+    pub found: usize,
+    pub reference: usize,
+    /// Found frames with a reference frame within the tolerance (precision's numerator).
+    pub found_near: usize,
+    /// Reference frames with a found frame within the tolerance (recall's numerator).
+    pub reference_near: usize,
+}
+
+impl Match {
+    pub fn add(&mut self, o: Match) {
+        self.found += o.found;
+        self.reference += o.reference;
+        self.found_near += o.found_near;
+        self.reference_near += o.reference_near;
+    }
+
+    pub fn precision(&self) -> f64 {
+        self.found_near as f64 / self.found.max(1) as f64
+    }
+
+    pub fn recall(&self) -> f64 {
+        self.reference_near as f64 / self.reference.max(1) as f64
+    }
+}
+
+/// Precision and recall of `found` against `reference` within ±`tolerance` frames.
+pub fn match_within(found: &[usize], reference: &[usize], tolerance: usize) -> Match {
+    let near = |t: usize, set: &[usize]| set.iter().any(|&r| r.abs_diff(t) <= tolerance);
+    Match {
+        found: found.len(),
+        reference: reference.len(),
+        found_near: found.iter().filter(|&&t| near(t, reference)).count(),
+        reference_near: reference.iter().filter(|&&t| near(t, found)).count(),
+    }
+}
+
+/// The `k` highest peaks of `scores` at least `min_gap` apart, in frame order.
+pub fn top_peaks(scores: &[f32], k: usize, min_gap: usize) -> Vec<usize> {
+    let mut all = peaks(scores, f32::MIN, min_gap);
+    all.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
+    all.truncate(k);
+    all.sort_unstable();
+    all
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn matching_within_a_tolerance() {
+        let m = match_within(&[5, 20, 40], &[3, 22, 30], 3);
+        assert_eq!(
+            (m.found, m.reference, m.found_near, m.reference_near),
+            (3, 3, 2, 2)
+        );
+        assert!((m.precision() - 2.0 / 3.0).abs() < 1e-12);
+        // Two found frames near one reference: both count for precision, it once for recall.
+        let m = match_within(&[10, 12], &[11], 1);
+        assert_eq!((m.found_near, m.reference_near), (2, 1));
+        assert_eq!(match_within(&[], &[4], 3).recall(), 0.0);
+        let s = [0.0, 0.9, 0.1, 0.5, 0.0, 0.7, 0.0];
+        assert_eq!(top_peaks(&s, 2, 1), vec![1, 5]);
+        assert_eq!(top_peaks(&s, 5, 1), vec![1, 3, 5]);
+    }
 
     #[test]
     fn identical_contexts_score_zero_and_a_switch_peaks() {

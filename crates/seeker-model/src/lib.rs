@@ -17,6 +17,7 @@
 //! | | [`proprio`] | the proprioception Seeker reads, normalised |
 //! | | [`pth`] | PyTorch checkpoints read without executing their pickle |
 //! | 1 networks | [`readout`] | §3 "Robot-conditioned query", "Iterative gated readout": FiLM query, T = 2 rounds of gated multi-head cross-attention; the authors' variant one key each |
+//! | | [`rvt2`] | the RVT2-Crop baseline's heat-map predictor: a transformer over tokens, task and gripper; its Gaussian target and loss |
 //! | | [`unet`] | DP's conditional 1-D U-Net |
 //! | 2 action head | [`diffusion_head`] | the U-Net with a scheduler: `compute_loss`, `conditional_sample`, `predict_action`; the §6 ablation objectives |
 //! | 3 model | [`seeker`] | readout + head over two observation frames |
@@ -26,6 +27,7 @@
 //! | | [`authors`] | the authors' released `.pth`: their stage's keys onto our readout, their normaliser |
 //! | 6 data and inference | [`samples`] | training windows from the feature cache, several tasks at once |
 //! | | [`extract`] | §5: the ROI of every frame of a demo with a trained readout |
+//! | | [`rvt2_train`] | RVT2-Crop: keyframe labels, training, and its ROI of every frame |
 //! | 7 training | [`train`] | the training loop: loss, trimming, diagnostics, update |
 
 pub mod nn;
@@ -42,6 +44,7 @@ pub mod scheduler;
 pub mod trim;
 
 pub mod readout;
+pub mod rvt2;
 pub mod unet;
 
 pub mod diffusion_head;
@@ -55,6 +58,7 @@ pub mod checkpoint;
 pub mod run;
 
 pub mod extract;
+pub mod rvt2_train;
 pub mod samples;
 
 pub mod train;

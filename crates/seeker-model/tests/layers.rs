@@ -23,12 +23,12 @@ const LAYERS: &[(usize, &[&str])] = &[
             "trim",
         ],
     ),
-    (1, &["readout", "unet"]),
+    (1, &["readout", "rvt2", "unet"]),
     (2, &["diffusion_head"]),
     (3, &["seeker"]),
     (4, &["config"]),
     (5, &["run", "checkpoint", "authors"]),
-    (6, &["extract", "samples"]),
+    (6, &["extract", "rvt2_train", "samples"]),
     (7, &["train"]),
 ];
 

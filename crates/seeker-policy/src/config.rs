@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use seeker_model::error::ConfigError;
 use seeker_model::optim::OptimConfig;
+use seeker_model::proprio::ActionKind;
 use seeker_model::scheduler::SchedulerConfig;
 use serde::{Deserialize, Serialize};
 
@@ -28,6 +29,43 @@ pub struct PolicyDataset {
     /// rebuilt from the file's box with that view's recorded jitter.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub film_rois: Option<PathBuf>,
+    /// MirrorAug: the two views' mirrored policy caches (`seeker features --view whole
+    /// --flip`), drawn with the reflected proprioception and actions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agentview_mirror: Option<PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eye_in_hand_mirror: Option<PathBuf>,
+}
+
+/// MirrorAug (the authors' `method/mirroraug.yaml`): with probability `prob` a training sample
+/// is the mirrored one, its images flipped, its proprioception and absolute actions reflected
+/// in the mirror frame `world_from_mirror = (frame_rot, frame_pos)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MirrorSection {
+    pub enable: bool,
+    pub prob: f32,
+    pub frame_pos: [f64; 3],
+    pub frame_rot: [[f64; 3]; 3],
+}
+
+impl Default for MirrorSection {
+    fn default() -> Self {
+        let f = seeker_data::mirror::MirrorFrame::default();
+        MirrorSection {
+            enable: false,
+            prob: 0.5,
+            frame_pos: f.pos_m,
+            frame_rot: f.rot,
+        }
+    }
+}
+
+impl MirrorSection {
+    pub fn frame(&self) -> Result<seeker_data::mirror::MirrorFrame, String> {
+        seeker_data::mirror::MirrorFrame::new(self.frame_pos, self.frame_rot)
+            .map_err(|e| e.to_string())
+    }
 }
 
 /// The networks.
@@ -42,6 +80,9 @@ pub struct PolicyModel {
     pub fused_dim: usize,
     /// Box FiLM on the agentview feature (needs an agentview cache made with `--rois`).
     pub film: bool,
+    /// delta (robomimic's OSC deltas, the authors' policy table) | absolute (`actions_abs` as
+    /// position, 6-D rotation and gripper; MirrorAug needs it).
+    pub actions: ActionKind,
     pub horizon: usize,
     pub n_obs: usize,
     pub n_action_steps: usize,
@@ -57,6 +98,7 @@ impl Default for PolicyModel {
             token_hidden: 128,
             fused_dim: 128,
             film: false,
+            actions: ActionKind::Delta,
             horizon: 16,
             n_obs: 2,
             n_action_steps: 8,
@@ -118,6 +160,8 @@ pub struct PolicyConfig {
     pub optim: OptimConfig,
     #[serde(default)]
     pub schedule: PolicySchedule,
+    #[serde(default)]
+    pub mirror: MirrorSection,
     /// The sampler at evaluation (training is DDPM with 100 steps).
     #[serde(default = "SchedulerConfig::ddim")]
     pub inference: SchedulerConfig,
@@ -181,6 +225,28 @@ impl PolicyConfig {
         }
         let probe = self.policy_config(1, [1, 1], 1, 1);
         probe.validate()?;
+        if self.mirror.enable {
+            self.mirror.frame()?;
+            if m.actions != ActionKind::Absolute || m.film {
+                return Err("mirror.enable needs model.actions = \"absolute\" (reflected world-frame goals) and no box FiLM (a whole-image row)".into());
+            }
+            if !(0.0..=1.0).contains(&self.mirror.prob) {
+                return Err(format!(
+                    "mirror.prob {} must be in [0, 1]",
+                    self.mirror.prob
+                ));
+            }
+            if let Some(d) = self
+                .datasets
+                .iter()
+                .find(|d| d.agentview_mirror.is_none() || d.eye_in_hand_mirror.is_none())
+            {
+                return Err(format!(
+                    "mirror.enable: dataset {} needs agentview_mirror and eye_in_hand_mirror caches (`seeker features --view whole --flip`)",
+                    d.path.display()
+                ));
+            }
+        }
         if !(0.0..=1.0).contains(&self.schedule.overlay_prob) {
             return Err(format!(
                 "schedule.overlay_prob {} must be in [0, 1]",

@@ -9,9 +9,11 @@ use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::image::PolicyView;
+use seeker_data::mirror::MirrorFrame;
+use seeker_data::rotation::{axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rotation_6d};
 use seeker_data::{Dataset, Normalizers, RoiFile, WindowConfig, WindowSampler};
 use seeker_model::error::{Result, SeekerError};
-use seeker_model::proprio::{ACTIONS, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_model::proprio::{ActionKind, EEF_POS, EEF_QUAT, GRIPPER};
 use seeker_vision::cache::{DemoTokens, FeatureCache, PolicySpec};
 use serde::{Deserialize, Serialize};
 
@@ -114,6 +116,127 @@ struct DemoData {
     state: Vec<f32>,
     /// `[T, A]` normalised.
     actions: Vec<f32>,
+    /// MirrorAug: the flipped views and the reflected proprioception and actions.
+    mirror: Option<MirrorData>,
+}
+
+struct MirrorData {
+    agentview: DemoTokens,
+    eye_in_hand: DemoTokens,
+    /// `[T, S]` normalised.
+    state: Vec<f32>,
+    /// `[T, A]` normalised.
+    actions: Vec<f32>,
+}
+
+/// One demo's proprioception (one array per [`STATE_KEYS`] entry) and actions as stored.
+struct RawDemo {
+    parts: Vec<Vec<f32>>,
+    actions: Vec<f32>,
+}
+
+impl RawDemo {
+    /// The same demo in the mirror: positions and orientations reflected, fingers and the
+    /// gripper command unchanged. Actions must be absolute (position, axis-angle, gripper).
+    fn mirrored(&self, f: &MirrorFrame) -> RawDemo {
+        let parts = STATE_KEYS
+            .iter()
+            .zip(&self.parts)
+            .map(|(key, v)| match *key {
+                EEF_POS => v
+                    .chunks_exact(3)
+                    .flat_map(|p| {
+                        f.reflect_pos([p[0], p[1], p[2]].map(f64::from))
+                            .map(|x| x as f32)
+                    })
+                    .collect(),
+                EEF_QUAT => v
+                    .chunks_exact(4)
+                    .flat_map(|q| {
+                        f.reflect_quat([q[0], q[1], q[2], q[3]].map(f64::from))
+                            .map(|x| x as f32)
+                    })
+                    .collect(),
+                _ => v.clone(),
+            })
+            .collect();
+        let actions = self
+            .actions
+            .chunks_exact(7)
+            .flat_map(|a| {
+                let p = f.reflect_pos([a[0], a[1], a[2]].map(f64::from));
+                let r = f.reflect_rot(&axis_angle_to_matrix([a[3], a[4], a[5]].map(f64::from)));
+                let v = matrix_to_axis_angle(&r);
+                [p[0], p[1], p[2], v[0], v[1], v[2]]
+                    .map(|x| x as f32)
+                    .into_iter()
+                    .chain([a[6]])
+            })
+            .collect();
+        RawDemo { parts, actions }
+    }
+
+    /// Normalised `[T, S]` proprioception (keys side by side per frame) and `[T, A]` actions:
+    /// deltas min–max normalised, or absolute goals as normalised position, 6-D rotation and
+    /// normalised gripper.
+    fn normalised(
+        &self,
+        normalizers: &Normalizers,
+        dims: &[usize],
+        kind: ActionKind,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let mut parts = self.parts.clone();
+        for (key, v) in STATE_KEYS.iter().zip(parts.iter_mut()) {
+            normalizers.get(key)?.normalize(v);
+        }
+        let state_dim: usize = dims.iter().sum();
+        let len = parts.first().map_or(0, |p| p.len() / dims[0].max(1));
+        let mut state = Vec::with_capacity(len * state_dim);
+        for t in 0..len {
+            for (v, dim) in parts.iter().zip(dims) {
+                state.extend_from_slice(&v[t * dim..(t + 1) * dim]);
+            }
+        }
+        let mut scaled = self.actions.clone();
+        normalizers.get(kind.key())?.normalize(&mut scaled);
+        let actions = match kind {
+            ActionKind::Delta => scaled,
+            ActionKind::Absolute => self
+                .actions
+                .chunks_exact(7)
+                .zip(scaled.chunks_exact(7))
+                .flat_map(|(r, n)| {
+                    let m = axis_angle_to_matrix([r[3], r[4], r[5]].map(f64::from));
+                    let mut out = n[..3].to_vec();
+                    out.extend(matrix_to_rotation_6d(&m).map(|v| v as f32));
+                    out.push(n[6]);
+                    out
+                })
+                .collect(),
+        };
+        Ok((state, actions))
+    }
+}
+
+/// Widens each normaliser to the range of the mirrored demos too (fitted once, on a new run).
+fn widen(normalizers: &mut Normalizers, keys: &[&str], mirrored: &[&RawDemo]) -> Result<()> {
+    for (k, key) in keys.iter().enumerate() {
+        let n = normalizers.get(key)?.clone();
+        let (mut lo, mut hi) = (n.min.clone(), n.max.clone());
+        let dim = lo.len().max(1);
+        for d in mirrored {
+            let v = if k == 0 { &d.actions } else { &d.parts[k - 1] };
+            for row in v.chunks_exact(dim) {
+                for (i, x) in row.iter().enumerate() {
+                    lo[i] = lo[i].min(*x);
+                    hi[i] = hi[i].max(*x);
+                }
+            }
+        }
+        let wide = seeker_data::MinMaxNormalizer::from_min_max(lo, hi)?;
+        normalizers.keys.insert(key.to_string(), wide);
+    }
+    Ok(())
 }
 
 /// Every dataset's demos; tokens stay memory-mapped.
@@ -127,6 +250,8 @@ pub struct PolicySet {
     pub action_dim: usize,
     pub views: usize,
     film: bool,
+    /// MirrorAug's probability, when on.
+    mirror: Option<f32>,
     window: WindowConfig,
     sampler: WindowSampler,
     seed: u64,
@@ -235,6 +360,14 @@ impl PolicySet {
             eye.check_dataset(&ds)?;
             let a = ViewInfo::of(&agent, &spec.agentview)?;
             let e = ViewInfo::of(&eye, &spec.eye_in_hand)?;
+            for (v, path) in [(&a, &spec.agentview), (&e, &spec.eye_in_hand)] {
+                if v.spec.flip {
+                    return Err(SeekerError::file(
+                        path,
+                        "is a mirrored (--flip) cache; give it as agentview_mirror / eye_in_hand_mirror",
+                    ));
+                }
+            }
             if e.spec.view.mode.crops() {
                 return Err(SeekerError::file(
                     &spec.eye_in_hand,
@@ -288,30 +421,68 @@ impl PolicySet {
         let (Some(agentview), Some(eye_in_hand)) = (agent_info, eye_info) else {
             return Err(SeekerError::Invalid("no datasets".into()));
         };
-        let mut keys = vec![ACTIONS];
+        let kind = cfg.model.actions;
+        let mirror_frame = if cfg.mirror.enable {
+            Some(cfg.mirror.frame().map_err(SeekerError::Invalid)?)
+        } else {
+            None
+        };
+        let mut keys = vec![kind.key()];
         keys.extend(STATE_KEYS);
-        let normalizers = match normalizers {
+        for (spec, ds, _, _, _) in &opened {
+            if ds.array(0, kind.key()).is_err() {
+                return Err(SeekerError::file(
+                    &spec.path,
+                    format!(
+                        "no `{}` in demo 0{}",
+                        kind.key(),
+                        if kind == ActionKind::Absolute {
+                            "; model.actions = \"absolute\" needs the controller goals that `seeker sim collect` records"
+                        } else {
+                            ""
+                        }
+                    ),
+                ));
+            }
+        }
+        let fresh = normalizers.is_none();
+        let mut normalizers = match normalizers {
             Some(n) => n,
             None => {
                 let all: Vec<Dataset> = opened.iter().map(|(_, ds, _, _, _)| ds.clone()).collect();
                 Normalizers::fit(&all, &keys)?
             }
         };
-        let action_dim = normalizers.get(ACTIONS)?.dim();
+        let raw_dim = normalizers.get(kind.key())?.dim();
+        if kind == ActionKind::Absolute && raw_dim != 7 {
+            return Err(SeekerError::Invalid(format!(
+                "{}: {raw_dim} values per frame, expected 7 (position, axis-angle, gripper)",
+                kind.key()
+            )));
+        }
+        let action_dim = seeker_model::proprio::action_dim(kind);
         let dims: Vec<usize> = STATE_KEYS
             .iter()
             .map(|k| normalizers.get(k).map(|n| n.dim()))
             .collect::<std::result::Result<_, _>>()?;
         let state_dim = dims.iter().sum();
-        let mut demos = Vec::new();
-        let mut views = usize::MAX;
-        for (spec, ds, agent, eye, film_rois) in &opened {
-            views = views.min(agent.meta().views).min(eye.meta().views);
+        // Everything as stored first: the mirrored demos widen the normalisers of a new run.
+        let mut raws: Vec<Vec<(RawDemo, Option<RawDemo>)>> = Vec::new();
+        for (spec, ds, _, _, _) in &opened {
+            if let Some(f) = &mirror_frame {
+                let camera = &agentview.camera;
+                let cams = seeker_data::camera::read_cameras(ds, 0, camera)?;
+                let cam = cams.first().ok_or_else(|| {
+                    SeekerError::file(&spec.path, format!("demo 0 has no {camera} calibration"))
+                })?;
+                f.check_camera(cam, camera)
+                    .map_err(|e| SeekerError::file(&spec.path, e.to_string()))?;
+            }
             let mut list = Vec::with_capacity(ds.demos().len());
             for (i, d) in ds.demos().iter().enumerate() {
                 let mut parts = Vec::new();
                 for (key, dim) in STATE_KEYS.iter().zip(&dims) {
-                    let mut v = ds.array(i, key)?.read_all_f32()?;
+                    let v = ds.array(i, key)?.read_all_f32()?;
                     if v.len() != d.len * dim {
                         return Err(SeekerError::file(
                             &spec.path,
@@ -324,30 +495,66 @@ impl PolicySet {
                         ));
                     }
                     check_finite(&spec.path, &d.name, key, &v, *dim)?;
-                    normalizers.get(key)?.normalize(&mut v);
                     parts.push(v);
                 }
-                let mut state = Vec::with_capacity(d.len * state_dim);
-                for t in 0..d.len {
-                    for (v, dim) in parts.iter().zip(&dims) {
-                        state.extend_from_slice(&v[t * dim..(t + 1) * dim]);
-                    }
-                }
-                let mut actions = ds.array(i, ACTIONS)?.read_all_f32()?;
-                if actions.len() != d.len * action_dim {
+                let actions = ds.array(i, kind.key())?.read_all_f32()?;
+                if actions.len() != d.len * raw_dim {
                     return Err(SeekerError::file(
                         &spec.path,
                         format!(
-                            "data/{}/actions: expected {} x {action_dim} values, found {}",
+                            "data/{}/{}: expected {} x {raw_dim} values, found {}",
                             d.name,
+                            kind.key(),
                             d.len,
                             actions.len()
                         ),
                     ));
                 }
-                check_finite(&spec.path, &d.name, ACTIONS, &actions, action_dim)?;
-                normalizers.get(ACTIONS)?.normalize(&mut actions);
-                let agentview = agent.demo(&d.name)?;
+                check_finite(&spec.path, &d.name, kind.key(), &actions, raw_dim)?;
+                let raw = RawDemo { parts, actions };
+                let mirrored = mirror_frame.as_ref().map(|f| raw.mirrored(f));
+                list.push((raw, mirrored));
+            }
+            raws.push(list);
+        }
+        if fresh && mirror_frame.is_some() {
+            let mirrored: Vec<&RawDemo> = raws
+                .iter()
+                .flatten()
+                .filter_map(|(_, m)| m.as_ref())
+                .collect();
+            widen(&mut normalizers, &keys, &mirrored)?;
+        }
+        let mut demos = Vec::new();
+        let mut views = usize::MAX;
+        for ((spec, ds, agent, eye, film_rois), raw) in opened.iter().zip(&raws) {
+            views = views.min(agent.meta().views).min(eye.meta().views);
+            let mirror_caches = match (&spec.agentview_mirror, &spec.eye_in_hand_mirror) {
+                (Some(a), Some(e)) if mirror_frame.is_some() => {
+                    let mut out = Vec::new();
+                    for (path, info) in [(a, &agentview), (e, &eye_in_hand)] {
+                        let c = FeatureCache::open(path)?;
+                        c.check_dataset(ds)?;
+                        let v = ViewInfo::of(&c, path)?;
+                        info.check_same(&v, &path.display().to_string())?;
+                        if !v.spec.flip {
+                            return Err(SeekerError::file(
+                                path,
+                                "is not a mirrored cache: make it with `seeker features --view whole --flip`",
+                            ));
+                        }
+                        views = views.min(c.meta().views);
+                        out.push(c);
+                    }
+                    Some(out)
+                }
+                _ => None,
+            };
+            let mut list = Vec::with_capacity(ds.demos().len());
+            for (i, d) in ds.demos().iter().enumerate() {
+                let (raw, mirrored) = &raw[i];
+                let (state, actions) = raw.normalised(&normalizers, &dims, kind)?;
+                let agentview_tokens = agent.demo(&d.name)?;
                 let film = if cfg.model.film {
                     let view = agent
                         .meta()
@@ -357,7 +564,7 @@ impl PolicySet {
                         .map(|p| p.view.clone())
                         .unwrap_or_default();
                     film_boxes(
-                        &agentview,
+                        &agentview_tokens,
                         film_rois.as_ref(),
                         &d.name,
                         agent.meta().frame_px,
@@ -367,13 +574,26 @@ impl PolicySet {
                 } else {
                     Vec::new()
                 };
+                let mirror = match (mirrored, &mirror_caches) {
+                    (Some(m), Some(c)) => {
+                        let (state, actions) = m.normalised(&normalizers, &dims, kind)?;
+                        Some(MirrorData {
+                            agentview: c[0].demo(&d.name)?,
+                            eye_in_hand: c[1].demo(&d.name)?,
+                            state,
+                            actions,
+                        })
+                    }
+                    _ => None,
+                };
                 list.push(DemoData {
                     len: d.len,
                     film,
-                    agentview,
+                    agentview: agentview_tokens,
                     eye_in_hand: eye.demo(&d.name)?,
                     state,
                     actions,
+                    mirror,
                 });
             }
             demos.push(list);
@@ -406,6 +626,7 @@ impl PolicySet {
             action_dim,
             views,
             film: cfg.model.film,
+            mirror: mirror_frame.map(|_| cfg.mirror.prob),
             window,
             sampler,
             seed: cfg.schedule.seed,
@@ -444,10 +665,24 @@ impl PolicySet {
             let mut rng =
                 ChaCha8Rng::seed_from_u64(self.seed ^ n.wrapping_mul(0xD1B5_4A32_D192_ED03));
             let demo = &self.demos[w.source][w.demo];
+            // MirrorAug: the whole window is the mirrored one or not.
+            let mirrored = match (self.mirror, &demo.mirror) {
+                (Some(p), Some(m)) if augmented && rng.random::<f32>() < p => Some(m),
+                _ => None,
+            };
+            let (agent_tokens, eye_tokens, demo_state, demo_actions) = match mirrored {
+                Some(m) => (&m.agentview, &m.eye_in_hand, &m.state, &m.actions),
+                None => (
+                    &demo.agentview,
+                    &demo.eye_in_hand,
+                    &demo.state,
+                    &demo.actions,
+                ),
+            };
             for f in self.window.obs_frames(w.t, demo.len) {
                 for (cache, out, is_agent) in [
-                    (&demo.agentview, &mut agent, true),
-                    (&demo.eye_in_hand, &mut eye, false),
+                    (agent_tokens, &mut agent, true),
+                    (eye_tokens, &mut eye, false),
                 ] {
                     let specs = cache.views.get(f).map(Vec::as_slice).unwrap_or(&[]);
                     let v = if augmented {
@@ -480,10 +715,10 @@ impl PolicySet {
                         film.extend(b);
                     }
                 }
-                state.extend_from_slice(&demo.state[f * s..(f + 1) * s]);
+                state.extend_from_slice(&demo_state[f * s..(f + 1) * s]);
             }
             for f in self.window.action_frames(w.t, demo.len) {
-                actions.extend_from_slice(&demo.actions[f * a..(f + 1) * a]);
+                actions.extend_from_slice(&demo_actions[f * a..(f + 1) * a]);
             }
         }
         let t4 = |v: &[f32]| Tensor::<1>::from_floats(v, device).reshape([batch_size, to, np, d]);

@@ -50,12 +50,28 @@ fn make_dataset(path: &Path) {
                     px[i..i + 3].copy_from_slice(&[220, 20, 20]);
                 }
             }
-            eef.extend([t as f64 * 0.1, 0.0, 1.0]);
+            eef.extend([t as f64 * 0.1, 0.02 * t as f64, 1.0]);
             quat.extend([0.0, 1.0, 0.0, 0.0]);
             grip.extend([0.04 - 0.002 * t as f64, -0.04 + 0.002 * t as f64]);
             actions.extend([t as f64 / n as f64, 0.1, 0.0, 0.0, 0.0, 0.0, -1.0]);
         }
         d.write("actions", &[n, 7], &actions).unwrap();
+        // Absolute goals (position, axis-angle, gripper) and an agentview in the mirror plane
+        // y = 0 (MirrorAug), the same at every frame.
+        let abs: Vec<f64> = (0..n)
+            .flat_map(|t| [0.1 * t as f64, 0.02 * t as f64, 1.0, 3.0, 0.2, 0.0, -1.0])
+            .collect();
+        d.write("actions_abs", &[n, 7], &abs).unwrap();
+        let (sn, cs) = (0.6f64.sin(), 0.6f64.cos());
+        let pose = [
+            0.0, sn, -cs, 0.5, 1.0, 0.0, 0.0, 0.0, 0.0, -cs, -sn, 1.35, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let k = [200.0, 0.0, 120.0, 0.0, 200.0, 120.0, 0.0, 0.0, 1.0];
+        let rep = |v: &[f64]| -> Vec<f64> { (0..n).flat_map(|_| v.to_vec()).collect() };
+        d.write("obs/agentview_intrinsics", &[n, 9], &rep(&k))
+            .unwrap();
+        d.write("obs/agentview_world_from_camera", &[n, 16], &rep(&pose))
+            .unwrap();
         d.write("obs/agentview_image", &[n, 240, 240, 3], &px)
             .unwrap();
         d.write("obs/robot0_eye_in_hand_image", &[n, 240, 240, 3], &px)
@@ -105,6 +121,18 @@ fn build(
     boxes: Option<&BTreeMap<String, Vec<BoxPx>>>,
     out: &Path,
 ) {
+    build_flipped(ds, net, camera, mode, boxes, out, false)
+}
+
+fn build_flipped(
+    ds: &Dataset,
+    net: &Backbone,
+    camera: &str,
+    mode: ViewMode,
+    boxes: Option<&BTreeMap<String, Vec<BoxPx>>>,
+    out: &Path,
+    flip: bool,
+) {
     let textures = TextureBank::procedural(4, 64, 0).unwrap();
     let cfg = BuildConfig {
         camera: camera.into(),
@@ -119,6 +147,7 @@ fn build(
                 view: PolicyView::with_mode(mode),
                 encoder_px: 112,
                 rois: boxes.map(|_| "rois.hdf5 (oracle)".to_string()),
+                flip,
             }),
         },
         textures: &textures,
@@ -176,6 +205,8 @@ fn config(root: &Path, agentview: &str, film: bool, run: &str, steps: usize) -> 
             agentview: root.join(agentview),
             eye_in_hand: root.join("eye"),
             film_rois: None,
+            agentview_mirror: None,
+            eye_in_hand_mirror: None,
         }],
         model: PolicyModel {
             film,
@@ -194,6 +225,7 @@ fn config(root: &Path, agentview: &str, film: bool, run: &str, steps: usize) -> 
             ..PolicySchedule::default()
         },
         inference: seeker_model::scheduler::SchedulerConfig::ddim(),
+        mirror: Default::default(),
     };
     cfg.optim.batch_size = 8;
     cfg.optim.lr = 1e-3;
@@ -324,6 +356,7 @@ fn bad_input_is_refused_in_one_line() {
                 view: PolicyView::with_mode(ViewMode::Crop),
                 encoder_px: 112,
                 rois: None,
+                flip: false,
             }),
         },
         textures: &textures,
@@ -395,4 +428,96 @@ fn bad_input_is_refused_in_one_line() {
     cfg.datasets[0].agentview = root.join("s");
     let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
     assert!(err.contains("not a policy cache"), "{err}");
+}
+
+#[test]
+fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
+    let fx = fixture();
+    let root = &fx.root;
+    let ds = Dataset::open(root.join("d.hdf5")).unwrap();
+    let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    for (camera, out) in [
+        ("agentview", "whole_flip"),
+        ("robot0_eye_in_hand", "eye_flip"),
+    ] {
+        build_flipped(
+            &ds,
+            &net,
+            camera,
+            ViewMode::Whole,
+            None,
+            &root.join(out),
+            true,
+        );
+    }
+    let mirror_cfg = |prob: f32| {
+        let mut cfg = config(root, "whole", false, "m", 10);
+        cfg.model.actions = seeker_model::proprio::ActionKind::Absolute;
+        cfg.mirror.enable = true;
+        cfg.mirror.prob = prob;
+        cfg.datasets[0].agentview_mirror = Some(root.join("whole_flip"));
+        cfg.datasets[0].eye_in_hand_mirror = Some(root.join("eye_flip"));
+        cfg
+    };
+    let device = seeker_model::device::inference();
+    let plain = PolicySet::load(&mirror_cfg(0.0), None).unwrap();
+    let mirrored = PolicySet::load(&mirror_cfg(1.0), None).unwrap();
+    assert_eq!((plain.action_dim, plain.state_dim), (10, 9));
+    // The normalisers cover both: y spans ±0.02·(T − 1), symmetric about 0.
+    let y = &plain.normalizers.get("obs/robot0_eef_pos").unwrap();
+    assert!(
+        (y.min[1] + y.max[1]).abs() < 1e-6 && y.max[1] > 0.2,
+        "{y:?}"
+    );
+    let a = plain.batch(0, 8, 0.0, true, &device).unwrap();
+    let b = mirrored.batch(0, 8, 0.0, true, &device).unwrap();
+    let v = |t: burn::prelude::Tensor<3>| t.into_data().to_vec::<f32>().unwrap();
+    let (sa, sb) = (v(a.obs.state), v(b.obs.state));
+    for (fa, fb) in sa.chunks(9).zip(sb.chunks(9)) {
+        // x and z kept, y reflected; the fingers unchanged.
+        assert!((fa[0] - fb[0]).abs() < 1e-5 && (fa[2] - fb[2]).abs() < 1e-5);
+        assert!((fa[1] + fb[1]).abs() < 1e-5, "{fa:?} {fb:?}");
+        assert_eq!(fa[7..], fb[7..]);
+    }
+    let (aa, ab) = (v(a.actions), v(b.actions));
+    for (fa, fb) in aa.chunks(10).zip(ab.chunks(10)) {
+        assert!((fa[1] + fb[1]).abs() < 1e-5 && (fa[0] - fb[0]).abs() < 1e-5);
+        assert_eq!(fa[9], fb[9], "the gripper command is unchanged");
+        // The 6-D rotation is the reflected one: R' = diag(1, −1, 1) R diag(−1, 1, 1).
+        let signs = [-1.0, 1.0, 1.0, 1.0, -1.0, -1.0];
+        for i in 0..6 {
+            assert!(
+                (fa[3 + i] * signs[i] - fb[3 + i]).abs() < 1e-5,
+                "{fa:?} {fb:?}"
+            );
+        }
+    }
+    let (ta, tb) = (
+        a.obs.agentview.into_data().to_vec::<f32>().unwrap(),
+        b.obs.agentview.into_data().to_vec::<f32>().unwrap(),
+    );
+    assert!(
+        ta.iter().zip(&tb).any(|(x, y)| (x - y).abs() > 1e-3),
+        "the flipped tokens differ"
+    );
+    // Refusals: no mirrored caches, a flipped cache as the plain one, deltas, and a camera
+    // the mirror does not fit.
+    let mut cfg = mirror_cfg(0.5);
+    cfg.datasets[0].eye_in_hand_mirror = None;
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(
+        err.contains("eye_in_hand_mirror") && err.contains("--flip"),
+        "{err}"
+    );
+    let mut cfg = mirror_cfg(0.5);
+    cfg.datasets[0].agentview = root.join("whole_flip");
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(err.contains("mirrored (--flip) cache"), "{err}");
+    let mut cfg = mirror_cfg(0.5);
+    cfg.model.actions = seeker_model::proprio::ActionKind::Delta;
+    assert!(cfg.validate().unwrap_err().contains("absolute"));
+    let mut cfg = mirror_cfg(0.5);
+    cfg.mirror.frame_pos = [0.0, 0.3, 1.0];
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(err.contains("does not fit camera agentview"), "{err}");
 }

@@ -12,7 +12,8 @@
 //!   it (world-frame position, axis-angle orientation) and the gripper command: what
 //!   Diffusion Policy's converter recovers by replaying states, recorded directly;
 //! - `obs/<cam>_image` uint8 `[T,H,W,3]` (upright), `obs/<cam>_depth` uint16 mm `[T,H,W,1]`;
-//! - `obs/robot0_eef_pos`, `obs/robot0_eef_quat` (xyzw), `obs/robot0_gripper_qpos`;
+//! - `obs/robot0_eef_pos`, `obs/robot0_eef_quat` (xyzw), `obs/robot0_gripper_qpos`,
+//!   `obs/robot0_joint_pos`, `obs/robot0_joint_vel` (rad, rad/s);
 //! - `obs/<object>_pos`, `obs/<object>_quat` for every task object;
 //! - `obs/<cam>_intrinsics [T,9]`, `obs/<cam>_world_from_camera [T,16]` (row-major);
 //! - `obs/<cam>_bbox_<object> [T,4]` float32 pixel box (x_min, y_min, x_max, y_max, clipped
@@ -524,8 +525,132 @@ fn write_robot(d: &mut DemoWriter<'_>, episode: &Episode, frames: &[Observation]
         &[t, first.gripper_qpos.len()],
         &per_frame(t, |i| frames[i].gripper_qpos.clone()),
     )?;
+    write_joints(d, frames)
+}
+
+/// `obs/robot0_joint_pos` and `obs/robot0_joint_vel` `[T, dof]` (what PerAct's keyframe rule
+/// reads), when the server reported them for every frame.
+fn write_joints(d: &mut DemoWriter<'_>, frames: &[Observation]) -> Result<()> {
+    let t = frames.len();
+    for (key, get) in [
+        (
+            JOINT_POS,
+            (|o: &Observation| &o.joint_pos) as fn(&Observation) -> &Vec<f64>,
+        ),
+        (JOINT_VEL, |o: &Observation| &o.joint_vel),
+    ] {
+        let dof = frames.first().map_or(0, |f| get(f).len());
+        if dof > 0 && frames.iter().all(|f| get(f).len() == dof) {
+            d.write(key, &[t, dof], &per_frame(t, |i| get(&frames[i]).clone()))?;
+        }
+    }
     Ok(())
 }
+
+/// What [`annotate_joints`] did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AnnotateReport {
+    pub dataset: String,
+    pub demos: usize,
+    pub frames: usize,
+    pub seconds: f64,
+}
+
+/// Adds `obs/robot0_joint_pos` and `obs/robot0_joint_vel` to a dataset collected before they
+/// were recorded: every stored state is set in the simulator (no rendering) and the arm's
+/// joints are read back, exactly as collection reads them. The dataset is rewritten
+/// atomically; keys already there are an error unless `overwrite`.
+pub fn annotate_joints(
+    path: &Path,
+    server: &ServerConfig,
+    progress: &dyn Progress,
+    overwrite: bool,
+) -> Result<AnnotateReport> {
+    use seeker_data::{KeyTarget, KeyWriter};
+    let start = Instant::now();
+    let ds = Dataset::open(path)?;
+    let task = ds
+        .env_args()
+        .and_then(|a| a.pointer("/seeker/task"))
+        .and_then(|v| v.as_str())
+        .or(ds.env_name())
+        .ok_or_else(|| {
+            SimError::Invalid(format!(
+                "{}: data.attrs[env_args] names no task (expected env_name or seeker.task)",
+                path.display()
+            ))
+        })
+        .and_then(Task::parse)?;
+    if !overwrite && !ds.demos().is_empty() && ds.array(0, JOINT_VEL).is_ok() {
+        return Err(SimError::Invalid(format!(
+            "{}: data/{}/{JOINT_VEL} already exists (pass --overwrite to replace it)",
+            path.display(),
+            ds.demos()[0].name
+        )));
+    }
+    let mut client = SimClient::spawn(server)?;
+    client.make(
+        task.name(),
+        None,
+        &["agentview".to_string()],
+        84,
+        false,
+        false,
+    )?;
+    let mut joints = Vec::with_capacity(ds.demos().len());
+    let mut frames = 0;
+    for (i, d) in ds.demos().iter().enumerate() {
+        let states = ds.array(i, "states")?;
+        let shape = states.shape().to_vec();
+        let values: Vec<f64> = states.read_rows(0, states.len())?;
+        let width = shape.get(1).copied().unwrap_or(0);
+        if shape.len() != 2 || shape[0] != d.len || width == 0 {
+            return Err(SimError::Invalid(format!(
+                "{}: data/{}/states: expected [{}, state], found {shape:?}",
+                path.display(),
+                d.name,
+                d.len
+            )));
+        }
+        let mut pos = Vec::new();
+        let mut vel = Vec::new();
+        let mut dof = 0;
+        for state in values.chunks_exact(width) {
+            seeker_data::atomic::check_interrupt()?;
+            let obs = client.set_state(state, false)?;
+            if obs.joint_vel.is_empty() || obs.joint_pos.len() != obs.joint_vel.len() {
+                return Err(SimError::Protocol(
+                    "the sim server reports no joint positions and velocities (sim/server.py predates them)".into(),
+                ));
+            }
+            dof = obs.joint_vel.len();
+            pos.extend_from_slice(&obs.joint_pos);
+            vel.extend_from_slice(&obs.joint_vel);
+        }
+        frames += d.len;
+        joints.push((dof, pos, vel));
+        progress.demo_done(i + 1, i + 1);
+    }
+    client.close();
+    let mut w = KeyWriter::new(&ds, KeyTarget::InPlace, overwrite, WriteOptions::default())?;
+    for (i, (dof, pos, vel)) in joints.iter().enumerate() {
+        let t = ds.demos()[i].len;
+        w.write(i, JOINT_POS, &[t, *dof], pos)?;
+        w.write(i, JOINT_VEL, &[t, *dof], vel)?;
+    }
+    drop(ds);
+    w.commit()?;
+    Ok(AnnotateReport {
+        dataset: path.display().to_string(),
+        demos: joints.len(),
+        frames,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The arm's joint positions and velocities.
+pub const JOINT_POS: &str = "obs/robot0_joint_pos";
+pub const JOINT_VEL: &str = "obs/robot0_joint_vel";
 
 /// `obs/<object>_pos` and `obs/<object>_quat` (NaN where a frame lacks the object).
 fn write_object_poses(
@@ -842,6 +967,8 @@ mod tests {
             eef_pos: [0.0, 0.0, 0.5 - 0.1 * i as f64],
             eef_quat: [0.0, 0.0, 0.0, 1.0],
             gripper_qpos: vec![0.04, -0.04],
+            joint_pos: vec![0.1 * i as f64; 7],
+            joint_vel: vec![-0.5 * i as f64; 7],
             state: vec![i as f64; 5],
             success: i == 2,
             objects,
@@ -886,6 +1013,8 @@ mod tests {
         assert_eq!(f("rewards"), [0.0, 0.0, 1.0]);
         assert_eq!(f("dones"), [0.0, 0.0, 1.0]);
         assert_eq!(f("obs/robot0_eef_pos")[6..9], [0.0, 0.0, 0.3]);
+        assert_eq!(f(JOINT_POS)[7..14], [0.1f32; 7]);
+        assert_eq!(f(JOINT_VEL)[14..21], [-1.0f32; 7]);
         assert_eq!(
             f("obs/cubeA_pos")[3..6],
             [-0.1, 0.0, 0.0].map(|x: f64| x as f32)

@@ -111,6 +111,12 @@ pub struct Observation {
     pub eef_pos: [f64; 3],
     pub eef_quat: [f64; 4],
     pub gripper_qpos: Vec<f64>,
+    /// The arm's joint positions (rad) and velocities (rad/s); empty from a server that
+    /// predates them.
+    #[serde(default)]
+    pub joint_pos: Vec<f64>,
+    #[serde(default)]
+    pub joint_vel: Vec<f64>,
     /// The flattened MuJoCo state (time, qpos, qvel).
     pub state: Vec<f64>,
     pub success: bool,

@@ -31,6 +31,8 @@ fn observation(step: usize) -> Observation {
         eef_pos: [0.0, 0.0, 1.0],
         eef_quat: [1.0, 0.0, 0.0, 0.0],
         gripper_qpos: vec![0.02, -0.02],
+        joint_pos: Vec::new(),
+        joint_vel: Vec::new(),
         state: vec![step as f64; 4],
         success: step >= 3,
         objects,

@@ -46,6 +46,22 @@ fn check_task(task: Task, episodes: usize, depth: bool, dir: &std::path::Path) {
             "a rendered picture, not a flat one"
         );
 
+        // The arm's joints, and PerAct's keyframes from them: the grasp is one.
+        let vel = ds.array(demo, "obs/robot0_joint_vel").unwrap();
+        assert_eq!(vel.shape(), &[t, 7]);
+        assert_eq!(
+            ds.array(demo, "obs/robot0_joint_pos").unwrap().shape(),
+            &[t, 7]
+        );
+        let keys = seeker_data::keyframe_rule::demo_keyframes(
+            &ds,
+            demo,
+            &seeker_data::keyframe_rule::KeyframeRule::default(),
+        )
+        .unwrap();
+        assert!(keys.iter().any(|k| k.reasons.gripper), "{keys:?}");
+        assert!(keys.last().is_some_and(|k| k.t == t - 1), "{keys:?}");
+
         // Stages start at reach and change as the expert goes.
         let stage = rows(&ds, demo, "obs/stage");
         assert_eq!(stage[0], Stage::Reach as i64 as f32);
@@ -118,6 +134,26 @@ fn collects_lift_and_stack_with_ground_truth() {
     let dir = tempfile::tempdir().unwrap();
     check_task(Task::Lift, 2, false, dir.path());
     check_task(Task::Stack, 1, true, dir.path());
+    // Replaying the stored states gives the joints collection recorded.
+    let path = dir.path().join("Lift.hdf5");
+    let before = rows(&Dataset::open(&path).unwrap(), 1, "obs/robot0_joint_vel");
+    let err = seeker_sim::collect::annotate_joints(&path, &server(), &(), false)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("already exists") && err.contains("--overwrite"),
+        "{err}"
+    );
+    let report = seeker_sim::collect::annotate_joints(&path, &server(), &(), true).unwrap();
+    assert_eq!(report.demos, 2);
+    let after = rows(&Dataset::open(&path).unwrap(), 1, "obs/robot0_joint_vel");
+    assert_eq!(before.len(), after.len());
+    let worst = before
+        .iter()
+        .zip(&after)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "{worst}");
 }
 
 #[test]

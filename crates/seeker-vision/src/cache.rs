@@ -70,6 +70,9 @@ pub struct PolicySpec {
     /// The ROI file whose boxes the views use, as `<path> (<provenance>)`; none for a
     /// whole view without box FiLM.
     pub rois: Option<String>,
+    /// MirrorAug's mirrored cache: every frame is flipped left–right before its views are cut.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub flip: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -663,6 +666,10 @@ impl DemoJob<'_> {
                 3,
                 pixels[(t - t0) * per..(t - t0 + 1) * per].to_vec(),
             )?;
+            let frame = match &cfg.augment.policy {
+                Some(p) if p.flip => seeker_data::image::flip_horizontal(&frame),
+                _ => frame,
+            };
             let views = match &cfg.augment.policy {
                 Some(policy) => {
                     let roi = cfg

@@ -63,6 +63,23 @@ pub fn crop<T: Copy>(
     })
 }
 
+/// The image mirrored left–right (MirrorAug's flip: column `x` becomes `width − 1 − x`).
+pub fn flip_horizontal<T: Copy>(img: &Image<T>) -> Image<T> {
+    let (w, c) = (img.width(), img.channels());
+    let mut data = Vec::with_capacity(img.data().len());
+    for row in img.data().chunks_exact((w * c).max(1)) {
+        for x in (0..w).rev() {
+            data.extend_from_slice(&row[x * c..(x + 1) * c]);
+        }
+    }
+    Image {
+        height: img.height(),
+        width: w,
+        channels: c,
+        data,
+    }
+}
+
 /// Origin of the centered `height x width` crop of an `img_height x img_width` image, as
 /// torchvision computes it: `top = int(round((img_height - height) / 2.0))` with Python's
 /// round-half-to-even, and the same for `left`. An even margin splits exactly
@@ -465,6 +482,14 @@ mod tests {
                 "value {i}: {a} != {e}\nactual {actual:?}"
             );
         }
+    }
+
+    #[test]
+    fn a_flip_mirrors_columns_and_twice_is_the_identity() {
+        let img = Image::new(2, 3, 2, (0u8..12).collect()).unwrap();
+        let f = flip_horizontal(&img);
+        assert_eq!(f.data(), &[4, 5, 2, 3, 0, 1, 10, 11, 8, 9, 6, 7]);
+        assert_eq!(flip_horizontal(&f), img);
     }
 
     #[test]
