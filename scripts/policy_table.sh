@@ -6,6 +6,8 @@
 #
 #   scripts/policy_table.sh                     every row, the README's sizes
 #   ROWS="diffpo seeker" EPISODES=10 scripts/policy_table.sh
+#   ROWS="diffpo mirroraug" scripts/policy_table.sh   # MirrorAug: flipped caches, absolute actions
+#   RVT2=runs/rvt2 ROWS="rvt2_crop" scripts/policy_table.sh   # RVT2-Crop: boxes of `seeker rvt2`
 #   SEEKER=runs/full SOURCE=data/full/Stack_train.hdf5 scripts/policy_table.sh
 #
 # Every step resumes: collection adds missing demos, caches extend, training continues from
@@ -18,6 +20,7 @@ EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-1}
 VIEWS=${VIEWS:-2}               # training draws per frame in the policy caches
 SEEKER=${SEEKER:-runs/demo}     # the frozen Seeker whose boxes the Seeker rows use
+RVT2=${RVT2:-runs/rvt2}         # the RVT2 run whose boxes the RVT2-Crop row uses
 ROWS=${ROWS:-"diffpo seeker oracle film_only lowres_crop"}
 WORKERS=${WORKERS:-2}
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
@@ -39,10 +42,17 @@ $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$W
   --out "$P.seeker.rois.hdf5"
 [ -f "$P.oracle.rois.hdf5" ] || $S roi oracle --dataset "$P.hdf5" --out "$P.oracle.rois.hdf5"
 $S roi stages --dataset "$P.hdf5"
+case " $ROWS " in *" rvt2_crop "*)
+  # RVT2 reads a Seeker cache (the centre view is enough) and the joint velocities.
+  $S inspect "$P.hdf5" | grep -q robot0_joint_vel || $S sim annotate --dataset "$P.hdf5"
+  $S features --dataset "$P.hdf5" --augment 0 --weights $W --out "$P.features"
+  [ -f "$P.rvt2.rois.hdf5" ] || $S rvt2 extract --run "$RVT2" --dataset "$P.hdf5" \
+    --features "$P.features" --out "$P.rvt2.rois.hdf5" ;;
+esac
 
-cache() { # out camera view [rois]
-  local rois=(); [ -n "${4:-}" ] && rois=(--rois "$4")
-  $S features --dataset "$P.hdf5" --camera "$2" --view "$3" "${rois[@]}" --augment "$VIEWS" \
+cache() { # out camera view [rois | --flip]
+  local extra=(); case "${4:-}" in "") ;; --flip) extra=(--flip) ;; *) extra=(--rois "$4") ;; esac
+  $S features --dataset "$P.hdf5" --camera "$2" --view "$3" "${extra[@]}" --augment "$VIEWS" \
     --weights $W --out "$1"
 }
 cache "$P.eye_in_hand" robot0_eye_in_hand whole
@@ -52,6 +62,10 @@ for row in $ROWS; do
     seeker) cache "$P.agentview_seeker" agentview crop "$P.seeker.rois.hdf5" ;;
     lowres_crop) cache "$P.agentview_lowres" agentview low-res-crop "$P.seeker.rois.hdf5" ;;
     oracle) cache "$P.agentview_oracle" agentview crop "$P.oracle.rois.hdf5" ;;
+    rvt2_crop) cache "$P.agentview_rvt2" agentview crop "$P.rvt2.rois.hdf5" ;;
+    mirroraug) cache "$P.agentview_whole" agentview whole
+      cache "$P.agentview_whole_flip" agentview whole --flip
+      cache "$P.eye_in_hand_flip" robot0_eye_in_hand whole --flip ;;
     *) echo "unknown row $row" >&2; exit 2 ;;
   esac
 done
@@ -61,7 +75,8 @@ for row in $ROWS; do
   RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
   $S policy train --config configs/policy/$row.toml $RESUME --quiet
   OUT="$RUN/eval_${TASK}.json"
-  SEEKER_ARG=(); case $row in seeker|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;; esac
+  SEEKER_ARG=(); case $row in seeker|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;;
+    rvt2_crop) SEEKER_ARG=(--rvt2 "$RVT2") ;; esac
   [ -f "$OUT" ] || $S policy eval --run "$RUN" --task $TASK --episodes "$EPISODES" --seeds "$SEEDS" \
     --workers "$WORKERS" "${SEEKER_ARG[@]}" --out "$OUT"
 done

@@ -263,6 +263,17 @@ struct KeyframeReport {
     top_k_vs_stages: Match,
     /// The heuristic itself against the stage changes.
     heuristic_vs_stages: Match,
+    /// The precision a frame drawn at random would have: the share of frames within the
+    /// tolerance of a heuristic keyframe, and of a stage change.
+    chance_heuristic: f64,
+    chance_stages: f64,
+}
+
+/// Frames of `0..len` within `tolerance` of some frame of `refs`.
+fn covered(refs: &[usize], len: usize, tolerance: usize) -> usize {
+    (0..len)
+        .filter(|&t| refs.iter().any(|&r| r.abs_diff(t) <= tolerance))
+        .count()
 }
 
 fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
@@ -271,6 +282,7 @@ fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
     let rule = KeyframeRule::default();
     let (mut heur_n, mut stage_n, mut peak_n, mut frames) = (0usize, 0usize, 0usize, 0usize);
     let mut m = [Match::default(); 5];
+    let (mut cover_h, mut cover_s) = (0usize, 0usize);
     for (i, d) in ds.demos().iter().enumerate() {
         let heur: Vec<usize> = demo_keyframes(&ds, i, &rule)?.iter().map(|k| k.t).collect();
         let stages = DemoStages::read(&ds, i)?.stages;
@@ -294,6 +306,8 @@ fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
         m[2].add(match_within(&top, &heur, a.tolerance));
         m[3].add(match_within(&top, &changes, a.tolerance));
         m[4].add(match_within(&heur, &changes, a.tolerance));
+        cover_h += covered(&heur, d.len, a.tolerance);
+        cover_s += covered(&changes, d.len, a.tolerance);
         heur_n += heur.len();
         stage_n += changes.len();
         peak_n += found.len();
@@ -314,6 +328,8 @@ fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
         top_k_vs_heuristic: m[2],
         top_k_vs_stages: m[3],
         heuristic_vs_stages: m[4],
+        chance_heuristic: cover_h as f64 / frames.max(1) as f64,
+        chance_stages: cover_s as f64 / frames.max(1) as f64,
     };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -322,6 +338,12 @@ fn keyframes(a: &KeyframesArgs) -> Result<ExitCode> {
     println!(
         "{}: {} demos, {} frames; per demo {:.1} heuristic keyframes, {:.1} stage changes, {:.1} context peaks (within ±{} frames)",
         r.dataset, r.demos, r.frames, r.heuristic_per_demo, r.stage_changes_per_demo, r.peaks_per_demo, r.tolerance
+    );
+    println!(
+        "a frame at random is within ±{} of a heuristic keyframe {:.0} % of the time, of a stage change {:.0} %",
+        r.tolerance,
+        100.0 * r.chance_heuristic,
+        100.0 * r.chance_stages
     );
     println!("| found | against | precision | recall |");
     println!("| --- | --- | ---: | ---: |");

@@ -27,7 +27,7 @@ pub enum Rvt2Command {
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// The experiment (TOML), e.g. `configs/rvt2.toml`.
+    /// The experiment (TOML), e.g. `configs/rvt2/rvt2.toml`.
     #[arg(long)]
     pub config: PathBuf,
     /// Continue the run in the config's run_dir from its latest checkpoint.

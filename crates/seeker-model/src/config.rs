@@ -318,6 +318,9 @@ impl Default for TrainConfig {
     }
 }
 
+/// More refinement rounds than this is a mistake (each one is a full cross-attention pass).
+pub const MAX_READOUT_STEPS: usize = 16;
+
 impl TrainConfig {
     /// The authors' Seeker (github zheyu-zhuang/seeker: `seeker_default_params.yaml`,
     /// `train_visual_focus_seeker.yaml`, `seeker_model.py`, `seeker_training_encoder.py`,
@@ -413,6 +416,12 @@ impl TrainConfig {
         }
         if m.n_obs == 0 || m.horizon < m.n_obs || m.down_dims.is_empty() {
             return Err("model: need n_obs >= 1, horizon >= n_obs and down_dims non-empty".into());
+        }
+        if m.steps == 0 || m.steps > MAX_READOUT_STEPS {
+            return Err(format!(
+                "model.steps {} is the readout's refinement rounds (the paper 2, the authors 3; 1 to {MAX_READOUT_STEPS}); the training length is schedule.steps",
+                m.steps
+            ));
         }
         // The U-Net halves the horizon at every level but the last.
         let halvings = m.down_dims.len() - 1;
@@ -556,6 +565,13 @@ mod tests {
         let flow: TrainConfig =
             toml::from_str(&format!("{text}[model]\nobjective = \"flow_matching\"\n")).unwrap();
         assert_eq!(flow.model.objective, Objective::FlowMatching);
+        // A training length put under [model] is refused, naming both keys.
+        let long: TrainConfig = toml::from_str(&format!("{text}[model]\nsteps = 2000\n")).unwrap();
+        let e = long.validate().unwrap_err();
+        assert!(
+            e.contains("model.steps 2000") && e.contains("schedule.steps"),
+            "{e}"
+        );
     }
 
     #[test]

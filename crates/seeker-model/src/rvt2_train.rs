@@ -140,15 +140,41 @@ impl Default for Rvt2Schedule {
 }
 
 /// The authors' optimiser: AdamW (PyTorch's betas), lr 1e-4 held constant, weight decay
-/// 1e-4, batch 128, no EMA.
-fn rvt2_optim() -> OptimConfig {
-    OptimConfig {
-        lr: 1e-4,
-        betas: [0.9, 0.999],
-        weight_decay: 1e-4,
-        warmup_steps: 0,
-        batch_size: 128,
-        ..OptimConfig::default()
+/// 1e-4, batch 128, no EMA. A key left out keeps the authors' value.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Rvt2Optim {
+    pub lr: f64,
+    pub betas: [f64; 2],
+    pub weight_decay: f64,
+    /// Linear warm-up of the rate over this many steps (the authors: 0).
+    pub warmup_steps: usize,
+    pub batch_size: usize,
+}
+
+impl Default for Rvt2Optim {
+    fn default() -> Self {
+        Rvt2Optim {
+            lr: 1e-4,
+            betas: [0.9, 0.999],
+            weight_decay: 1e-4,
+            warmup_steps: 0,
+            batch_size: 128,
+        }
+    }
+}
+
+impl Rvt2Optim {
+    /// AdamW's settings in the form [`crate::optim`] builds it from.
+    pub fn adamw(&self) -> OptimConfig {
+        OptimConfig {
+            lr: self.lr,
+            betas: self.betas,
+            weight_decay: self.weight_decay,
+            warmup_steps: self.warmup_steps,
+            batch_size: self.batch_size,
+            ..OptimConfig::default()
+        }
     }
 }
 
@@ -164,9 +190,8 @@ pub struct Rvt2TrainConfig {
     pub model: Rvt2Model,
     #[serde(default)]
     pub keyframes: Rvt2Keyframes,
-    /// `warmup_steps` ramps the rate linearly (the authors: 0, constant); no cosine, no EMA.
-    #[serde(default = "rvt2_optim")]
-    pub optim: OptimConfig,
+    #[serde(default)]
+    pub optim: Rvt2Optim,
     #[serde(default)]
     pub schedule: Rvt2Schedule,
 }
@@ -464,9 +489,9 @@ impl Rvt2Trainer {
                     ));
                 }
                 c.folder.load_state("model", &mut model)?;
-                (c.folder.optimizer(&cfg.optim)?, c.meta.step)
+                (c.folder.optimizer(&cfg.optim.adamw())?, c.meta.step)
             }
-            None => (adamw(&cfg.optim), 0),
+            None => (adamw(&cfg.optim.adamw()), 0),
         };
         let geometry = geometry(&tokens.backbone, tokens.grid, tokens.stride_px);
         let meta = Rvt2Meta {
@@ -865,6 +890,16 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_config_spells_out_the_authors_values() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/rvt2/rvt2.toml");
+        let cfg = Rvt2TrainConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cfg.model, Rvt2Model::default());
+        assert_eq!(cfg.keyframes, Rvt2Keyframes::default());
+        assert_eq!(cfg.optim, Rvt2Optim::default());
+        assert_eq!(cfg.datasets.len(), 2);
+    }
+
+    #[test]
     fn defaults_are_the_authors_and_unknown_keys_are_refused() {
         let cfg: Rvt2TrainConfig = toml::from_str(
             r#"
@@ -889,6 +924,17 @@ mod tests {
         assert_eq!(cfg.lr_at(0), 1e-4);
         assert_eq!(cfg.lr_at(100_000), 1e-4);
         assert_eq!(cfg.keyframes.rule(), KeyframeRule::default());
+        // A partial [optim] keeps the authors' values for the keys it leaves out.
+        let partial: Rvt2TrainConfig = toml::from_str(
+            "run_dir = 'r'\ntext_encoder = 't'\n[[datasets]]\npath = 'a'\nfeatures = 'b'\ntask = 'c'\n[optim]\nbatch_size = 32\n",
+        )
+        .unwrap();
+        assert_eq!(partial.optim.batch_size, 32);
+        assert_eq!(
+            (partial.optim.warmup_steps, partial.optim.weight_decay),
+            (0, 1e-4)
+        );
+        assert_eq!(partial.optim.betas, [0.9, 0.999]);
         let bad = toml::from_str::<Rvt2TrainConfig>(
             "run_dir = 'r'\ntext_encoder = 't'\ndatasets = []\n[model]\nsigma = 1.0\n",
         );

@@ -108,11 +108,8 @@ fn build_cache(ds: &Dataset, out: &Path) {
 }
 
 fn config(root: &Path, run: &str, steps: usize) -> Rvt2TrainConfig {
-    let optim = seeker_model::optim::OptimConfig {
+    let optim = seeker_model::rvt2_train::Rvt2Optim {
         lr: 1e-3,
-        betas: [0.9, 0.999],
-        weight_decay: 1e-4,
-        warmup_steps: 0,
         batch_size: 8,
         ..Default::default()
     };
