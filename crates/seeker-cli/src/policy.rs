@@ -324,6 +324,39 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
     })
 }
 
+/// The backbone `backbone` names with `weights`, refused unless they are the weights the
+/// model at `model` saw (`sha256`).
+fn frozen_backbone(backbone: &str, weights: &Path, sha256: &str, model: &Path) -> Result<Backbone> {
+    let kind: BackboneKind = backbone.parse()?;
+    let b = Backbone::load(kind, weights)?;
+    if b.weights_sha256() != sha256 {
+        bail!(
+            "{}: its tokens came from weights {sha256}, {} is {}",
+            model.display(),
+            weights.display(),
+            b.weights_sha256()
+        );
+    }
+    Ok(b)
+}
+
+/// The tokens of a live frame's centre view (the feature cache's view 0: a 14/15 crop resized
+/// to 224) and that view.
+fn centre_tokens(backbone: &Backbone, frame: &Image<u8>) -> Result<(Vec<f32>, ViewCrop)> {
+    let side = crop_side(frame.height().min(frame.width()));
+    let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
+    let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
+    if side != 224 {
+        crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
+    }
+    let view = ViewCrop {
+        top: top as f32,
+        left: left as f32,
+        side: side as f32,
+    };
+    Ok((backbone.embed(&[crop])?.patches, view))
+}
+
 /// A frozen Seeker running on the live agentview.
 struct LiveSeeker {
     extractor: Extractor,
@@ -337,17 +370,8 @@ impl LiveSeeker {
     fn load(checkpoint: &Path, weights: &Path, task: Task) -> Result<Self> {
         let ckpt = Checkpoint::open(checkpoint)?;
         let entry = ckpt.task(Some(task.description()), Some(task.name()))?;
-        let kind: BackboneKind = ckpt.meta.tokens.backbone.parse()?;
-        let backbone = Backbone::load(kind, weights)?;
-        if backbone.weights_sha256() != ckpt.meta.tokens.weights_sha256 {
-            bail!(
-                "{}: its tokens came from weights {}, {} is {}",
-                checkpoint.display(),
-                ckpt.meta.tokens.weights_sha256,
-                weights.display(),
-                backbone.weights_sha256()
-            );
-        }
+        let t = &ckpt.meta.tokens;
+        let backbone = frozen_backbone(&t.backbone, weights, &t.weights_sha256, checkpoint)?;
         Ok(LiveSeeker {
             extractor: Extractor::new(&ckpt, entry.embedding.clone())?,
             backbone,
@@ -359,13 +383,7 @@ impl LiveSeeker {
 
     /// The Seeker box of a live frame, in its pixels: the readout on the centre crop's tokens.
     fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
-        let side = crop_side(frame.height().min(frame.width()));
-        let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
-        let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
-        if side != 224 {
-            crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
-        }
-        let tokens = self.backbone.embed(&[crop])?.patches;
+        let (tokens, view) = centre_tokens(&self.backbone, frame)?;
         let raw = RawProprio {
             eef_pos: raw_state(obs, EEF_POS)?,
             eef_quat: raw_state(obs, EEF_QUAT)?,
@@ -374,11 +392,6 @@ impl LiveSeeker {
             one_hot: [1.0, 0.0],
         };
         let (state, _) = raw.states(&self.normalizers, self.proprio, self.rotation)?;
-        let view = ViewCrop {
-            top: top as f32,
-            left: left as f32,
-            side: side as f32,
-        };
         let rois = self
             .extractor
             .demo(1, &mut |_| Ok(tokens.clone()), &state, &[view])?;
@@ -395,17 +408,8 @@ struct LiveRvt2 {
 impl LiveRvt2 {
     fn load(run: &Path, weights: &Path, task: Task) -> Result<Self> {
         let ckpt = Rvt2Checkpoint::open(run)?;
-        let kind: BackboneKind = ckpt.meta.tokens.backbone.parse()?;
-        let backbone = Backbone::load(kind, weights)?;
-        if backbone.weights_sha256() != ckpt.meta.tokens.weights_sha256 {
-            bail!(
-                "{}: its tokens came from weights {}, {} is {}",
-                run.display(),
-                ckpt.meta.tokens.weights_sha256,
-                weights.display(),
-                backbone.weights_sha256()
-            );
-        }
+        let t = &ckpt.meta.tokens;
+        let backbone = frozen_backbone(&t.backbone, weights, &t.weights_sha256, run)?;
         Ok(LiveRvt2 {
             extractor: Rvt2Extractor::new(&ckpt, Some(task.description()), Some(task.name()))?,
             backbone,
@@ -414,23 +418,12 @@ impl LiveRvt2 {
 
     /// The RVT2 box of a live frame, in its pixels: the predictor on the centre crop's tokens.
     fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
-        let side = crop_side(frame.height().min(frame.width()));
-        let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
-        let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
-        if side != 224 {
-            crop = seeker_data::image::resize_bilinear_u8(&crop, 224, 224)?;
-        }
-        let tokens = self.backbone.embed(&[crop])?.patches;
+        let (tokens, view) = centre_tokens(&self.backbone, frame)?;
         let g = raw_state(obs, GRIPPER)?;
         if g.len() != 2 {
             bail!("gripper_qpos has {} values, expected 2", g.len());
         }
         let map = self.extractor.heatmaps(&tokens, &[(g[0] - g[1]).abs()])?;
-        let view = ViewCrop {
-            top: top as f32,
-            left: left as f32,
-            side: side as f32,
-        };
         Ok(self
             .extractor
             .box_of(&map, &view, [frame.height(), frame.width()]))
@@ -494,17 +487,9 @@ impl LivePolicy {
             let spec = &self.spec;
             let ckpt = PolicyCheckpoint::open(&spec.checkpoint)?;
             let device = seeker_model::device::inference();
-            let kind: BackboneKind = ckpt.meta.agentview.backbone.parse()?;
-            let backbone = Backbone::load(kind, &spec.weights)?;
-            if backbone.weights_sha256() != ckpt.meta.agentview.weights_sha256 {
-                bail!(
-                    "{}: its tokens came from weights {}, {} is {}",
-                    ckpt.dir.display(),
-                    ckpt.meta.agentview.weights_sha256,
-                    spec.weights.display(),
-                    backbone.weights_sha256()
-                );
-            }
+            let a = &ckpt.meta.agentview;
+            let backbone =
+                frozen_backbone(&a.backbone, &spec.weights, &a.weights_sha256, &ckpt.dir)?;
             let seeker = match &spec.boxes {
                 BoxSource::Seeker {
                     checkpoint,
@@ -1365,6 +1350,19 @@ mod tests {
         );
         let e = refusal(&args(&fixed, "Stack", None));
         assert!(e.contains("cannot be made online"), "{e}");
+        // RVT2-Crop boxes need --rvt2, and --rvt2 is refused for another source.
+        let rvt2 = checkpoint(
+            &dir.path().join("r"),
+            "agentview",
+            ViewMode::Crop,
+            Some("heatmap"),
+        );
+        let e = refusal(&args(&rvt2, "Stack", None));
+        assert!(e.contains("pass --rvt2"), "{e}");
+        let mut a = args(&oracle, "Stack", None);
+        a.rvt2 = Some("runs/r".into());
+        let e = refusal(&a);
+        assert!(e.contains("--rvt2") && e.contains("oracle boxes"), "{e}");
         let front = checkpoint(&dir.path().join("c"), "frontview", ViewMode::Whole, None);
         let e = refusal(&args(&front, "Stack", None));
         assert!(e.contains("camera frontview"), "{e}");

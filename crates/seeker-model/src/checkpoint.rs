@@ -92,6 +92,39 @@ pub struct TaskEntry {
     pub embedding: Vec<f32>,
 }
 
+/// The entry of `tasks` for a dataset: by task string when given, else by `env_name`, else
+/// the only one; `dir` (the checkpoint) names the refusal.
+pub fn select_task<'a>(
+    tasks: &'a [TaskEntry],
+    task: Option<&str>,
+    env_name: Option<&str>,
+    dir: &Path,
+) -> Result<&'a TaskEntry> {
+    let found = match (task, env_name) {
+        (Some(t), _) => tasks.iter().find(|e| e.task == t),
+        (None, Some(env)) => tasks.iter().find(|e| e.env_name.as_deref() == Some(env)),
+        (None, None) => None,
+    };
+    found
+        .or((tasks.len() == 1).then(|| &tasks[0]))
+        .ok_or_else(|| {
+            SeekerError::file(
+                dir,
+                format!(
+                    "trained on {}; none matches {} (pass --task with one of them)",
+                    tasks
+                        .iter()
+                        .map(|e| format!("`{}`", e.task))
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                    task.map(|t| format!("task `{t}`"))
+                        .or(env_name.map(|e| format!("env `{e}`")))
+                        .unwrap_or_else(|| "an unnamed dataset".into())
+                ),
+            )
+        })
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointMeta {
     pub format: u32,
@@ -257,30 +290,7 @@ impl Checkpoint {
     /// The task embedding for a dataset: by task string when given, else by `env_name`,
     /// else the only task.
     pub fn task(&self, task: Option<&str>, env_name: Option<&str>) -> Result<&TaskEntry> {
-        let tasks = &self.meta.tasks;
-        let found = match (task, env_name) {
-            (Some(t), _) => tasks.iter().find(|e| e.task == t),
-            (None, Some(env)) => tasks.iter().find(|e| e.env_name.as_deref() == Some(env)),
-            (None, None) => None,
-        };
-        found
-            .or((tasks.len() == 1).then(|| &tasks[0]))
-            .ok_or_else(|| {
-                SeekerError::file(
-                    &self.dir,
-                    format!(
-                        "trained on {}; none matches {} (pass --task with one of them)",
-                        tasks
-                            .iter()
-                            .map(|e| format!("`{}`", e.task))
-                            .collect::<Vec<_>>()
-                            .join(", "),
-                        task.map(|t| format!("task `{t}`"))
-                            .or(env_name.map(|e| format!("env `{e}`")))
-                            .unwrap_or_else(|| "an unnamed dataset".into())
-                    ),
-                )
-            })
+        select_task(&self.meta.tasks, task, env_name, &self.dir)
     }
 
     /// Loads the training state into freshly initialised models (same ParamIds as saved,

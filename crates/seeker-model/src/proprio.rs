@@ -163,6 +163,22 @@ fn quat_rows_6d(q: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// Absolute goals as a head learns them: `raw [T, 7]` (position, axis-angle, gripper) and the
+/// same rows min–max normalised → `[T, 10]`: the normalised position, the 6-D rotation of the
+/// axis-angle, the normalised gripper.
+pub fn absolute_rows(raw: &[f32], scaled: &[f32]) -> Vec<f32> {
+    raw.chunks_exact(7)
+        .zip(scaled.chunks_exact(7))
+        .flat_map(|(r, n)| {
+            let m = axis_angle_to_matrix([r[3], r[4], r[5]].map(f64::from));
+            let mut out = n[..3].to_vec();
+            out.extend(matrix_to_rotation_6d(&m).map(|v| v as f32));
+            out.push(n[6]);
+            out
+        })
+        .collect()
+}
+
 /// The actions of one demo the head learns, normalised: `[T, 7]` deltas, or `[T, 10]`
 /// absolute (position and gripper min–max normalised, the 6-D rotation as it is).
 pub fn actions(
@@ -187,17 +203,7 @@ pub fn actions(
             }
             let mut scaled = raw.clone();
             norm.normalize(&mut scaled);
-            Ok(raw
-                .chunks_exact(7)
-                .zip(scaled.chunks_exact(7))
-                .flat_map(|(r, n)| {
-                    let m = axis_angle_to_matrix([r[3], r[4], r[5]].map(f64::from));
-                    let mut out = n[..3].to_vec();
-                    out.extend(matrix_to_rotation_6d(&m).map(|v| v as f32));
-                    out.push(n[6]);
-                    out
-                })
-                .collect())
+            Ok(absolute_rows(&raw, &scaled))
         }
     }
 }

@@ -38,7 +38,7 @@ use seeker_data::{Dataset, Provenance, RoiDemo};
 use seeker_vision::cache::{DemoTokens, FeatureCache};
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{TaskEntry, TokenInfo};
+use crate::checkpoint::{select_task, TaskEntry, TokenInfo};
 use crate::error::{tensor_vec, ConfigError, Result, SeekerError};
 use crate::extract::geometry;
 use crate::optim::{adamw, apply, OptimConfig};
@@ -674,27 +674,7 @@ impl Rvt2Checkpoint {
 
     /// The task entry for a dataset: by task string, else by `env_name`, else the only one.
     pub fn task(&self, task: Option<&str>, env_name: Option<&str>) -> Result<&TaskEntry> {
-        let tasks = &self.meta.tasks;
-        let found = match (task, env_name) {
-            (Some(t), _) => tasks.iter().find(|e| e.task == t),
-            (None, Some(env)) => tasks.iter().find(|e| e.env_name.as_deref() == Some(env)),
-            (None, None) => None,
-        };
-        found
-            .or((tasks.len() == 1).then(|| &tasks[0]))
-            .ok_or_else(|| {
-                SeekerError::file(
-                    &self.dir,
-                    format!(
-                        "trained on {}; none matches this dataset (pass --task with one of them)",
-                        tasks
-                            .iter()
-                            .map(|e| format!("`{}`", e.task))
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
-                )
-            })
+        select_task(&self.meta.tasks, task, env_name, &self.dir)
     }
 }
 

@@ -10,10 +10,10 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::image::PolicyView;
 use seeker_data::mirror::MirrorFrame;
-use seeker_data::rotation::{axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rotation_6d};
+use seeker_data::rotation::{axis_angle_to_matrix, matrix_to_axis_angle};
 use seeker_data::{Dataset, Normalizers, RoiFile, WindowConfig, WindowSampler};
 use seeker_model::error::{Result, SeekerError};
-use seeker_model::proprio::{ActionKind, EEF_POS, EEF_QUAT, GRIPPER};
+use seeker_model::proprio::{absolute_rows, ActionKind, EEF_POS, EEF_QUAT, GRIPPER};
 use seeker_vision::cache::{DemoTokens, FeatureCache, PolicySpec};
 use serde::{Deserialize, Serialize};
 
@@ -201,18 +201,7 @@ impl RawDemo {
         normalizers.get(kind.key())?.normalize(&mut scaled);
         let actions = match kind {
             ActionKind::Delta => scaled,
-            ActionKind::Absolute => self
-                .actions
-                .chunks_exact(7)
-                .zip(scaled.chunks_exact(7))
-                .flat_map(|(r, n)| {
-                    let m = axis_angle_to_matrix([r[3], r[4], r[5]].map(f64::from));
-                    let mut out = n[..3].to_vec();
-                    out.extend(matrix_to_rotation_6d(&m).map(|v| v as f32));
-                    out.push(n[6]);
-                    out
-                })
-                .collect(),
+            ActionKind::Absolute => absolute_rows(&self.actions, &scaled),
         };
         Ok((state, actions))
     }
