@@ -24,7 +24,9 @@
 use crate::error::{DataError, Result};
 use crate::robomimic::Dataset;
 
-/// The arm's joint velocities (rad/s), `[T, dof]`.
+/// The arm's joint positions (rad) and velocities (rad/s), `[T, dof]`, as robomimic names
+/// them and `seeker sim collect` records them.
+pub const JOINT_POS: &str = "obs/robot0_joint_pos";
 pub const JOINT_VEL: &str = "obs/robot0_joint_vel";
 /// The finger joints, `[T, 2]`.
 pub const GRIPPER_QPOS: &str = "obs/robot0_gripper_qpos";

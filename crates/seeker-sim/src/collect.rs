@@ -36,6 +36,9 @@ use seeker_data::stage::oracle_box;
 use seeker_data::writer::DemoWriter;
 use seeker_data::{Dataset, DatasetWriter, WriteOptions};
 
+/// The arm's joint keys (robomimic's names).
+pub use seeker_data::keyframe_rule::{JOINT_POS, JOINT_VEL};
+
 use crate::camera::{Camera, NO_BOX};
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
@@ -647,10 +650,6 @@ pub fn annotate_joints(
         seconds: start.elapsed().as_secs_f64(),
     })
 }
-
-/// The arm's joint positions and velocities.
-pub const JOINT_POS: &str = "obs/robot0_joint_pos";
-pub const JOINT_VEL: &str = "obs/robot0_joint_vel";
 
 /// `obs/<object>_pos` and `obs/<object>_quat` (NaN where a frame lacks the object).
 fn write_object_poses(
