@@ -681,7 +681,7 @@ fn env_actions(
     kind: ActionKind,
 ) -> Result<Vec<[f64; 7]>> {
     let dim = seeker_model::proprio::action_dim(kind);
-    if norm.dim() != 7 || v.len() % dim != 0 {
+    if norm.dim() != 7 || !v.len().is_multiple_of(dim) {
         bail!(
             "the policy predicts {} values for {dim}-wide actions, with a {}-wide normaliser",
             v.len(),

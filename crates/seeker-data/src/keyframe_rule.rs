@@ -72,7 +72,7 @@ pub struct Keyframe {
 /// The gripper's open state per frame from `fingers [T, dim]` (the finger joints): with two
 /// columns their separation `|q0 − q1|`, else the first column.
 pub fn gripper_open(fingers: &[f32], dim: usize) -> Result<Vec<bool>> {
-    if dim == 0 || fingers.len() % dim != 0 {
+    if dim == 0 || !fingers.len().is_multiple_of(dim) {
         return Err(DataError::Invalid(format!(
             "gripper: {} values do not make rows of {dim}",
             fingers.len()
@@ -166,7 +166,7 @@ pub fn demo_keyframes(ds: &Dataset, demo: usize, rule: &KeyframeRule) -> Result<
     let vel = ds.array(demo, JOINT_VEL).map_err(|_| {
         DataError::layout(
             ds.path(),
-            &format!("data/{name}/{JOINT_VEL}"),
+            format!("data/{name}/{JOINT_VEL}"),
             "missing: the keyframe rule needs the arm's joint velocities; `seeker sim collect` records them, and `seeker sim annotate --dataset FILE` adds them to an older collection",
         )
     })?;
@@ -175,16 +175,12 @@ pub fn demo_keyframes(ds: &Dataset, demo: usize, rule: &KeyframeRule) -> Result<
     let open = gripper_open(&grip.read_all_f32()?, gdim).map_err(|e| {
         DataError::layout(
             ds.path(),
-            &format!("data/{name}/{GRIPPER_QPOS}"),
+            format!("data/{name}/{GRIPPER_QPOS}"),
             e.to_string(),
         )
     })?;
     discover(&vel.read_all_f32()?, dof, &open, rule).map_err(|e| {
-        DataError::layout(
-            ds.path(),
-            &format!("data/{name}/{JOINT_VEL}"),
-            e.to_string(),
-        )
+        DataError::layout(ds.path(), format!("data/{name}/{JOINT_VEL}"), e.to_string())
     })
 }
 

@@ -96,7 +96,7 @@ impl MirrorFrame {
             .flat_map(|i| (0..3).map(move |j| (i, j)))
             .map(|(i, j)| (rrt[i][j] - if i == j { 1.0 } else { 0.0 }).abs())
             .fold(0.0f64, f64::max);
-        if !(off < 1e-6) || !pos_m.iter().all(|v| v.is_finite()) {
+        if off.is_nan() || off >= 1e-6 || !pos_m.iter().all(|v| v.is_finite()) {
             return Err(DataError::Invalid(format!(
                 "mirror frame: rotation {rot:?} is not orthonormal (|R Rᵀ − I| = {off:.2e}) or position {pos_m:?} is not finite"
             )));
@@ -168,7 +168,7 @@ impl MirrorFrame {
                 }
             }
         }
-        if !(worst <= CAMERA_TOLERANCE_PX) {
+        if worst.is_nan() || worst > CAMERA_TOLERANCE_PX {
             return Err(DataError::Invalid(format!(
                 "mirror frame at {:?} does not fit camera {name}: a flipped image is off the reflected scene by up to {worst:.1} px (at most {CAMERA_TOLERANCE_PX} px); give a mirror plane that contains the camera's optical axis and vertical",
                 self.pos_m

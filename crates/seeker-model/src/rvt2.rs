@@ -64,7 +64,7 @@ impl Rvt2Config {
         if self.token_dim == 0 || self.patches == 0 || self.task_dim == 0 || self.depth == 0 {
             return Err("rvt2: token_dim, patches, task_dim and depth must be positive".into());
         }
-        if self.heads == 0 || self.hidden % self.heads != 0 {
+        if self.heads == 0 || !self.hidden.is_multiple_of(self.heads) {
             return Err(format!(
                 "rvt2: hidden {} must be a multiple of heads {}",
                 self.hidden, self.heads

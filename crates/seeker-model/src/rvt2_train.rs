@@ -211,13 +211,18 @@ impl Rvt2TrainConfig {
         }
         let m = &self.model;
         self.net(1, 1, 1).validate()?;
-        if !(m.sigma_patches >= 0.0) || !(m.zoom >= 1.0) {
+        let bad = |v: f32, lo: f32| v.is_nan() || v < lo;
+        if bad(m.sigma_patches, 0.0) || bad(m.zoom, 1.0) {
             return Err(format!(
                 "model.sigma_patches {} must be ≥ 0 and model.zoom {} ≥ 1",
                 m.sigma_patches, m.zoom
             ));
         }
-        if self.optim.batch_size == 0 || self.schedule.steps == 0 || !(self.optim.lr > 0.0) {
+        if self.optim.batch_size == 0
+            || self.schedule.steps == 0
+            || self.optim.lr.is_nan()
+            || self.optim.lr <= 0.0
+        {
             return Err("optim.batch_size, optim.lr and schedule.steps must be positive".into());
         }
         Ok(())

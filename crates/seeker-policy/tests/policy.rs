@@ -471,7 +471,7 @@ fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
     );
     let a = plain.batch(0, 8, 0.0, true, &device).unwrap();
     let b = mirrored.batch(0, 8, 0.0, true, &device).unwrap();
-    let v = |t: burn::prelude::Tensor<3>| t.into_data().to_vec::<f32>().unwrap();
+    let v = |t: burn::prelude::Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
     let (sa, sb) = (v(a.obs.state), v(b.obs.state));
     for (fa, fb) in sa.chunks(9).zip(sb.chunks(9)) {
         // x and z kept, y reflected; the fingers unchanged.
@@ -493,8 +493,8 @@ fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
         }
     }
     let (ta, tb) = (
-        a.obs.agentview.into_data().to_vec::<f32>().unwrap(),
-        b.obs.agentview.into_data().to_vec::<f32>().unwrap(),
+        a.obs.agentview.into_data().try_to_vec::<f32>().unwrap(),
+        b.obs.agentview.into_data().try_to_vec::<f32>().unwrap(),
     );
     assert!(
         ta.iter().zip(&tb).any(|(x, y)| (x - y).abs() > 1e-3),
