@@ -292,4 +292,33 @@ eye_in_hand = "e"
         );
         assert!(bad.unwrap_err().to_string().contains("film_dim"));
     }
+
+    #[test]
+    fn every_shipped_row_loads_and_validates() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/policy");
+        let mut rows = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                let cfg = PolicyConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                rows.push(cfg.row);
+            }
+        }
+        rows.sort();
+        for want in ["DiffPo", "MirrorAug", "Oracle ROI", "RVT2-Crop", "Seeker"] {
+            assert!(
+                rows.iter().any(|r| r == want),
+                "{want} missing from {rows:?}"
+            );
+        }
+        let m = PolicyConfig::load(&dir.join("mirroraug.toml")).unwrap();
+        assert!(m.mirror.enable && m.model.actions == ActionKind::Absolute);
+        assert_eq!(
+            m.mirror,
+            MirrorSection {
+                enable: true,
+                ..MirrorSection::default()
+            }
+        );
+    }
 }
