@@ -39,7 +39,7 @@ use seeker_vision::cache::{crop_side, policy_input};
 use seeker_vision::{Backbone, BackboneKind};
 
 use crate::sim::ServerArgs;
-use crate::train::{drive, Schedule, Steps};
+use crate::train::{drive, Schedule};
 
 #[derive(Subcommand, Debug)]
 pub enum PolicyCommand {
@@ -161,32 +161,11 @@ fn train(args: crate::train::TrainArgs) -> Result<ExitCode> {
     drive(&mut trainer, &run, &schedule)
 }
 
-impl Steps for PolicyTrainer {
-    type Log = seeker_policy::train::PolicyStepLog;
-
-    fn done(&self) -> usize {
-        self.step
-    }
-
-    fn step(&mut self) -> Result<(Self::Log, usize)> {
-        let log = PolicyTrainer::step(self)?;
-        let step = log.step;
-        Ok((log, step))
-    }
-
-    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
-        log.elapsed_s = elapsed_s;
-        log.steps_per_s = steps_per_s;
-    }
-
-    fn message(log: &Self::Log) -> String {
-        format!("loss {:.4} overlay p {:.2}", log.loss, log.overlay_p)
-    }
-
-    fn save(&mut self) -> Result<PathBuf> {
-        Ok(PolicyTrainer::save(self)?)
-    }
-}
+crate::train::steps_for!(
+    PolicyTrainer,
+    seeker_policy::train::PolicyStepLog,
+    |log| format!("loss {:.4} overlay p {:.2}", log.loss, log.overlay_p)
+);
 
 /// Where a row's boxes come from in closed loop.
 #[derive(Clone, Debug)]

@@ -14,7 +14,7 @@ use seeker_model::rvt2_train::{Rvt2Checkpoint, Rvt2Extractor, Rvt2TrainConfig, R
 use seeker_vision::cache::FeatureCache;
 use seeker_vision::text::TextEncoder;
 
-use crate::train::{drive, Schedule, Steps};
+use crate::train::{drive, Schedule};
 
 #[derive(Subcommand, Debug)]
 pub enum Rvt2Command {
@@ -75,36 +75,15 @@ pub fn run(cmd: Rvt2Command) -> Result<ExitCode> {
     }
 }
 
-impl Steps for Rvt2Trainer {
-    type Log = seeker_model::rvt2_train::Rvt2StepLog;
-
-    fn done(&self) -> usize {
-        self.step
-    }
-
-    fn step(&mut self) -> Result<(Self::Log, usize)> {
-        let log = Rvt2Trainer::step(self)?;
-        let step = log.step;
-        Ok((log, step))
-    }
-
-    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
-        log.elapsed_s = elapsed_s;
-        log.steps_per_s = steps_per_s;
-    }
-
-    fn message(log: &Self::Log) -> String {
-        format!(
-            "loss {:.3} peak on target {:.0}%",
-            log.loss,
-            100.0 * log.acc
-        )
-    }
-
-    fn save(&mut self) -> Result<PathBuf> {
-        Ok(Rvt2Trainer::save(self)?)
-    }
-}
+crate::train::steps_for!(
+    Rvt2Trainer,
+    seeker_model::rvt2_train::Rvt2StepLog,
+    |log| format!(
+        "loss {:.3} peak on target {:.0}%",
+        log.loss,
+        100.0 * log.acc
+    )
+);
 
 fn train(args: TrainArgs) -> Result<ExitCode> {
     let mut cfg = Rvt2TrainConfig::load(&args.config)?;

@@ -185,35 +185,45 @@ pub(crate) fn drive<T: Steps>(t: &mut T, run: &RunDir, s: &Schedule) -> Result<E
     Ok(ExitCode::SUCCESS)
 }
 
-impl Steps for Trainer {
-    type Log = seeker_model::train::StepLog;
+/// `impl Steps` for a trainer whose `step()` returns a log with `step`, `elapsed_s` and
+/// `steps_per_s` fields, `step` counts its optimizer steps and `save()` writes a checkpoint;
+/// only the progress bar's message differs.
+macro_rules! steps_for {
+    ($trainer:ty, $log:ty, |$l:ident| $message:expr) => {
+        impl $crate::train::Steps for $trainer {
+            type Log = $log;
 
-    fn done(&self) -> usize {
-        self.step
-    }
+            fn done(&self) -> usize {
+                self.step
+            }
 
-    fn step(&mut self) -> Result<(Self::Log, usize)> {
-        let log = Trainer::step(self)?;
-        let step = log.step;
-        Ok((log, step))
-    }
+            fn step(&mut self) -> anyhow::Result<(Self::Log, usize)> {
+                let log = <$trainer>::step(self)?;
+                let step = log.step;
+                Ok((log, step))
+            }
 
-    fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
-        log.elapsed_s = elapsed_s;
-        log.steps_per_s = steps_per_s;
-    }
+            fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64) {
+                log.elapsed_s = elapsed_s;
+                log.steps_per_s = steps_per_s;
+            }
 
-    fn message(log: &Self::Log) -> String {
-        format!(
-            "loss {:.4} box {:.0}% peak {:.2} {}",
-            log.loss,
-            100.0 * log.box_cells,
-            log.peak_mass,
-            log.stage
-        )
-    }
+            fn message($l: &Self::Log) -> String {
+                $message
+            }
 
-    fn save(&mut self) -> Result<PathBuf> {
-        Ok(Trainer::save(self)?)
-    }
+            fn save(&mut self) -> anyhow::Result<std::path::PathBuf> {
+                Ok(<$trainer>::save(self)?)
+            }
+        }
+    };
 }
+pub(crate) use steps_for;
+
+steps_for!(Trainer, seeker_model::train::StepLog, |log| format!(
+    "loss {:.4} box {:.0}% peak {:.2} {}",
+    log.loss,
+    100.0 * log.box_cells,
+    log.peak_mass,
+    log.stage
+));
