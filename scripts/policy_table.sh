@@ -9,6 +9,8 @@
 #   ROWS="diffpo mirroraug" scripts/policy_table.sh   # MirrorAug: flipped caches, absolute actions
 #   RVT2=runs/rvt2 ROWS="rvt2_crop" scripts/policy_table.sh   # RVT2-Crop: boxes of `seeker rvt2`
 #   SEEKER=runs/full SOURCE=data/full/Stack_train.hdf5 scripts/policy_table.sh
+#   SOURCE=data/authors/Stack_train.hdf5 FEATURES=data/authors/Stack_train.features \
+#     RVT2=runs/baselines/rvt2 ROWS="rvt2_crop mirroraug" scripts/policy_table.sh
 #
 # Every step resumes: collection adds missing demos, caches extend, training continues from
 # its latest checkpoint, an evaluation already written is kept (delete its JSON to redo it).
@@ -21,6 +23,7 @@ SEEDS=${SEEDS:-1}
 VIEWS=${VIEWS:-2}               # training draws per frame in the policy caches
 SEEKER=${SEEKER:-runs/demo}     # the frozen Seeker whose boxes the Seeker rows use
 RVT2=${RVT2:-runs/rvt2}         # the RVT2 run whose boxes the RVT2-Crop row uses
+FEATURES=${FEATURES:-}          # an existing Seeker cache of the training demos for RVT2 to read
 ROWS=${ROWS:-"diffpo seeker oracle film_only lowres_crop"}
 WORKERS=${WORKERS:-2}
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
@@ -30,7 +33,8 @@ D=data/policy
 P="$D/${TASK}_train"
 mkdir -p "$D" runs/policy
 [ -x "$S" ] || cargo build --release --locked -p seeker-cli
-if [ ! -f "$SEEKER/latest" ] && [ ! -f "$SEEKER/meta.json" ]; then
+NEEDS_SEEKER=""; for r in $ROWS; do case $r in seeker|film_only|lowres_crop) NEEDS_SEEKER=1 ;; esac; done
+if [ -n "$NEEDS_SEEKER" ] && [ ! -f "$SEEKER/latest" ] && [ ! -f "$SEEKER/meta.json" ]; then
   echo "no Seeker checkpoint at $SEEKER: run scripts/demo.sh first, or set SEEKER=RUN" >&2
   exit 2
 fi
@@ -38,16 +42,17 @@ fi
 # A collection made elsewhere with the same seeds (scripts/demo.sh --full) is linked, not redone.
 if [ -n "${SOURCE:-}" ] && [ -f "$SOURCE" ] && [ ! -e "$P.hdf5" ]; then ln "$SOURCE" "$P.hdf5"; fi
 $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$WORKERS" --seed 0
-[ -f "$P.seeker.rois.hdf5" ] || $S extract --checkpoint "$SEEKER" --dataset "$P.hdf5" --weights $W \
+[ -z "$NEEDS_SEEKER" ] || [ -f "$P.seeker.rois.hdf5" ] || $S extract --checkpoint "$SEEKER" --dataset "$P.hdf5" --weights $W \
   --out "$P.seeker.rois.hdf5"
 [ -f "$P.oracle.rois.hdf5" ] || $S roi oracle --dataset "$P.hdf5" --out "$P.oracle.rois.hdf5"
 $S roi stages --dataset "$P.hdf5"
 case " $ROWS " in *" rvt2_crop "*)
   # RVT2 reads a Seeker cache (the centre view is enough) and the joint velocities.
   $S inspect "$P.hdf5" | grep -q robot0_joint_vel || $S sim annotate --dataset "$P.hdf5"
-  $S features --dataset "$P.hdf5" --augment 0 --weights $W --out "$P.features"
+  if [ -z "$FEATURES" ]; then FEATURES="$P.features"
+    $S features --dataset "$P.hdf5" --augment 0 --weights $W --out "$FEATURES"; fi
   [ -f "$P.rvt2.rois.hdf5" ] || $S rvt2 extract --run "$RVT2" --dataset "$P.hdf5" \
-    --features "$P.features" --out "$P.rvt2.rois.hdf5" ;;
+    --features "$FEATURES" --out "$P.rvt2.rois.hdf5" ;;
 esac
 
 cache() { # out camera view [rois | --flip]

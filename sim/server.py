@@ -11,14 +11,14 @@ upright: robosuite's renders are flipped here), depth as raw little-endian uint1
 millimetres.
 
 Commands
-  make      task, seed, cameras, image_size, depth, horizon?, control_delta? -> info
+  make      task, seed, cameras, image_size, depth, depth_size?, horizon?, control_delta? -> info
   reset     seed, render -> observation
   step      action [7], render -> observation + reward + goal [6]
   set_state state [..], render -> observation (re-rendering saved states)
   close     -> {} and exit
 Observations carry the robot proprioception, object poses with world-frame points of their
 geometry (for pixel boxes) and named sites, the flattened simulator state, success, and per
-camera the image, optional depth, intrinsics and world_from_camera. A step's reply also carries
+camera the image, optional depth (at depth_size), intrinsics and world_from_camera. A step's reply also carries
 the OSC controller's goal after the action: world-frame position and axis-angle orientation,
 the absolute action that Diffusion Policy's converter recovers by replaying states. With
 control_delta false at make, step actions are such absolute goals (position, axis-angle,
@@ -156,6 +156,8 @@ class Server:
         self.cameras = list(req.get("cameras", ["agentview", "robot0_eye_in_hand"]))
         self.size = int(req.get("image_size", 240))
         self.depth = bool(req.get("depth", False))
+        # Depth may have its own (square) size, DP3's 84 beside a larger colour image.
+        self.depth_size = int(req.get("depth_size") or self.size)
         render = bool(req.get("render", True))
         controller = load_controller_config(default_controller="OSC_POSE")
         self.control_delta = bool(req.get("control_delta", True))
@@ -229,8 +231,12 @@ class Server:
             if not self.render_ok:
                 raise ValueError("rendering was not enabled at make")
             for cam in self.cameras:
-                rendered = sim.render(camera_name=cam, width=self.size, height=self.size, depth=self.depth)
-                img, depth = (rendered if self.depth else (rendered, None))
+                same = self.depth and self.depth_size == self.size
+                rendered = sim.render(camera_name=cam, width=self.size, height=self.size, depth=same)
+                img, depth = (rendered if same else (rendered, None))
+                if self.depth and not same:
+                    _, depth = sim.render(camera_name=cam, width=self.depth_size,
+                                          height=self.depth_size, depth=True)
                 c = {
                     "height": self.size,
                     "width": self.size,
@@ -241,6 +247,7 @@ class Server:
                 if depth is not None:
                     metres = camera_utils.get_real_depth_map(sim, depth[::-1])
                     c["depth_mm"] = np.clip(np.round(metres * 1000), 0, 65535).astype("<u2").tobytes()
+                    c["depth_height"] = c["depth_width"] = self.depth_size
                 out["cameras"][cam] = c
         return out
 

@@ -22,6 +22,9 @@ pub enum BenchCommand {
     /// One closed-loop control step of a policy row (ROI, crop features, sampling), one
     /// training step beside PyTorch, and episodes per hour.
     Policy(crate::policy::BenchArgs),
+    /// One frame's point cloud (unprojection, workspace crop, Seeker filter, FPS to 1 024)
+    /// beside the same steps in numpy.
+    Pointcloud(crate::pointcloud::BenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -68,6 +71,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Backbone(args) => crate::bench_backbone::bench_backbone(args),
         BenchCommand::Readout(args) => crate::bench_readout::bench_readout(args),
         BenchCommand::Policy(args) => crate::policy::bench(args),
+        BenchCommand::Pointcloud(args) => crate::pointcloud::bench(args),
     }
 }
 
@@ -275,7 +279,7 @@ fn time_rust(
     Ok((seconds, total))
 }
 
-fn default_python() -> PathBuf {
+pub(crate) fn default_python() -> PathBuf {
     if let Ok(p) = std::env::var("SEEKER_PYTHON") {
         return PathBuf::from(p);
     }

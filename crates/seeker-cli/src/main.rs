@@ -9,6 +9,7 @@ mod extract;
 mod features;
 mod import;
 mod inspect;
+mod pointcloud;
 mod policy;
 mod roi;
 mod rvt2;
@@ -60,6 +61,9 @@ enum Command {
     /// ROI file (a fixed-size square on the predicted peak).
     #[command(subcommand)]
     Rvt2(rvt2::Rvt2Command),
+    /// The point cloud of every frame for a DP3 policy: depth unprojected from every camera,
+    /// the workspace crop, optionally the Seeker filter (points inside the ROI box), FPS.
+    Pointcloud(pointcloud::PointcloudArgs),
     /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
     Viz(viz::VizArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
@@ -108,6 +112,7 @@ fn main() -> ExitCode {
         Command::Roi(cmd) => roi::run(cmd),
         Command::Policy(cmd) => policy::run(cmd),
         Command::Rvt2(cmd) => rvt2::run(cmd),
+        Command::Pointcloud(args) => pointcloud::run(args),
         Command::Viz(args) => viz::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),

@@ -1018,6 +1018,8 @@ fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Resul
                 width: shape[2],
                 image,
                 depth_mm: None,
+                depth_height: None,
+                depth_width: None,
                 intrinsics: k
                     .try_into()
                     .map_err(|_| anyhow::anyhow!("{cam}_intrinsics: expected 9 values"))?,

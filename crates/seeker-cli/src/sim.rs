@@ -112,9 +112,13 @@ pub struct CollectArgs {
     /// Camera image size (square).
     #[arg(long, default_value_t = 240)]
     pub image_size: u32,
-    /// Also store depth (uint16 millimetres).
+    /// Also store every camera's depth (`obs/<cam>_depth`, uint16 millimetres of camera-frame
+    /// z) at `--depth-size`, for point clouds.
     #[arg(long)]
     pub depth: bool,
+    /// Side of the square depth image (DP3's 84; the colour image keeps `--image-size`).
+    #[arg(long, default_value_t = 84)]
+    pub depth_size: u32,
     /// Cameras to render.
     #[arg(long, value_delimiter = ',', default_values_t = vec!["agentview".to_string(), "robot0_eye_in_hand".to_string()])]
     pub cameras: Vec<String>,
@@ -173,7 +177,7 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
     config.workers = args.workers;
     config.seed = args.seed;
     config.image_size = args.image_size;
-    config.depth = args.depth;
+    config.depth = args.depth.then_some(args.depth_size);
     config.cameras = args.cameras.clone();
     let bar = ProgressBar::new(args.episodes as u64).with_style(
         ProgressStyle::with_template(

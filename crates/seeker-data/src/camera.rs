@@ -87,6 +87,31 @@ pub fn metres_from_zbuffer(z: f64, near_m: f64, far_m: f64) -> f64 {
 }
 
 impl Camera {
+    /// The same camera rendering a `width × height` image: robosuite's pinhole keeps its
+    /// field of view, so `K`'s rows scale by the size ratio (`f` and the principal point,
+    /// which stays at the image centre). Pixel coordinates of a world point scale alike.
+    pub fn resized(&self, width: usize, height: usize) -> Camera {
+        let sx = width as f64 / self.width.max(1) as f64;
+        let sy = height as f64 / self.height.max(1) as f64;
+        let k = &self.k;
+        Camera {
+            k: [
+                k[0] * sx,
+                k[1] * sx,
+                k[2] * sx,
+                k[3] * sy,
+                k[4] * sy,
+                k[5] * sy,
+                k[6],
+                k[7],
+                k[8],
+            ],
+            width,
+            height,
+            ..*self
+        }
+    }
+
     /// Camera-frame coordinates of a world point.
     pub fn to_camera(&self, p_world: [f64; 3]) -> [f64; 3] {
         let m = &self.world_from_camera;
@@ -363,6 +388,18 @@ mod tests {
         let [u, v] = c.project([0.1, 0.2, 0.0]).unwrap();
         assert!((u - 60.0).abs() < 1e-9 && (v - 20.0).abs() < 1e-9);
         assert_eq!(c.project([0.0, 0.0, 2.0]), None, "behind the camera");
+    }
+
+    #[test]
+    fn a_resized_camera_scales_pixel_coordinates() {
+        let c = tilted_camera();
+        let small = c.resized(84, 84);
+        for p in [[0.0, 0.0, 0.0], [0.1, 0.25, -0.05]] {
+            let [u, v] = c.project(p).unwrap();
+            let [us, vs] = small.project(p).unwrap();
+            let s = 84.0 / 240.0;
+            assert!((us - u * s).abs() < 1e-9 && (vs - v * s).abs() < 1e-9);
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub mod keyframe_rule;
 pub mod loader;
 pub mod mirror;
 pub mod normalize;
+pub mod pointcloud;
 pub mod reference;
 pub mod robomimic;
 pub mod roi_file;

@@ -9,7 +9,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5);
     let first: u64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(0);
     let mut client = SimClient::spawn(&ServerConfig::default())?;
-    client.make(task.name(), Some(0), &[], 84, false, false)?;
+    client.make(task.name(), Some(0), &[], 84, None, false)?;
     let mut ok = 0;
     for seed in first..first + n {
         let mut expert = Expert::new(task, seed);

@@ -193,13 +193,15 @@ impl SimClient {
         }
     }
 
+    /// Creates the environment; `depth` is the side of the square depth image to render with
+    /// every picture (`None`: no depth).
     pub fn make(
         &mut self,
         task: &str,
         seed: Option<u64>,
         cameras: &[String],
         image_size: u32,
-        depth: bool,
+        depth: Option<u32>,
         render: bool,
     ) -> Result<EnvInfo> {
         self.call(&make_request(
@@ -218,7 +220,7 @@ impl SimClient {
         render: bool,
     ) -> Result<EnvInfo> {
         self.call(&make_request(
-            task, seed, cameras, image_size, false, render, false,
+            task, seed, cameras, image_size, None, render, false,
         ))
     }
 
@@ -298,7 +300,7 @@ fn make_request(
     seed: Option<u64>,
     cameras: &[String],
     image_size: u32,
-    depth: bool,
+    depth: Option<u32>,
     render: bool,
     control_delta: bool,
 ) -> Request {
@@ -307,7 +309,8 @@ fn make_request(
         seed,
         cameras: cameras.to_vec(),
         image_size,
-        depth,
+        depth: depth.is_some(),
+        depth_size: depth.filter(|&d| d != image_size),
         render,
         control_delta,
     }

@@ -60,7 +60,8 @@ pub struct CollectConfig {
     /// Seeds tried are `seed, seed + 1, …`.
     pub seed: u64,
     pub image_size: u32,
-    pub depth: bool,
+    /// Side of the square depth image stored with every camera (`None`: no depth).
+    pub depth: Option<u32>,
     pub cameras: Vec<String>,
     /// Retries of one episode after server faults before giving up.
     pub max_retries: usize,
@@ -77,7 +78,7 @@ impl CollectConfig {
             workers: 1,
             seed: 0,
             image_size: 240,
-            depth: false,
+            depth: None,
             cameras: vec!["agentview".into(), "robot0_eye_in_hand".into()],
             max_retries: 3,
             max_attempts: 0,
@@ -405,20 +406,25 @@ fn collect_one(
 /// What every episode of one output must share; stored in `env_args["seeker"]` and in the
 /// parts folder, and checked before a run resumes.
 fn manifest(config: &CollectConfig) -> serde_json::Value {
-    serde_json::json!({
+    let mut m = serde_json::json!({
         "task": config.task.name(),
         "description": config.task.description(),
         "collector": "scripted expert",
         "image_size": config.image_size,
         "cameras": config.cameras,
-        "depth": config.depth,
-    })
+        "depth": config.depth.is_some(),
+    });
+    // Written only with depth, so the manifests of files collected before it still match.
+    if let (Some(side), Some(m)) = (config.depth, m.as_object_mut()) {
+        m.insert("depth_size".into(), side.into());
+    }
+    m
 }
 
 /// Refuses to mix episodes collected with other settings.
 fn check_manifest(config: &CollectConfig, what: &Path, found: &serde_json::Value) -> Result<()> {
     let want = manifest(config);
-    for key in ["task", "image_size", "cameras", "depth"] {
+    for key in ["task", "image_size", "cameras", "depth", "depth_size"] {
         if found.get(key) != want.get(key) {
             return Err(SimError::Invalid(format!(
                 "{}: was collected with {key} = {}, this run asks for {}; use another --out",
@@ -458,7 +464,7 @@ fn write_part(
     write_object_poses(&mut d, frames, &objects)?;
     let stages = write_stages(&mut d, config.task, episode, &objects)?;
     for cam in &config.cameras {
-        let track = CameraTrack::gather(cam, config.depth, frames, &objects, &stages)?;
+        let track = CameraTrack::gather(cam, config.depth.is_some(), frames, &objects, &stages)?;
         track.write(&mut d, &objects)?;
     }
     d.int_attr("seed", episode.seed as i64)?;
@@ -597,7 +603,7 @@ pub fn annotate_joints(
         None,
         &["agentview".to_string()],
         84,
-        false,
+        None,
         false,
     )?;
     let mut joints = Vec::with_capacity(ds.demos().len());
@@ -741,8 +747,9 @@ struct CameraTrack<'a> {
     height: usize,
     width: usize,
     images: Vec<u8>,
-    /// Only when depth was asked for.
+    /// Only when depth was asked for, at `depth_size` (height, width).
     depth_mm: Option<Vec<u16>>,
+    depth_size: (usize, usize),
     intrinsics: Vec<f64>,
     world_from_camera: Vec<f64>,
     /// Per object: `[T·4]` boxes and `[T]` visibility.
@@ -773,6 +780,7 @@ impl<'a> CameraTrack<'a> {
             cam,
             height: h,
             width: wd,
+            depth_size: (c0.depth_height.unwrap_or(h), c0.depth_width.unwrap_or(wd)),
             images: Vec::with_capacity(t * h * wd * 3),
             depth_mm: depth.then(Vec::new),
             intrinsics: Vec::with_capacity(t * 9),
@@ -834,9 +842,13 @@ impl<'a> CameraTrack<'a> {
                 .depth_mm
                 .as_ref()
                 .ok_or_else(|| SimError::Protocol(format!("camera {cam} frame {i}: no depth")))?;
-            if raw.len() != h * wd * 2 {
+            let (dh, dw) = self.depth_size;
+            let size = (f.depth_height.unwrap_or(h), f.depth_width.unwrap_or(wd));
+            if size != self.depth_size || raw.len() != dh * dw * 2 {
                 return Err(SimError::Protocol(format!(
-                    "camera {cam} frame {i}: depth has {} bytes",
+                    "camera {cam} frame {i}: depth of {}×{} px in {} bytes, expected {dw}×{dh} px",
+                    size.1,
+                    size.0,
                     raw.len()
                 )));
             }
@@ -853,7 +865,8 @@ impl<'a> CameraTrack<'a> {
         let t = self.intrinsics.len() / 9;
         d.write(&format!("obs/{cam}_image"), &[t, h, wd, 3], &self.images)?;
         if let Some(depth) = &self.depth_mm {
-            d.write(&format!("obs/{cam}_depth"), &[t, h, wd, 1], depth)?;
+            let (dh, dw) = self.depth_size;
+            d.write(&format!("obs/{cam}_depth"), &[t, dh, dw, 1], depth)?;
         }
         d.write(&format!("obs/{cam}_intrinsics"), &[t, 9], &self.intrinsics)?;
         d.write(
@@ -955,6 +968,8 @@ mod tests {
                 width: 100,
                 image: vec![i as u8; 80 * 100 * 3],
                 depth_mm: depth.then(|| [1000u16.to_le_bytes(); 8000].concat()),
+                depth_height: None,
+                depth_width: None,
                 intrinsics: [100.0, 0.0, 50.0, 0.0, 100.0, 40.0, 0.0, 0.0, 1.0],
                 world_from_camera: [
                     1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0,
@@ -983,7 +998,7 @@ mod tests {
         let path = dir.path().join("part.hdf5");
         let mut config = CollectConfig::new(Task::Stack, 1, dir.path().join("out.hdf5"));
         config.cameras = vec!["agentview".into()];
-        config.depth = true;
+        config.depth = Some(80);
         let frames: Vec<Observation> = (0..3).map(|i| frame(i, true)).collect();
         let stages = [Stage::Reach, Stage::Carry, Stage::Release];
         let episode = Episode {

@@ -128,7 +128,7 @@ pub fn evaluate(
                     Some(config.seed),
                     &cams,
                     config.image_size,
-                    false,
+                    None,
                     render,
                 )?;
             }

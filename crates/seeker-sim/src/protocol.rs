@@ -25,6 +25,10 @@ pub enum Request {
         cameras: Vec<String>,
         image_size: u32,
         depth: bool,
+        /// Side of the square depth image when it differs from `image_size` (DP3's 84);
+        /// `None` renders depth at the image's size.
+        #[serde(default)]
+        depth_size: Option<u32>,
         /// Whether an offscreen renderer is created at all (rollouts without pictures
         /// are much faster).
         render: bool,
@@ -96,9 +100,15 @@ pub struct CameraFrame {
     /// `[height, width, 3]` uint8, row 0 at the top.
     #[serde(with = "serde_bytes")]
     pub image: Vec<u8>,
-    /// `[height, width]` little-endian uint16 millimetres, when depth was asked for.
+    /// `[depth_height, depth_width]` little-endian uint16 millimetres, when depth was asked
+    /// for.
     #[serde(default, with = "serde_bytes")]
     pub depth_mm: Option<Vec<u8>>,
+    /// The depth image's size when it differs from the colour image's (absent: the same).
+    #[serde(default)]
+    pub depth_height: Option<usize>,
+    #[serde(default)]
+    pub depth_width: Option<usize>,
     /// Row-major 3×3 pinhole matrix K (pixels).
     pub intrinsics: [f64; 9],
     /// Row-major 4×4 camera pose in the world (OpenCV axes: x right, y down, z forward).

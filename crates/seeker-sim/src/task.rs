@@ -74,6 +74,17 @@ impl Task {
         400
     }
 
+    /// The centre of the table's top surface in the world (metres): robosuite 1.4.1's
+    /// `table_offset`. PickPlace has two bins instead; the authors' visuomotor-stack uses
+    /// (0, 0, 0.7) for it, and so do we. The point-cloud workspace crop sits on it.
+    pub fn table_top_m(self) -> [f32; 3] {
+        match self {
+            Task::Lift | Task::Stack => [0.0, 0.0, 0.8],
+            Task::PickPlaceCan => [0.0, 0.0, 0.7],
+            Task::NutAssemblySquare => [0.0, 0.0, 0.82],
+        }
+    }
+
     /// A one-line description, the task string the text encoder embeds.
     pub fn description(self) -> &'static str {
         match self {

@@ -104,7 +104,7 @@ fn fake(behaviour: Behaviour, after: usize, timeout: Duration) -> SimClient {
 fn a_working_server_answers_every_command() {
     let mut c = fake(Behaviour::Answer, usize::MAX, Duration::from_secs(5));
     let info = c
-        .make("Lift", Some(1), &["agentview".into()], 84, false, true)
+        .make("Lift", Some(1), &["agentview".into()], 84, None, true)
         .unwrap();
     assert_eq!(info.action_dim, 7);
     assert_eq!(info.cameras, vec!["agentview"]);
@@ -122,18 +122,18 @@ fn a_working_server_answers_every_command() {
 #[test]
 fn a_refusal_is_reported_with_the_servers_message() {
     let mut c = fake(Behaviour::Answer, usize::MAX, Duration::from_secs(5));
-    let e = c.make("Nope", None, &[], 84, false, false).unwrap_err();
+    let e = c.make("Nope", None, &[], 84, None, false).unwrap_err();
     assert!(matches!(e, SimError::Server { .. }), "{e}");
     assert!(e.to_string().contains("unknown task 'Nope'"), "{e}");
     assert!(!e.is_server_fault(), "a refusal is not worth a restart");
     // The connection is still good.
-    assert!(c.make("Lift", None, &[], 84, false, false).is_ok());
+    assert!(c.make("Lift", None, &[], 84, None, false).is_ok());
 }
 
 #[test]
 fn a_hung_server_times_out_and_the_client_stays_failed() {
     let mut c = fake(Behaviour::Hang, 1, Duration::from_millis(300));
-    c.make("Lift", None, &[], 84, false, false).unwrap();
+    c.make("Lift", None, &[], 84, None, false).unwrap();
     let t = Instant::now();
     let e = c.step(&[0.0; 7], false).unwrap_err();
     assert!(matches!(e, SimError::Timeout { .. }), "{e}");
@@ -152,7 +152,7 @@ fn a_hung_server_times_out_and_the_client_stays_failed() {
 #[test]
 fn a_dead_server_is_detected() {
     let mut c = fake(Behaviour::Die, 2, Duration::from_secs(5));
-    c.make("Lift", None, &[], 84, false, false).unwrap();
+    c.make("Lift", None, &[], 84, None, false).unwrap();
     c.reset(None, false).unwrap();
     let t = Instant::now();
     let e = c.step(&[0.0; 7], false).unwrap_err();
@@ -165,7 +165,7 @@ fn a_dead_server_is_detected() {
 fn garbage_is_an_error_not_a_hang() {
     let mut c = fake(Behaviour::Garbage, 0, Duration::from_secs(5));
     let t = Instant::now();
-    let e = c.make("Lift", None, &[], 84, false, false).unwrap_err();
+    let e = c.make("Lift", None, &[], 84, None, false).unwrap_err();
     assert!(matches!(e, SimError::Protocol(_)), "{e}");
     assert!(e.to_string().contains("over the"), "{e}");
     assert!(t.elapsed() < Duration::from_secs(3));

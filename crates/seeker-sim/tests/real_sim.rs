@@ -25,7 +25,8 @@ fn check_task(task: Task, episodes: usize, depth: bool, dir: &std::path::Path) {
     let out = dir.join(format!("{}.hdf5", task.name()));
     let mut config = CollectConfig::new(task, episodes, out.clone());
     config.image_size = 64;
-    config.depth = depth;
+    // Depth at its own size, smaller than the colour image (as DP3's 84 beside 224).
+    config.depth = depth.then_some(48);
     let report = collect(&config, &server(), &()).unwrap();
     assert_eq!(report.demos, episodes);
     assert!(
@@ -113,6 +114,9 @@ fn check_task(task: Task, episodes: usize, depth: bool, dir: &std::path::Path) {
                     && o[3] >= b[3] - 1e-3
             );
         }
+        if depth {
+            check_point_cloud(&ds, demo, task, &pos, &oracle);
+        }
         // For a task with a target, the oracle grows to include the target once carrying.
         if let Some(target) = task.target() {
             let tb = rows(&ds, demo, &format!("obs/agentview_bbox_{target}"));
@@ -127,6 +131,56 @@ fn check_task(task: Task, episodes: usize, depth: bool, dir: &std::path::Path) {
             );
         }
     }
+}
+
+/// The first frame's cloud from both cameras' 48 px depth: the workspace crop cuts the table
+/// away and keeps the picked cube's surface, and the oracle box's filter keeps the cubes.
+fn check_point_cloud(ds: &Dataset, demo: usize, task: Task, pos: &[f32], oracle: &[f32]) {
+    use seeker_data::image::BoxPx;
+    use seeker_data::pointcloud::{frame_cloud, read_demo, BoxFilter, Padding, Workspace};
+    let cams = ["agentview".to_string(), "robot0_eye_in_hand".to_string()];
+    for cam in &cams {
+        let t = ds.demos()[demo].len;
+        let shape = ds
+            .array(demo, &format!("obs/{cam}_depth"))
+            .unwrap()
+            .shape()
+            .to_vec();
+        assert_eq!(shape, [t, 48, 48, 1], "{cam}");
+    }
+    let depth = read_demo(ds, demo, &cams, false).unwrap();
+    let ws = Workspace::cube_above_table(task.table_top_m(), 0.6, 0.005);
+    let cube = [pos[0], pos[1], pos[2]];
+    let dist = |p: &[f32]| {
+        ((p[0] - cube[0]).powi(2) + (p[1] - cube[1]).powi(2) + (p[2] - cube[2]).powi(2)).sqrt()
+    };
+    let all = frame_cloud(&depth.views(0), &ws, None, 256, false, Padding::Zeros).unwrap();
+    let real = &all.sample.points[..all.sample.real * 3];
+    assert!(all.sample.real > 50, "{all:?}");
+    assert!(
+        real.chunks(3)
+            .all(|p| p[2] >= task.table_top_m()[2] + 0.005),
+        "the table is cut away"
+    );
+    let nearest = real.chunks(3).map(dist).fold(f32::INFINITY, f32::min);
+    assert!(
+        nearest < 0.03,
+        "the cube's surface is in the cloud: {nearest} m away"
+    );
+    // The oracle box of frame 0 (the picked cube, at the reach stage) keeps cube points.
+    let b = BoxPx::new(oracle[0], oracle[1], oracle[2], oracle[3]);
+    let f = BoxFilter::new(depth.camera("agentview", 0).unwrap(), b, 64, 64).unwrap();
+    let kept = frame_cloud(&depth.views(0), &ws, Some(&f), 256, false, Padding::Zeros).unwrap();
+    assert!(kept.filtered > 0 && kept.filtered < all.cropped, "{kept:?}");
+    let near = kept.sample.points[..kept.sample.real * 3]
+        .chunks(3)
+        .filter(|p| dist(p) < 0.05)
+        .count();
+    assert!(
+        near * 10 >= kept.sample.real * 8,
+        "{near} of {} kept points within 5 cm of the cube",
+        kept.sample.real
+    );
 }
 
 #[test]
