@@ -25,6 +25,21 @@ pub enum BenchCommand {
     /// One frame's point cloud (unprojection, workspace crop, Seeker filter, FPS to 1 024)
     /// beside the same steps in numpy.
     Pointcloud(crate::pointcloud::BenchArgs),
+    /// The guided overlay against Random Overlay on a batch of 224² images.
+    Overlay(OverlayArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct OverlayArgs {
+    /// Images per batch.
+    #[arg(long, default_value_t = 128)]
+    pub batch: usize,
+    /// Batches timed (after one warm-up batch).
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// Print the figures as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -72,6 +87,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Readout(args) => crate::bench_readout::bench_readout(args),
         BenchCommand::Policy(args) => crate::policy::bench(args),
         BenchCommand::Pointcloud(args) => crate::pointcloud::bench(args),
+        BenchCommand::Overlay(args) => bench_overlay(args),
     }
 }
 
@@ -410,4 +426,106 @@ fn print_data_report(r: &DataReport) {
         Some(false) => println!("  CHECKSUMS DIFFER: the readers disagree"),
         None => {}
     }
+}
+
+/// `seeker bench overlay`: one batch of `batch` 224² images through Random Overlay (α 0.6)
+/// and through the guided overlay (the mask of a 14 × 14 map upsampled to 224², noise, the
+/// clamps, the blend), the same images and textures, one thread, in the same run.
+fn bench_overlay(args: OverlayArgs) -> Result<ExitCode> {
+    use rand::SeedableRng;
+    use seeker_data::image::{work_mask, GuidedOverlay, Image, RandomOverlay, TextureBank};
+    use seeker_data::roi_file::TokenGrid;
+    let side = 224;
+    let bank = TextureBank::procedural(16, 256, 0)?;
+    let images: Vec<Image<u8>> = (0..args.batch)
+        .map(|i| {
+            let data = (0..side * side * 3)
+                .map(|j| ((i * 7 + j) % 251) as u8)
+                .collect();
+            Image::new(side, side, 3, data)
+        })
+        .collect::<std::result::Result<_, _>>()?;
+    let grid = TokenGrid {
+        grid: [14, 14],
+        stride_px: 16.0,
+        offset_px: 7.5,
+        input_px: 224.0,
+    };
+    let maps: Vec<Vec<f32>> = (0..args.batch)
+        .map(|i| (0..196).map(|c| ((c * 13 + i) % 29) as f32).collect())
+        .collect();
+    let random = RandomOverlay::new(0.6, 1.0)?;
+    let guided = GuidedOverlay::default();
+    // The generator a policy view's guided noise comes from (`ViewOverlay::Guided`).
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(0);
+    let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
+        f()?;
+        let start = Instant::now();
+        for _ in 0..args.repeats.max(1) {
+            f()?;
+        }
+        Ok(start.elapsed().as_secs_f64() * 1e3 / args.repeats.max(1) as f64)
+    };
+    let random_ms = time(&mut || {
+        for (i, img) in images.iter().enumerate() {
+            std::hint::black_box(random.apply_index(img, &bank, Some(i % bank.len()))?);
+        }
+        Ok(())
+    })?;
+    let masks: Vec<Vec<f32>> = maps
+        .iter()
+        .map(|m| work_mask(m, &grid, [8.0, 8.0, 224.0], 240, 240, side))
+        .collect::<std::result::Result<_, _>>()?;
+    let blend_ms = time(&mut || {
+        for (i, img) in images.iter().enumerate() {
+            std::hint::black_box(guided.apply(img, &bank, i % bank.len(), &masks[i], &mut rng)?);
+        }
+        Ok(())
+    })?;
+    let quiet = GuidedOverlay::new(0.0, 0.3, 0.8)?;
+    let quiet_ms = time(&mut || {
+        for (i, img) in images.iter().enumerate() {
+            std::hint::black_box(quiet.apply(img, &bank, i % bank.len(), &masks[i], &mut rng)?);
+        }
+        Ok(())
+    })?;
+    let full_ms = time(&mut || {
+        for (i, img) in images.iter().enumerate() {
+            let mask = work_mask(&maps[i], &grid, [8.0, 8.0, 224.0], 240, 240, side)?;
+            std::hint::black_box(guided.apply(img, &bank, i % bank.len(), &mask, &mut rng)?);
+        }
+        Ok(())
+    })?;
+    let out = serde_json::json!({
+        "batch": args.batch,
+        "side": side,
+        "random_overlay_ms": random_ms,
+        "guided_blend_ms": blend_ms,
+        "guided_blend_without_noise_ms": quiet_ms,
+        "guided_with_mask_ms": full_ms,
+        "ratio_blend": blend_ms / random_ms,
+        "ratio_with_mask": full_ms / random_ms,
+    });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!(
+            "seeker bench overlay: {} images of {side}², one thread",
+            args.batch
+        );
+        println!("  Random Overlay (α 0.6):            {random_ms:8.2} ms per batch");
+        println!(
+            "  guided overlay, mask given:        {blend_ms:8.2} ms ({:.2}× Random Overlay)",
+            blend_ms / random_ms
+        );
+        println!(
+            "  guided overlay without the noise:  {quiet_ms:8.2} ms ({:.2}× Random Overlay)",
+            quiet_ms / random_ms
+        );
+        println!(
+            "  guided overlay, mask from the map: {full_ms:8.2} ms ({:.2}× Random Overlay)",
+            full_ms / random_ms
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

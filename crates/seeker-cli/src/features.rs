@@ -9,9 +9,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use seeker_data::image::{BoxPx, PolicyView, TextureBank, ViewMode};
+use seeker_data::image::{BoxPx, GuidedOverlay, PolicyView, TextureBank, ViewMode};
 use seeker_data::{Dataset, RoiFile};
-use seeker_vision::cache::{self, AugmentSpec, BuildConfig, PolicySpec};
+use seeker_vision::cache::{self, AugmentSpec, BuildConfig, DemoGuide, GuidedSpec, PolicySpec};
 use seeker_vision::{Backbone, BackboneKind};
 
 #[derive(Args, Debug)]
@@ -70,10 +70,88 @@ pub struct FeaturesArgs {
     /// only; the policy pairs it with reflected proprioception and actions).
     #[arg(long)]
     pub flip: bool,
+    /// The mask-guided overlay instead of Random Overlay on a policy cache's overlaid views:
+    /// the ROI file whose patch maps (`roi/fused`, else the patch mask) weight the image,
+    /// `M·I + (1 − M)·texture` (the authors' `image_augmentation` profile). Seeker's ROIs
+    /// give the Seeker-guided rows, RVT2's heat maps the RVT2-guided one.
+    #[arg(long)]
+    pub guided_rois: Option<PathBuf>,
+    /// Guided overlay: noise on the mask (the authors: 0.05).
+    #[arg(long, default_value_t = 0.05)]
+    pub guided_noise: f32,
+    /// Guided overlay: the mask's clamp (the authors: 0.3 and 0.8).
+    #[arg(long, default_value_t = 0.3)]
+    pub guided_min: f32,
+    #[arg(long, default_value_t = 0.8)]
+    pub guided_max: f32,
 }
 
 /// Every demo's boxes, by demo name.
 type DemoBoxes = BTreeMap<String, Vec<BoxPx>>;
+
+/// The guided overlay's settings and every demo's patch maps, from `--guided-rois`.
+fn guided_spec(
+    args: &FeaturesArgs,
+    dataset: &Dataset,
+) -> Result<Option<(GuidedSpec, BTreeMap<String, DemoGuide>)>> {
+    let Some(path) = &args.guided_rois else {
+        return Ok(None);
+    };
+    if args.view.is_none() {
+        anyhow::bail!("--guided-rois is for a policy cache: give --view whole|crop|low-res-crop");
+    }
+    if args.flip {
+        anyhow::bail!("--guided-rois and --flip: MirrorAug's mirrored caches take Random Overlay");
+    }
+    let overlay = GuidedOverlay::new(args.guided_noise, args.guided_min, args.guided_max)?;
+    let file = RoiFile::open(path)?;
+    let p = file.provenance();
+    if let Some(cam) = &p.camera {
+        if *cam != args.camera {
+            anyhow::bail!(
+                "{}: its maps are of camera {cam}, not --camera {}",
+                path.display(),
+                args.camera
+            );
+        }
+    }
+    let grid = p.grid.with_context(|| {
+        format!("{}: no token grid in its provenance: a box-only ROI file has no map to guide the overlay", path.display())
+    })?;
+    let mut guides = BTreeMap::new();
+    for d in dataset.demos() {
+        let i = file.demo_index(&d.name).with_context(|| {
+            format!(
+                "{}: no ROIs for {} of {}",
+                path.display(),
+                d.name,
+                dataset.path().display()
+            )
+        })?;
+        let r = file.demo(i)?;
+        let maps: Vec<Vec<f32>> = match (&r.fused, &r.mask) {
+            (Some(f), _) => (0..d.len).map(|t| f.frame(t).to_vec()).collect(),
+            (None, Some(m)) => (0..d.len)
+                .map(|t| m.frame(t).iter().map(|&v| f32::from(v)).collect())
+                .collect(),
+            (None, None) => anyhow::bail!(
+                "{}: data/{}: neither roi/fused nor roi/mask: no map to guide the overlay",
+                path.display(),
+                d.name
+            ),
+        };
+        let views = r.view.clone().with_context(|| {
+            format!(
+                "{}: data/{}: no roi/view (the crop its tokens saw)",
+                path.display(),
+                d.name
+            )
+        })?;
+        guides.insert(d.name.clone(), DemoGuide { grid, maps, views });
+    }
+    let rois = format!("{} ({})", path.display(), p.source.kind());
+    Ok(Some((GuidedSpec { overlay, rois }, guides)))
+}
 
 /// The policy view's settings and every demo's boxes, from the flags.
 fn policy_spec(
@@ -129,6 +207,7 @@ fn policy_spec(
             encoder_px: args.encoder_px,
             rois,
             flip: args.flip,
+            guided: None,
         },
         boxes,
     )))
@@ -159,9 +238,17 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
     };
     let crop_px = cache::crop_side(frame_side);
     let policy = policy_spec(&args, &dataset)?;
+    let guided = guided_spec(&args, &dataset)?;
     let (policy, boxes) = match policy {
         Some((p, b)) => (Some(p), b),
         None => (None, None),
+    };
+    let (policy, guides) = match (policy, guided) {
+        (Some(mut p), Some((g, maps))) => {
+            p.guided = Some(g);
+            (Some(p), Some(maps))
+        }
+        (p, _) => (p, None),
     };
     let cfg = BuildConfig {
         camera: args.camera.clone(),
@@ -177,6 +264,7 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
         textures: &textures,
         batch_frames: args.batch_frames,
         boxes: boxes.as_ref(),
+        masks: guides.as_ref(),
     };
     let total = dataset.total_frames() as u64;
     let bar = ProgressBar::new(total);

@@ -1225,6 +1225,7 @@ mod tests {
                 encoder_px: 112,
                 rois: source.map(|s| format!("r.hdf5 ({s})")),
                 flip: false,
+                guided: None,
             },
             roi_source: source.map(str::to_string),
         };

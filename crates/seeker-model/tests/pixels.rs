@@ -99,6 +99,7 @@ fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
         textures: &textures,
         batch_frames: 4,
         boxes: None,
+        masks: None,
     };
     cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
 

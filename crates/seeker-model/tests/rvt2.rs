@@ -103,6 +103,7 @@ fn build_cache(ds: &Dataset, out: &Path) {
         textures: &textures,
         batch_frames: 8,
         boxes: None,
+        masks: None,
     };
     cache::build(ds, &net, &cfg, out, &mut |_| {}, &|| false).unwrap();
 }

@@ -107,6 +107,18 @@ impl Default for PolicyModel {
     }
 }
 
+/// Which overlay the overlaid views of the agentview cache carry.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OverlayKind {
+    /// Random Overlay at constant α (the policy table's rows).
+    #[default]
+    Random,
+    /// The mask-guided overlay of an ROI file's patch maps (`seeker features --guided-rois`):
+    /// the background table's Seeker-guided and RVT2-guided rows.
+    Guided,
+}
+
 /// Steps, checkpoints, seeds and the overlay's warm-up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -119,6 +131,8 @@ pub struct PolicySchedule {
     pub overlay_prob: f32,
     /// … reached linearly from 0 over this many steps (the authors: 2 500).
     pub overlay_warmup_steps: usize,
+    /// random | guided: the agentview cache's overlaid views must be of this kind.
+    pub overlay: OverlayKind,
 }
 
 impl Default for PolicySchedule {
@@ -130,6 +144,7 @@ impl Default for PolicySchedule {
             seed: 0,
             overlay_prob: 0.5,
             overlay_warmup_steps: 2500,
+            overlay: OverlayKind::Random,
         }
     }
 }

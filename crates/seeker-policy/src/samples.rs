@@ -357,6 +357,17 @@ impl PolicySet {
                     ));
                 }
             }
+            let guided = a.spec.guided.is_some();
+            if guided != (cfg.schedule.overlay == crate::config::OverlayKind::Guided) {
+                return Err(SeekerError::file(
+                    &spec.agentview,
+                    if guided {
+                        "carries the guided overlay, but schedule.overlay is random: set overlay = \"guided\""
+                    } else {
+                        "carries Random Overlay, but schedule.overlay is guided: make it with `seeker features --guided-rois ROIS`"
+                    },
+                ));
+            }
             if e.spec.view.mode.crops() {
                 return Err(SeekerError::file(
                     &spec.eye_in_hand,

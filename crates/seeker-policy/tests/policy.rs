@@ -6,15 +6,17 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use seeker_data::image::{BoxPx, PolicyView, TextureBank, ViewMode};
+use seeker_data::image::{BoxPx, GuidedOverlay, PolicyView, TextureBank, ViewMode};
 use seeker_data::roi_file::{ImageSize, Source};
 use seeker_data::{
     Dataset, DatasetWriter, KeyTarget, Provenance, RoiDemo, RoiWriter, WriteOptions,
 };
-use seeker_policy::config::{PolicyConfig, PolicyDataset, PolicyModel, PolicySchedule};
+use seeker_policy::config::{
+    OverlayKind, PolicyConfig, PolicyDataset, PolicyModel, PolicySchedule,
+};
 use seeker_policy::samples::PolicySet;
 use seeker_policy::{PolicyCheckpoint, PolicyTrainer};
-use seeker_vision::cache::{self, AugmentSpec, BuildConfig, PolicySpec};
+use seeker_vision::cache::{self, AugmentSpec, BuildConfig, DemoGuide, GuidedSpec, PolicySpec};
 use seeker_vision::{Backbone, BackboneKind};
 
 fn weights() -> PathBuf {
@@ -133,6 +135,21 @@ fn build_flipped(
     out: &Path,
     flip: bool,
 ) {
+    build_with(ds, net, camera, mode, boxes, out, flip, None)
+}
+
+/// A policy cache; `guided` gives the guided overlay and its maps.
+#[allow(clippy::too_many_arguments)]
+fn build_with(
+    ds: &Dataset,
+    net: &Backbone,
+    camera: &str,
+    mode: ViewMode,
+    boxes: Option<&BTreeMap<String, Vec<BoxPx>>>,
+    out: &Path,
+    flip: bool,
+    guided: Option<(GuidedSpec, &BTreeMap<String, DemoGuide>)>,
+) {
     let textures = TextureBank::procedural(4, 64, 0).unwrap();
     let cfg = BuildConfig {
         camera: camera.into(),
@@ -148,11 +165,13 @@ fn build_flipped(
                 encoder_px: 112,
                 rois: boxes.map(|_| "rois.hdf5 (oracle)".to_string()),
                 flip,
+                guided: guided.as_ref().map(|g| g.0.clone()),
             }),
         },
         textures: &textures,
         batch_frames: 4,
         boxes,
+        masks: guided.map(|g| g.1),
     };
     cache::build(ds, net, &cfg, out, &mut |_| {}, &|| false).unwrap();
 }
@@ -357,11 +376,13 @@ fn bad_input_is_refused_in_one_line() {
                 encoder_px: 112,
                 rois: None,
                 flip: false,
+                guided: None,
             }),
         },
         textures: &textures,
         batch_frames: 4,
         boxes: None,
+        masks: None,
     };
     let err = cache::build(&ds, &net, &bc, &root.join("x"), &mut |_| {}, &|| false)
         .unwrap_err()
@@ -380,6 +401,7 @@ fn bad_input_is_refused_in_one_line() {
     }
     let bc = BuildConfig {
         boxes: Some(&far),
+        masks: None,
         ..bc
     };
     let err = cache::build(&ds, &net, &bc, &root.join("y"), &mut |_| {}, &|| false)
@@ -421,6 +443,7 @@ fn bad_input_is_refused_in_one_line() {
             ..bc.augment.clone()
         },
         boxes: None,
+        masks: None,
         ..bc
     };
     cache::build(&ds, &net, &seeker, &root.join("s"), &mut |_| {}, &|| false).unwrap();
@@ -520,4 +543,63 @@ fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
     cfg.mirror.frame_pos = [0.0, 0.3, 1.0];
     let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
     assert!(err.contains("does not fit camera agentview"), "{err}");
+}
+
+/// `schedule.overlay` selects the overlay: a guided agentview cache trains under
+/// `overlay = "guided"` and is refused under the default, and the other way round.
+#[test]
+fn the_overlay_key_must_match_the_agentview_cache() {
+    let fx = fixture();
+    let root = &fx.root;
+    let ds = Dataset::open(root.join("d.hdf5")).unwrap();
+    let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    let grid = seeker_data::roi_file::TokenGrid {
+        grid: [14, 14],
+        stride_px: 16.0,
+        offset_px: 7.5,
+        input_px: 224.0,
+    };
+    let maps: BTreeMap<String, DemoGuide> = ds
+        .demos()
+        .iter()
+        .map(|d| {
+            let g = DemoGuide {
+                grid,
+                maps: (0..d.len)
+                    .map(|t| (0..196).map(|c| ((c + t) % 7) as f32).collect())
+                    .collect(),
+                views: vec![[8.0, 8.0, 224.0]; d.len],
+            };
+            (d.name.clone(), g)
+        })
+        .collect();
+    let spec = GuidedSpec {
+        overlay: GuidedOverlay::default(),
+        rois: "rois.hdf5 (seeker)".into(),
+    };
+    build_with(
+        &ds,
+        &net,
+        "agentview",
+        ViewMode::Whole,
+        None,
+        &root.join("guided"),
+        false,
+        Some((spec, &maps)),
+    );
+    let err = PolicySet::load(&config(root, "guided", false, "g", 10), None)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("guided overlay") && err.contains("overlay = \"guided\""),
+        "{err}"
+    );
+    let mut cfg = config(root, "guided", false, "g", 10);
+    cfg.schedule.overlay = OverlayKind::Guided;
+    assert!(PolicySet::load(&cfg, None).is_ok());
+    let mut cfg = config(root, "whole", false, "w", 10);
+    cfg.schedule.overlay = OverlayKind::Guided;
+    let err = PolicySet::load(&cfg, None).err().unwrap().to_string();
+    assert!(err.contains("--guided-rois"), "{err}");
 }

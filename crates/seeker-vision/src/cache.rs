@@ -33,7 +33,9 @@ use rand_chacha::ChaCha8Rng;
 use seeker_data::atomic::TempPath;
 use std::collections::BTreeMap;
 
-use seeker_data::image::{ops, BoxPx, Image, PolicyView, RandomOverlay, TextureBank};
+use seeker_data::image::{
+    ops, BoxPx, GuidedOverlay, Image, PolicyView, RandomOverlay, TextureBank, ViewOverlay,
+};
 use seeker_data::{Dataset, DemoInfo, StoredArray};
 use serde::{Deserialize, Serialize};
 
@@ -73,6 +75,18 @@ pub struct PolicySpec {
     /// MirrorAug's mirrored cache: every frame is flipped left–right before its views are cut.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub flip: bool,
+    /// The mask-guided overlay instead of Random Overlay on the overlaid views: its settings
+    /// and the ROI file whose patch maps are the masks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guided: Option<GuidedSpec>,
+}
+
+/// A policy cache's mask-guided overlay.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuidedSpec {
+    pub overlay: GuidedOverlay,
+    /// The ROI file of the masks, as `<path> (<provenance>)`.
+    pub rois: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -162,6 +176,9 @@ pub struct ViewSpec {
     /// Policy views: the jitter draw the view was made with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub jitter: Option<seeker_data::image::Jitter>,
+    /// Guided overlay: the seed of the view's mask noise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub overlay_seed: Option<u64>,
 }
 
 /// What `build` does.
@@ -173,6 +190,42 @@ pub struct BuildConfig<'a> {
     pub batch_frames: usize,
     /// A policy cache's boxes: per demo name, one ROI per frame in stored-frame pixels.
     pub boxes: Option<&'a BTreeMap<String, Vec<BoxPx>>>,
+    /// The guided overlay's patch maps, per demo name.
+    pub masks: Option<&'a BTreeMap<String, DemoGuide>>,
+}
+
+/// One demo's guided-overlay maps from an ROI file: the token grid, and per frame the patch
+/// map (`roi/fused`, else the patch mask) and the crop of the stored frame its tokens saw
+/// (`roi/view`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoGuide {
+    pub grid: seeker_data::roi_file::TokenGrid,
+    pub maps: Vec<Vec<f32>>,
+    pub views: Vec<[f32; 3]>,
+}
+
+impl DemoGuide {
+    /// Frame `t`'s mask on a `work_px²` work image of a `frame_w × frame_h` stored frame.
+    pub fn work_mask(
+        &self,
+        t: usize,
+        frame_w: usize,
+        frame_h: usize,
+        work_px: usize,
+    ) -> Result<Vec<f32>> {
+        let (map, view) = match (self.maps.get(t), self.views.get(t)) {
+            (Some(m), Some(v)) => (m, *v),
+            _ => {
+                return Err(VisionError::input(
+                    "guided overlay",
+                    format!("no map for frame {t}"),
+                ))
+            }
+        };
+        Ok(seeker_data::image::work_mask(
+            map, &self.grid, view, frame_w, frame_h, work_px,
+        )?)
+    }
 }
 
 fn image_key(camera: &str) -> String {
@@ -215,6 +268,7 @@ pub fn centre_view(frame_px: [usize; 2], side: usize) -> ViewSpec {
         overlay: None,
         focus: None,
         jitter: None,
+        overlay_seed: None,
     }
 }
 
@@ -238,6 +292,7 @@ pub fn random_view<R: Rng + ?Sized>(
         overlay: overlay.sample(textures, rng),
         focus: None,
         jitter: None,
+        overlay_seed: None,
     }
 }
 
@@ -286,7 +341,7 @@ pub fn policy_views(
 ) -> Result<Vec<ViewSpec>> {
     let mut rng = frame_rng(spec.seed, demo_number, frame);
     let view = &policy.view;
-    let make = |jitter: seeker_data::image::Jitter, overlay| -> Result<ViewSpec> {
+    let make = |jitter: seeker_data::image::Jitter, overlay, overlay_seed| -> Result<ViewSpec> {
         let focus = roi
             .map(|b| view.focus_box(b, frame_px[1], frame_px[0], &jitter))
             .transpose()?;
@@ -297,28 +352,53 @@ pub fn policy_views(
             overlay,
             focus,
             jitter: Some(jitter),
+            overlay_seed,
         })
     };
-    let mut views = vec![make(view.no_jitter(), None)?];
+    let mut views = vec![make(view.no_jitter(), None, None)?];
     for k in 1..=spec.count {
         let jitter = view.draw(&mut rng);
         let overlay = (k > spec.count / 2 && !textures.is_empty())
             .then(|| rng.random_range(0..textures.len()));
-        views.push(make(jitter, overlay)?);
+        // Drawn only for guided caches, so Random Overlay caches keep their draws.
+        let seed = (overlay.is_some() && policy.guided.is_some()).then(|| rng.random::<u64>());
+        views.push(make(jitter, overlay, seed)?);
     }
     Ok(views)
 }
 
-/// Render a view of a policy cache as the backbone's `encoder_px²` input.
+/// Render a view of a policy cache as the backbone's `encoder_px²` input; `mask` is the
+/// frame's guided-overlay mask on the work image (required by a guided cache's overlaid
+/// views).
 pub fn render_policy_view(
     frame: &Image<u8>,
     view: &ViewSpec,
     spec: &AugmentSpec,
     policy: &PolicySpec,
     textures: &TextureBank,
+    mask: Option<&[f32]>,
 ) -> Result<Image<u8>> {
     let jitter = view.jitter.unwrap_or_else(|| policy.view.no_jitter());
-    let overlay = view.overlay.map(|i| (spec.overlay_alpha, textures, i));
+    let overlay = match (view.overlay, &policy.guided) {
+        (None, _) => None,
+        (Some(index), None) => Some(ViewOverlay::Constant {
+            alpha: spec.overlay_alpha,
+            bank: textures,
+            index,
+        }),
+        (Some(index), Some(g)) => {
+            let mask = mask.ok_or_else(|| {
+                VisionError::input("guided overlay", "an overlaid view needs its frame's mask")
+            })?;
+            Some(ViewOverlay::Guided {
+                overlay: g.overlay,
+                bank: textures,
+                index,
+                mask,
+                seed: view.overlay_seed.unwrap_or(0),
+            })
+        }
+    };
     policy_input(frame, policy, view.focus.as_ref(), &jitter, overlay)
 }
 
@@ -330,7 +410,7 @@ pub fn policy_input(
     policy: &PolicySpec,
     focus: Option<&BoxPx>,
     jitter: &seeker_data::image::Jitter,
-    overlay: Option<(f32, &TextureBank, usize)>,
+    overlay: Option<ViewOverlay<'_>>,
 ) -> Result<Image<u8>> {
     let img = policy.view.render(frame, focus, jitter, overlay)?;
     if img.height() == policy.encoder_px {
@@ -454,6 +534,32 @@ fn check_policy(
         return Ok(());
     };
     policy.view.validate().map_err(|why| cache_err(dir, why))?;
+    if let Some(g) = &policy.guided {
+        if policy.flip {
+            return Err(cache_err(
+                dir,
+                "a mirrored cache takes Random Overlay, not the guided overlay",
+            ));
+        }
+        for d in dataset.demos() {
+            let guide = cfg.masks.and_then(|m| m.get(&d.name));
+            let cells = guide.map_or(0, |g| g.grid.cells());
+            let ok = guide.is_some_and(|m| {
+                m.maps.len() == d.len
+                    && m.views.len() == d.len
+                    && m.maps.iter().all(|f| f.len() == cells)
+            });
+            if !ok {
+                return Err(cache_err(
+                    dir,
+                    format!(
+                        "{}: the guided overlay needs one patch map and view per frame from {}",
+                        d.name, g.rois
+                    ),
+                ));
+            }
+        }
+    }
     backbone.kind().grid_at(policy.encoder_px)?;
     let needs = policy.view.mode.crops() || policy.rois.is_some();
     match cfg.boxes {
@@ -691,6 +797,16 @@ impl DemoJob<'_> {
                             format!("{} frame {t}: {e}", self.demo.name),
                         )
                     })?;
+                    let mask = match (
+                        &policy.guided,
+                        cfg.masks.and_then(|m| m.get(&self.demo.name)),
+                    ) {
+                        (Some(_), Some(g)) if views.iter().any(|v| v.overlay.is_some()) => {
+                            Some(g.work_mask(t, frame_px[1], frame_px[0], policy.view.work_px)?)
+                        }
+                        _ => None,
+                    };
+                    let mask = mask.as_deref();
                     for v in &views {
                         batch.push(render_policy_view(
                             &frame,
@@ -698,6 +814,7 @@ impl DemoJob<'_> {
                             &cfg.augment,
                             policy,
                             cfg.textures,
+                            mask,
                         )?);
                     }
                     views

@@ -72,6 +72,7 @@ fn cache_round_trip_resume_and_refusals() {
         textures: &textures,
         batch_frames: 2,
         boxes: None,
+        masks: None,
     };
     let out = dir.path().join("cache");
     let mut calls = 0;
@@ -98,6 +99,7 @@ fn cache_round_trip_resume_and_refusals() {
             overlay: None,
             focus: None,
             jitter: None,
+            overlay_seed: None,
         }
     );
     let img = Image::new(240, 240, 3, frame(1, 1)).unwrap();
@@ -189,6 +191,7 @@ fn an_interrupted_build_keeps_finished_demos_only() {
         textures: &textures,
         batch_frames: 1,
         boxes: None,
+        masks: None,
     };
     let out = dir.path().join("cache");
     // stop after demo_0 (three one-frame batches) and the first batch of demo_1
@@ -215,4 +218,73 @@ fn an_interrupted_build_keeps_finished_demos_only() {
     );
     let report = cache::build(&data, &net, &cfg, &out, &mut |_| {}, &|| false).unwrap();
     assert_eq!(report.demos_computed, 1);
+}
+
+/// The guided overlay on a policy view: where the ROI's map is hot the view keeps the image
+/// (weight 0.8), elsewhere the texture shows (weight 0.3); Random Overlay is the same
+/// everywhere. The views of a guided cache carry their noise seed; a Random Overlay cache's
+/// draws are unchanged by the guided code path.
+#[test]
+fn the_guided_overlay_keeps_what_the_map_sees() {
+    use seeker_data::image::{GuidedOverlay, PolicyView, ViewMode};
+    use seeker_data::roi_file::TokenGrid;
+    use seeker_vision::cache::{
+        policy_views, render_policy_view, DemoGuide, GuidedSpec, PolicySpec,
+    };
+    let frame = Image::filled(240, 240, 3, 250u8).unwrap();
+    let textures = TextureBank::from_images(vec![Image::filled(8, 8, 3, 0u8).unwrap()]).unwrap();
+    // A 2 × 2 map over the whole frame (stride 112 in a 224 input seeing the full 240
+    // frame), hot on its left column.
+    let guide = DemoGuide {
+        grid: TokenGrid {
+            grid: [2, 2],
+            stride_px: 112.0,
+            offset_px: 0.0,
+            input_px: 224.0,
+        },
+        maps: vec![vec![1.0, 0.0, 1.0, 0.0]],
+        views: vec![[0.0, 0.0, 240.0]],
+    };
+    let mut policy = PolicySpec {
+        view: PolicyView::with_mode(ViewMode::Whole),
+        encoder_px: 84,
+        rois: None,
+        flip: false,
+        guided: Some(GuidedSpec {
+            overlay: GuidedOverlay::new(0.0, 0.3, 0.8).unwrap(),
+            rois: "r.hdf5 (seeker)".into(),
+        }),
+    };
+    let mut aug = spec(4);
+    aug.policy = Some(policy.clone());
+    let views = policy_views(&aug, &policy, [240, 240], 0, 0, None, &textures).unwrap();
+    let overlaid = views.iter().find(|v| v.overlay.is_some()).unwrap();
+    assert!(overlaid.overlay_seed.is_some());
+    let mask = guide.work_mask(0, 240, 240, policy.view.work_px).unwrap();
+    let img = render_policy_view(&frame, overlaid, &aug, &policy, &textures, Some(&mask)).unwrap();
+    let (w, h) = (img.width(), img.height());
+    let px = |x: usize, y: usize| img.data()[(y * w + x) * 3] as f32;
+    assert!(
+        (px(2, h / 2) - 200.0).abs() <= 2.0,
+        "left: 0.8 × 250 = {}",
+        px(2, h / 2)
+    );
+    assert!(
+        (px(w - 3, h / 2) - 75.0).abs() <= 2.0,
+        "right: 0.3 × 250 = {}",
+        px(w - 3, h / 2)
+    );
+    assert!(render_policy_view(&frame, overlaid, &aug, &policy, &textures, None).is_err());
+
+    // Random Overlay: one constant weight, and no noise seed drawn.
+    policy.guided = None;
+    aug.policy = Some(policy.clone());
+    let plain = policy_views(&aug, &policy, [240, 240], 0, 0, None, &textures).unwrap();
+    assert!(plain.iter().all(|v| v.overlay_seed.is_none()));
+    let v = plain.iter().find(|v| v.overlay.is_some()).unwrap();
+    let img = render_policy_view(&frame, v, &aug, &policy, &textures, None).unwrap();
+    assert!(
+        img.data().iter().step_by(3).all(|&x| x == 150),
+        "0.6 × 250 everywhere"
+    );
 }

@@ -19,7 +19,30 @@
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::{ops, BoxPx, Image, ImageError, RandomOverlay, Result, TextureBank};
+use rand::rngs::SmallRng;
+use rand::SeedableRng;
+
+use super::{ops, BoxPx, GuidedOverlay, Image, ImageError, RandomOverlay, Result, TextureBank};
+
+/// What a policy view overlays on its work image before it is cut.
+#[derive(Clone, Copy, Debug)]
+pub enum ViewOverlay<'a> {
+    /// Random Overlay: texture `index` at constant weight `alpha` on the image.
+    Constant {
+        alpha: f32,
+        bank: &'a TextureBank,
+        index: usize,
+    },
+    /// The mask-guided overlay: `mask` holds one weight per work-image pixel (`work_px²`,
+    /// [`GuidedOverlay::mask`]); its noise is drawn from `seed`.
+    Guided {
+        overlay: GuidedOverlay,
+        bank: &'a TextureBank,
+        index: usize,
+        mask: &'a [f32],
+        seed: u64,
+    },
+}
 
 /// What the agentview encoder of a policy row gets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -228,18 +251,33 @@ impl PolicyView {
     }
 
     /// The encoder's input (`view_px²` RGB) from a stored frame. `focus` is the work-image
-    /// box ([`PolicyView::focus_box`]), required by the crop modes; `overlay` blends texture
-    /// `index` of the bank into the work image with weight `alpha` for the frame.
+    /// box ([`PolicyView::focus_box`]), required by the crop modes; `overlay` blends a texture
+    /// into the work image before the cut ([`ViewOverlay`]).
     pub fn render(
         &self,
         frame: &Image<u8>,
         focus: Option<&BoxPx>,
         jitter: &Jitter,
-        overlay: Option<(f32, &TextureBank, usize)>,
+        overlay: Option<ViewOverlay<'_>>,
     ) -> Result<Image<u8>> {
         let mut work = ops::resize_bilinear_u8(frame, self.work_px, self.work_px)?;
-        if let Some((alpha, bank, index)) = overlay {
-            work = RandomOverlay::new(alpha, 1.0)?.apply_index(&work, bank, Some(index))?;
+        match overlay {
+            None => {}
+            Some(ViewOverlay::Constant { alpha, bank, index }) => {
+                work = RandomOverlay::new(alpha, 1.0)?.apply_index(&work, bank, Some(index))?;
+            }
+            Some(ViewOverlay::Guided {
+                overlay,
+                bank,
+                index,
+                mask,
+                seed,
+            }) => {
+                // Xoshiro (rand 0.9's SmallRng, pinned): 50 000 Gaussian draws per view, at a
+                // third of ChaCha8's cost.
+                let mut rng = SmallRng::seed_from_u64(seed);
+                work = overlay.apply(&work, bank, index, mask, &mut rng)?;
+            }
         }
         match self.mode {
             ViewMode::Whole => {

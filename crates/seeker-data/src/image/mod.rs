@@ -13,13 +13,16 @@ pub mod ops;
 pub mod overlay;
 pub mod texture;
 
-pub use crop::{Jitter, PolicyView, ViewMode};
+pub use crop::{Jitter, PolicyView, ViewMode, ViewOverlay};
 pub use ops::{
     center_crop, center_crop_origin, crop, crop_resize, crop_resize_u8, flip_horizontal,
     imagenet_normalize, random_crop, random_crop_origin, resize_bilinear, resize_bilinear_u8,
     to_chw, BoxPx, CropOrigin, IMAGENET_MEAN, IMAGENET_STD,
 };
-pub use overlay::{blend_constant, blend_constant_f32, blend_mask, blend_mask_f32, RandomOverlay};
+pub use overlay::{
+    blend_constant, blend_constant_f32, blend_mask, blend_mask_f32, work_mask, GuidedOverlay,
+    RandomOverlay,
+};
 pub use texture::{TextureBank, TextureKind};
 
 use std::fs;

@@ -122,6 +122,226 @@ impl RandomOverlay {
     }
 }
 
+/// Mask-guided overlay, the authors' `image_augmentation` profile (`method/seeker.yaml`):
+/// the ROI's patch map becomes a per-pixel weight on the image, `Ĩ = M·I + (1 − M)·I_tex`,
+/// so the background is overlaid and what the ROI attends to is kept.
+///
+/// [`GuidedOverlay::mask`]: the map divided by its maximum, clamped to [0, 1] and upsampled
+/// bilinearly (PyTorch's `align_corners = False`: cell centres at the centres of their
+/// pixels). [`GuidedOverlay::apply`]: Gaussian noise of `noise_std` on the mask (never on the
+/// image), clamped to [0, 1], then to `[alpha_min, alpha_max]`, then the blend. The defaults
+/// are the authors': σ 0.05, M in [0.3, 0.8] (the texture keeps 20 % of the weight where the
+/// ROI looks, 70 % elsewhere). A constant mask is Random Overlay.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct GuidedOverlay {
+    pub noise_std: f32,
+    pub alpha_min: f32,
+    pub alpha_max: f32,
+}
+
+impl Default for GuidedOverlay {
+    fn default() -> Self {
+        Self {
+            noise_std: 0.05,
+            alpha_min: 0.3,
+            alpha_max: 0.8,
+        }
+    }
+}
+
+impl GuidedOverlay {
+    /// Errors unless `0 ≤ alpha_min ≤ alpha_max ≤ 1` and the noise is finite and ≥ 0.
+    pub fn new(noise_std: f32, alpha_min: f32, alpha_max: f32) -> Result<Self> {
+        check_unit("guided overlay alpha_min", alpha_min)?;
+        check_unit("guided overlay alpha_max", alpha_max)?;
+        if alpha_min > alpha_max {
+            return Err(ImageError::InvalidParameter {
+                name: "guided overlay alpha_min",
+                expected: "at most alpha_max",
+                value: alpha_min,
+            });
+        }
+        if !noise_std.is_finite() || noise_std < 0.0 {
+            return Err(ImageError::InvalidParameter {
+                name: "guided overlay noise_std",
+                expected: "finite and at least 0",
+                value: noise_std,
+            });
+        }
+        Ok(Self {
+            noise_std,
+            alpha_min,
+            alpha_max,
+        })
+    }
+
+    /// The mask of a `width × height` image from a `[rows, cols]` patch map (row-major):
+    /// `col_of(x)` and `row_of(y)` give the grid coordinates (cell centres at integers) of the
+    /// pixel centre `(x + 0.5, y + 0.5)`, and the map is sampled there bilinearly, clamped at
+    /// its edges. Errors on a map of the wrong length or with a non-finite value; a map that
+    /// is zero everywhere gives a zero mask.
+    pub fn mask(
+        map: &[f32],
+        grid: [usize; 2],
+        width: usize,
+        height: usize,
+        col_of: impl Fn(f32) -> f32,
+        row_of: impl Fn(f32) -> f32,
+    ) -> Result<Vec<f32>> {
+        let [rows, cols] = grid;
+        if rows == 0 || cols == 0 || map.len() != rows * cols {
+            return Err(ImageError::MaskLength {
+                len: map.len(),
+                expected: rows * cols,
+                height: rows,
+                width: cols,
+            });
+        }
+        if let Some(index) = map.iter().position(|v| !v.is_finite()) {
+            return Err(ImageError::MaskValue {
+                index,
+                value: map[index],
+            });
+        }
+        let top = map.iter().copied().fold(0.0f32, f32::max);
+        let norm: Vec<f32> = map
+            .iter()
+            .map(|v| (v / (top + 1e-6)).clamp(0.0, 1.0))
+            .collect();
+        // Bilinear sampling is separable: the two cells and the weight of every column and
+        // of every row, once.
+        let taps = |n: usize, len: usize, of: &dyn Fn(f32) -> f32| -> Vec<(usize, usize, f32)> {
+            (0..len)
+                .map(|i| {
+                    let g = of(i as f32 + 0.5).clamp(0.0, (n - 1) as f32);
+                    let i0 = g.floor() as usize;
+                    (i0.min(n - 1), (i0 + 1).min(n - 1), g - i0 as f32)
+                })
+                .collect()
+        };
+        let xs = taps(cols, width, &col_of);
+        let ys = taps(rows, height, &row_of);
+        let mut out = Vec::with_capacity(width * height);
+        for &(r0, r1, fy) in &ys {
+            let top_row = &norm[r0 * cols..(r0 + 1) * cols];
+            let bottom_row = &norm[r1 * cols..(r1 + 1) * cols];
+            for &(c0, c1, fx) in &xs {
+                let t = top_row[c0] * (1.0 - fx) + top_row[c1] * fx;
+                let b = bottom_row[c0] * (1.0 - fx) + bottom_row[c1] * fx;
+                out.push((t * (1.0 - fy) + b * fy).clamp(0.0, 1.0));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Blends `img` with texture `index` of the bank (fitted to the image) under `mask` (one
+    /// weight per pixel in [0, 1], from [`GuidedOverlay::mask`]), after the noise drawn from
+    /// `rng` and the clamps. Errors on a non-RGB image or a mask of the wrong size.
+    pub fn apply<R: Rng + ?Sized>(
+        &self,
+        img: &Image<u8>,
+        bank: &TextureBank,
+        index: usize,
+        mask: &[f32],
+        rng: &mut R,
+    ) -> Result<Image<u8>> {
+        check_rgb(img)?;
+        let tex = fit(bank, index, img)?;
+        let n = img.height() * img.width();
+        if mask.len() != n {
+            return Err(ImageError::MaskLength {
+                len: mask.len(),
+                expected: n,
+                height: img.height(),
+                width: img.width(),
+            });
+        }
+        if let Some(i) = mask.iter().position(|m| !(0.0..=1.0).contains(m)) {
+            return Err(ImageError::MaskValue {
+                index: i,
+                value: mask[i],
+            });
+        }
+        // One pass: the noisy, clamped weight of a pixel and its three blended channels. The
+        // noise comes in pairs, one pair per two pixels.
+        let mut out = Vec::with_capacity(n * 3);
+        let (src, bg) = (img.data(), tex.data());
+        let mut spare: Option<f32> = None;
+        for ((&m, i3), t3) in mask.iter().zip(src.chunks_exact(3)).zip(bg.chunks_exact(3)) {
+            let w = if self.noise_std > 0.0 {
+                let z = match spare.take() {
+                    Some(z) => z,
+                    None => {
+                        let (a, b) = standard_normal_pair(rng);
+                        spare = Some(b);
+                        a
+                    }
+                };
+                (m + self.noise_std * z).clamp(0.0, 1.0)
+            } else {
+                m
+            };
+            let w = w.clamp(self.alpha_min, self.alpha_max);
+            for (&i, &t) in i3.iter().zip(t3) {
+                out.push(round_u8(w * f32::from(i) + (1.0 - w) * f32::from(t)));
+            }
+        }
+        Image::new(img.height(), img.width(), 3, out)
+    }
+}
+
+/// Two independent draws of N(0, 1) (Marsaglia's polar method: one logarithm and one square
+/// root per pair, no trigonometry; `rand_distr` is not a dependency here).
+fn standard_normal_pair<R: Rng + ?Sized>(rng: &mut R) -> (f32, f32) {
+    loop {
+        let u = 2.0 * rng.random::<f32>() - 1.0;
+        let v = 2.0 * rng.random::<f32>() - 1.0;
+        let s = u * u + v * v;
+        if s > 0.0 && s < 1.0 {
+            let k = (-2.0 * s.ln() / s).sqrt();
+            return (u * k, v * k);
+        }
+    }
+}
+
+/// The guided overlay's mask on a policy view's work image (`work_px²`, the stored
+/// `frame_w × frame_h` frame resized) from one frame of an ROI file: its patch map over the
+/// token grid `grid` (`roi/fused`, or the patch mask), which saw the `view = (top, left, side)`
+/// crop of the stored frame (`roi/view`).
+pub fn work_mask(
+    map: &[f32],
+    grid: &crate::roi_file::TokenGrid,
+    view: [f32; 3],
+    frame_w: usize,
+    frame_h: usize,
+    work_px: usize,
+) -> Result<Vec<f32>> {
+    let [top, left, side] = view;
+    if !(side > 0.0) || work_px == 0 {
+        return Err(ImageError::InvalidParameter {
+            name: "ROI view side",
+            expected: "positive",
+            value: side,
+        });
+    }
+    let (sx, sy) = (
+        frame_w as f32 / work_px as f32,
+        frame_h as f32 / work_px as f32,
+    );
+    let s = grid.input_px / side;
+    // work pixel → stored frame → the backbone's input → grid coordinates (cell centres at
+    // integers: cell c covers offset + stride·c onwards).
+    let to_grid = |i: f32| (i - grid.offset_px) / grid.stride_px - 0.5;
+    GuidedOverlay::mask(
+        map,
+        grid.grid,
+        work_px,
+        work_px,
+        |x| to_grid((x * sx - left) * s),
+        |y| to_grid((y * sy - top) * s),
+    )
+}
+
 /// The bank's texture at the image's size, borrowed when it already fits.
 fn fit<'a>(bank: &'a TextureBank, index: usize, img: &Image<u8>) -> Result<Cow<'a, Image<u8>>> {
     let tex = bank.get(index).ok_or(ImageError::TextureIndex {
@@ -406,5 +626,87 @@ mod tests {
             err.to_string(),
             "texture index 2 is out of range for a bank of 2 textures"
         );
+    }
+
+    #[test]
+    fn the_guided_mask_is_the_map_over_its_max_upsampled_bilinearly() {
+        // A 2 × 2 map upsampled to 4 × 4 with cell centres at pixel 1 and 3 (scale 2): grid
+        // coordinate g = (x + 0.5) / 2 − 0.5, as PyTorch's bilinear with align_corners False.
+        let map = [0.0, 2.0, 4.0, 8.0];
+        let half = |v: f32| v / 2.0 - 0.5;
+        let m = GuidedOverlay::mask(&map, [2, 2], 4, 4, half, half).unwrap();
+        let want = |r: f32, c: f32| {
+            let n = [0.0, 0.25, 0.5, 1.0];
+            let (c, r) = (c.clamp(0.0, 1.0), r.clamp(0.0, 1.0));
+            let top = n[0] * (1.0 - c) + n[1] * c;
+            let bottom = n[2] * (1.0 - c) + n[3] * c;
+            top * (1.0 - r) + bottom * r
+        };
+        for y in 0..4 {
+            for x in 0..4 {
+                let g = |v: usize| (v as f32 + 0.5) / 2.0 - 0.5;
+                let got = m[y * 4 + x];
+                assert!((got - want(g(y), g(x))).abs() < 1e-5, "({x}, {y}): {got}");
+            }
+        }
+        assert!((m[15] - 1.0).abs() < 1e-5 && m[0].abs() < 1e-6);
+        assert!(GuidedOverlay::mask(&[1.0; 3], [2, 2], 4, 4, half, half).is_err());
+        assert!(GuidedOverlay::mask(&[f32::NAN; 4], [2, 2], 4, 4, half, half).is_err());
+    }
+
+    #[test]
+    fn the_guided_blend_keeps_what_the_roi_sees_and_clamps_its_weights() {
+        let img = Image::filled(1, 2, 3, 200u8).unwrap();
+        let bank = TextureBank::from_images(vec![Image::filled(1, 2, 3, 0u8).unwrap()]).unwrap();
+        let g = GuidedOverlay::new(0.0, 0.3, 0.8).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        // Mask 1 → 0.8 of the image; mask 0 → 0.3.
+        let out = g.apply(&img, &bank, 0, &[1.0, 0.0], &mut rng).unwrap();
+        assert_eq!(out.data(), &[160, 160, 160, 60, 60, 60]);
+        // With noise the weights stay in [0.3, 0.8] and vary.
+        let img = Image::filled(64, 64, 3, 200u8).unwrap();
+        let bank = TextureBank::from_images(vec![Image::filled(8, 8, 3, 0u8).unwrap()]).unwrap();
+        let noisy = GuidedOverlay::default();
+        let out = noisy
+            .apply(&img, &bank, 0, &vec![0.55; 64 * 64], &mut rng)
+            .unwrap();
+        let v: Vec<u8> = out.data().iter().step_by(3).copied().collect();
+        assert!(v.iter().all(|&x| (60..=160).contains(&x)));
+        let mean = v.iter().map(|&x| x as f32).sum::<f32>() / v.len() as f32;
+        assert!((mean - 110.0).abs() < 1.5, "{mean}");
+        let sd =
+            (v.iter().map(|&x| (x as f32 - mean).powi(2)).sum::<f32>() / v.len() as f32).sqrt();
+        assert!((sd - 10.0).abs() < 1.5, "σ 0.05 of 200: {sd}");
+        assert!(GuidedOverlay::new(0.05, 0.9, 0.8).is_err());
+        assert!(GuidedOverlay::new(-1.0, 0.3, 0.8).is_err());
+    }
+
+    #[test]
+    fn the_work_mask_follows_the_map_through_the_view_crop() {
+        // A 14 × 14 EfficientNet-style grid (stride 16, offset 7.5) over the 224 centre crop
+        // of a 240 frame; one hot cell at (row 3, col 10): its centre sits at input pixel
+        // (10.5·16 + 7.5, 3.5·16 + 7.5) = (175.5, 63.5), frame pixel (183.5, 71.5), work pixel
+        // (171.27, 66.73) at 224.
+        let grid = crate::roi_file::TokenGrid {
+            grid: [14, 14],
+            stride_px: 16.0,
+            offset_px: 7.5,
+            input_px: 224.0,
+        };
+        let mut map = vec![0.0f32; 196];
+        map[3 * 14 + 10] = 0.5;
+        let m = work_mask(&map, &grid, [8.0, 8.0, 224.0], 240, 240, 224).unwrap();
+        let (i, top) = m.iter().enumerate().fold(
+            (0, 0.0),
+            |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) },
+        );
+        let (x, y) = ((i % 224) as f32 + 0.5, (i / 224) as f32 + 0.5);
+        assert!(
+            (x - 171.27).abs() <= 1.0 && (y - 66.73).abs() <= 1.0,
+            "peak at ({x}, {y})"
+        );
+        assert!(top > 0.95, "the map's maximum maps to 1: {top}");
+        assert!(m[0] == 0.0 && m[223 * 224] == 0.0);
+        assert!(work_mask(&map, &grid, [0.0, 0.0, 0.0], 240, 240, 224).is_err());
     }
 }
