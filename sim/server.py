@@ -15,6 +15,7 @@ Commands
   reset     seed, render -> observation
   step      action [7], render -> observation + reward + goal [6]
   set_state state [..], render -> observation (re-rendering saved states)
+  set_table_texture rgb (bytes) height width | rgb null -> the table's texture, kept over resets
   close     -> {} and exit
 Observations carry the robot proprioception, object poses with world-frame points of their
 geometry (for pixel boxes) and named sites, the flattened simulator state, success, and per
@@ -144,6 +145,38 @@ class Server:
     def __init__(self):
         self.env = None
         self.steps = 0
+        # The table's texture, [H, W, 3] uint8, re-applied after every model rebuild.
+        self.table_texture = None
+
+    def apply_table_texture(self):
+        """Write the table texture into the model's texture memory and, when a render context
+        exists, upload it (a context made later uploads the model's textures itself)."""
+        if self.table_texture is None:
+            return None
+        model = self.env.sim.model._model
+        gid = model.geom("table_visual").id
+        mid = int(model.geom_matid[gid])
+        if mid < 0:
+            raise ValueError("the table has no material to texture")
+        tid = int(np.ravel(model.mat_texid[mid])[0])
+        if tid < 0:
+            raise ValueError("the table's material has no texture")
+        h, w = int(model.tex_height[tid]), int(model.tex_width[tid])
+        src = self.table_texture
+        rows = (np.arange(h) * src.shape[0] // h).clip(0, src.shape[0] - 1)
+        cols = (np.arange(w) * src.shape[1] // w).clip(0, src.shape[1] - 1)
+        fitted = src[rows][:, cols]
+        adr = int(model.tex_adr[tid])
+        model.tex_rgb[adr:adr + h * w * 3] = fitted.reshape(-1)
+        ctx = getattr(self.env.sim, "_render_context_offscreen", None)
+        if ctx is not None:
+            # robosuite 1.4.1's own upload_texture passes its model wrapper, which mujoco
+            # refuses; upload with the raw model on the context's GL context.
+            import mujoco
+
+            ctx.gl_ctx.make_current()
+            mujoco.mjr_uploadTexture(model, ctx.con, tid)
+        return {"texture_height": h, "texture_width": w}
 
     def make(self, req):
         import robosuite as suite
@@ -274,6 +307,7 @@ class Server:
             if req.get("seed") is not None:
                 np.random.seed(int(req["seed"]) % 2**32)
             self.env.reset()
+            self.apply_table_texture()
             return self.observation(bool(req.get("render", False)))
         if cmd == "step":
             action = np.asarray(req["action"], dtype=np.float64)
@@ -291,6 +325,16 @@ class Server:
             self.env.sim.set_state_from_flattened(state)
             self.env.sim.forward()
             return self.observation(bool(req.get("render", False)))
+        if cmd == "set_table_texture":
+            if req.get("rgb") is None:
+                self.table_texture = None
+                return {}
+            h, w = int(req["height"]), int(req["width"])
+            rgb = np.frombuffer(req["rgb"], dtype=np.uint8)
+            if h <= 0 or w <= 0 or rgb.size != h * w * 3:
+                raise ValueError(f"table texture: {rgb.size} bytes for {h}x{w}x3")
+            self.table_texture = rgb.reshape(h, w, 3).copy()
+            return self.apply_table_texture()
         raise ValueError(f"unknown command {cmd!r}")
 
 

@@ -103,6 +103,12 @@ pub struct EvalArgs {
     /// Also write the report (JSON) to this file, atomically.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The table: robosuite's own, or an unseen texture at every episode (the background
+    /// table).
+    #[arg(long, value_enum, default_value_t = crate::sim::Background::Original)]
+    pub background: crate::sim::Background,
+    #[command(flatten)]
+    pub textures: crate::sim::TextureArgs,
     #[command(flatten)]
     pub server: ServerArgs,
     /// Print the report as JSON.
@@ -773,6 +779,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     config.seed_groups = args.seeds;
     config.workers = args.workers;
     config.video_dir = args.video.clone();
+    config.background = crate::sim::background(args.background, &args.textures)?;
     let total = (args.episodes * args.seeds) as u64;
     let bar = ProgressBar::new(total).with_style(
         ProgressStyle::with_template(
@@ -1079,6 +1086,11 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         weights: args.weights.clone(),
         seeker_weights: None,
         out: None,
+        background: crate::sim::Background::Original,
+        textures: crate::sim::TextureArgs {
+            table_textures: None,
+            texture_count: seeker_sim::background::TRAIN_TEXTURES,
+        },
         server: ServerArgs {
             python: None,
             step_timeout: 60,

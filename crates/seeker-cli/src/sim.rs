@@ -21,6 +21,63 @@ pub enum SimCommand {
     /// Add the arm's joint positions and velocities (`obs/robot0_joint_pos`, `_vel`) to a
     /// dataset collected before `sim collect` recorded them, by replaying its states.
     Annotate(AnnotateArgs),
+    /// Re-render a collected dataset from its saved states with the table texture swapped
+    /// every N demos (the authors' texture-variant training data), into a new file.
+    Rerender(RerenderArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RerenderArgs {
+    /// The collected robomimic .hdf5.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// The re-rendered file (written atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Demos per table texture (the authors: 4, so 25 textures over 100 demos).
+    #[arg(long, default_value_t = 4)]
+    pub table_texture_every: usize,
+    #[command(flatten)]
+    pub textures: TextureArgs,
+    #[command(flatten)]
+    pub server: ServerArgs,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Where table textures come from.
+#[derive(Args, Debug, Clone)]
+pub struct TextureArgs {
+    /// A folder with `train/` and `eval/` subfolders of texture images (the authors' layout);
+    /// default: procedural textures, a different seed for each split.
+    #[arg(long = "table-textures")]
+    pub table_textures: Option<PathBuf>,
+    /// Procedural textures per split when no folder is given.
+    #[arg(long, default_value_t = seeker_sim::background::TRAIN_TEXTURES)]
+    pub texture_count: usize,
+}
+
+impl TextureArgs {
+    pub fn load(
+        &self,
+        split: seeker_sim::background::Split,
+    ) -> Result<seeker_sim::background::TableTextures> {
+        Ok(seeker_sim::background::TableTextures::load(
+            split,
+            self.table_textures.as_deref(),
+            self.texture_count,
+        )?)
+    }
+}
+
+/// The table under evaluation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Background {
+    /// robosuite's own table.
+    Original,
+    /// An unseen texture (the evaluation split) at every episode.
+    Shuffled,
 }
 
 #[derive(Args, Debug)]
@@ -64,6 +121,11 @@ pub struct EvalArgs {
     /// Image size for videos.
     #[arg(long, default_value_t = 240)]
     pub image_size: u32,
+    /// The table: robosuite's own, or an unseen texture at every episode.
+    #[arg(long, value_enum, default_value_t = Background::Original)]
+    pub background: Background,
+    #[command(flatten)]
+    pub textures: TextureArgs,
     #[command(flatten)]
     pub server: ServerArgs,
     /// Print the report as JSON.
@@ -122,6 +184,16 @@ pub struct CollectArgs {
     /// Cameras to render.
     #[arg(long, value_delimiter = ',', default_values_t = vec!["agentview".to_string(), "robot0_eye_in_hand".to_string()])]
     pub cameras: Vec<String>,
+    /// Also write the texture variant: every demo re-rendered from its saved states with the
+    /// table texture swapped every N demos (the authors: 4), to `--textured-out`.
+    #[arg(long)]
+    pub table_texture_every: Option<usize>,
+    /// Where the texture variant goes (default: OUT with `_tex<N>` before `.hdf5`, N the
+    /// textures used).
+    #[arg(long)]
+    pub textured_out: Option<PathBuf>,
+    #[command(flatten)]
+    pub textures: TextureArgs,
     #[command(flatten)]
     pub server: ServerArgs,
     /// Print the report as JSON.
@@ -143,6 +215,7 @@ pub fn run(cmd: SimCommand) -> Result<ExitCode> {
         SimCommand::Collect(args) => collect_cmd(args),
         SimCommand::Eval(args) => eval_cmd(args),
         SimCommand::Annotate(args) => annotate_cmd(args),
+        SimCommand::Rerender(args) => rerender_cmd(args),
     }
 }
 
@@ -204,7 +277,71 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
             report.bytes_per_demo / 1e6
         );
     }
+    if let Some(every) = args.table_texture_every {
+        let textures = args.textures.load(seeker_sim::background::Split::Train)?;
+        let used = report.demos.div_ceil(every.max(1)).min(textures.len());
+        let out = args.textured_out.clone().unwrap_or_else(|| {
+            let stem = args
+                .out
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            args.out.with_file_name(format!("{stem}_tex{used}.hdf5"))
+        });
+        rerender_run(&args.out, &out, every, textures, &args.server, args.json)?;
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+fn rerender_cmd(args: RerenderArgs) -> Result<ExitCode> {
+    let textures = args.textures.load(seeker_sim::background::Split::Train)?;
+    rerender_run(
+        &args.dataset,
+        &args.out,
+        args.table_texture_every,
+        textures,
+        &args.server,
+        args.json,
+    )?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn rerender_run(
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+    every: usize,
+    textures: seeker_sim::background::TableTextures,
+    server: &ServerArgs,
+    json: bool,
+) -> Result<()> {
+    let demos = seeker_data::Dataset::open(dataset)?.demos().len();
+    let bar = ProgressBar::new(demos as u64).with_style(
+        ProgressStyle::with_template("  textures {bar:30} {pos}/{len} demos [{elapsed_precise}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let config = seeker_sim::background::RerenderConfig {
+        dataset: dataset.to_path_buf(),
+        out: out.to_path_buf(),
+        every,
+        textures,
+    };
+    let report = seeker_sim::background::rerender(&config, &server.config(), &Bar(bar.clone()))
+        .with_context(|| format!("re-rendering {} with table textures", dataset.display()))?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: {} demos ({} frames) re-rendered on {} table textures, {} demos each, in {:.1} s",
+            report.out,
+            report.demos,
+            report.frames,
+            report.textures_used.len(),
+            every,
+            report.seconds
+        );
+    }
+    Ok(())
 }
 
 fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
@@ -218,6 +355,7 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
     config.workers = args.workers;
     config.video_dir = args.video.clone();
     config.image_size = args.image_size;
+    config.background = background(args.background, &args.textures)?;
     let total = (args.episodes * args.seeds) as u64;
     let bar = ProgressBar::new(total).with_style(
         ProgressStyle::with_template(
@@ -248,6 +386,19 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The evaluation split of the table textures for `--background shuffled`.
+pub(crate) fn background(
+    b: Background,
+    textures: &TextureArgs,
+) -> Result<Option<std::sync::Arc<seeker_sim::background::TableTextures>>> {
+    Ok(match b {
+        Background::Original => None,
+        Background::Shuffled => Some(std::sync::Arc::new(
+            textures.load(seeker_sim::background::Split::Eval)?,
+        )),
+    })
 }
 
 /// One line per seed group of an evaluation.

@@ -314,6 +314,16 @@ impl DemoWriter<'_> {
 
     /// Copies every per-frame key of demo `demo` of `source` (merging datasets).
     pub fn copy_from(&mut self, source: &Dataset, demo: usize) -> Result<()> {
+        self.copy_from_except(source, demo, &|_| false)
+    }
+
+    /// [`DemoWriter::copy_from`] without the keys (`obs/agentview_image`, …) `skip` names.
+    pub fn copy_from_except(
+        &mut self,
+        source: &Dataset,
+        demo: usize,
+        skip: &dyn Fn(&str) -> bool,
+    ) -> Result<()> {
         fn copy<T: Element>(
             w: &mut DemoWriter<'_>,
             a: &crate::StoredArray,
@@ -323,6 +333,9 @@ impl DemoWriter<'_> {
         }
         for a in source.arrays(demo)? {
             let key = a.key().splitn(3, '/').nth(2).unwrap_or(a.key()).to_string();
+            if skip(&key) {
+                continue;
+            }
             match a.dtype() {
                 Dtype::U8 => copy::<u8>(self, &a, &key)?,
                 Dtype::U16 => copy::<u16>(self, &a, &key)?,

@@ -242,6 +242,25 @@ impl SimClient {
         })
     }
 
+    /// Puts `rgb` (`[height, width, 3]` uint8, row-major) on the table from now on, across
+    /// resets; `None` goes back to robosuite's own texture at the next model rebuild.
+    pub fn set_table_texture(&mut self, rgb: Option<(&[u8], usize, usize)>) -> Result<()> {
+        let req = match rgb {
+            Some((rgb, height, width)) => Request::SetTableTexture {
+                rgb: Some(rgb.to_vec()),
+                height,
+                width,
+            },
+            None => Request::SetTableTexture {
+                rgb: None,
+                height: 0,
+                width: 0,
+            },
+        };
+        let _: serde_json::Value = self.call(&req)?;
+        Ok(())
+    }
+
     /// Asks the server to exit; kills it if it does not within a second.
     pub fn close(mut self) {
         if !self.broken {

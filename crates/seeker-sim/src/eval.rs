@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
+use crate::background::{shuffled_order, TableTextures};
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
 use crate::expert::Policy;
@@ -30,6 +31,9 @@ pub struct EvalConfig {
     pub video_dir: Option<PathBuf>,
     pub image_size: u32,
     pub max_retries: usize,
+    /// `--background shuffled`: the evaluation split of the table textures, one per episode
+    /// (job `j` of the run on texture `order[j mod n]`, the order a permutation of seed 0).
+    pub background: Option<std::sync::Arc<TableTextures>>,
 }
 
 impl EvalConfig {
@@ -43,6 +47,7 @@ impl EvalConfig {
             video_dir: None,
             image_size: 240,
             max_retries: 3,
+            background: None,
         }
     }
 }
@@ -54,6 +59,9 @@ pub struct EpisodeSummary {
     pub success: bool,
     pub steps: usize,
     pub retries: usize,
+    /// The table texture of the episode (`--background shuffled`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub table_texture: Option<String>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -74,6 +82,9 @@ pub struct EvalReport {
     /// Population standard deviation over the groups.
     pub std: f64,
     pub retries: usize,
+    /// Where the evaluation's table textures came from (`--background shuffled`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub table_textures: Option<String>,
     pub episodes: Vec<EpisodeSummary>,
 }
 
@@ -103,6 +114,11 @@ pub fn evaluate(
         .collect();
     let next = AtomicUsize::new(0);
     let results = Mutex::new(Vec::new());
+    let order = config
+        .background
+        .as_ref()
+        .map(|t| shuffled_order(t.len(), 0))
+        .unwrap_or_default();
     let worker = |abort: &AtomicBool| -> Result<()> {
         let mut policy = make_policy();
         // Render for the policy's cameras, and agentview for videos.
@@ -140,8 +156,16 @@ pub fn evaluate(
                 break;
             };
             let video = config.video_dir.is_some();
-            let (episode, retries) = sim
-                .run(|c| rollout_rendering(c, policy.as_mut(), config.task, seed, render, video))?;
+            let texture = match (&config.background, order.get(j % order.len().max(1))) {
+                (Some(t), Some(&i)) => Some((t, i)),
+                _ => None,
+            };
+            let (episode, retries) = sim.run(|c| {
+                if let Some((t, i)) = texture {
+                    t.apply(c, i)?;
+                }
+                rollout_rendering(c, policy.as_mut(), config.task, seed, render, video)
+            })?;
             if let Some(dir) = &config.video_dir {
                 write_gif(
                     &dir.join(format!("{}_seed{seed}.gif", config.task.name())),
@@ -154,6 +178,7 @@ pub fn evaluate(
                 success: episode.success,
                 steps: episode.steps.len(),
                 retries,
+                table_texture: texture.map(|(t, i)| t.label(i).to_string()),
             };
             let n = {
                 let mut r = results
@@ -192,6 +217,7 @@ pub fn evaluate(
         mean,
         std,
         retries: episodes.iter().map(|e| e.retries).sum(),
+        table_textures: config.background.as_ref().map(|t| t.source.clone()),
         episodes,
     })
 }

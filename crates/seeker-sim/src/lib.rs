@@ -2,6 +2,7 @@
 //! scripted experts, demonstration collection with ground-truth ROIs, and closed-loop
 //! evaluation. All task logic lives here; the Python server only wraps the environment.
 
+pub mod background;
 pub mod camera;
 pub mod client;
 pub mod collect;

@@ -50,6 +50,14 @@ pub enum Request {
         state: Vec<f64>,
         render: bool,
     },
+    /// Replaces the table's texture (`[height, width, 3]` uint8, fitted to the model's
+    /// texture), kept over resets; `rgb: None` keeps the model's own from the next rebuild.
+    SetTableTexture {
+        #[serde(with = "serde_bytes")]
+        rgb: Option<Vec<u8>>,
+        height: usize,
+        width: usize,
+    },
     Ping,
     Close,
 }
@@ -61,6 +69,7 @@ impl Request {
             Request::Reset { .. } => "reset",
             Request::Step { .. } => "step",
             Request::SetState { .. } => "set_state",
+            Request::SetTableTexture { .. } => "set_table_texture",
             Request::Ping => "ping",
             Request::Close => "close",
         }

@@ -428,3 +428,105 @@ fn absolute_actions_replay_the_demo_in_an_absolute_environment() {
         "the absolute replay did not succeed"
     );
 }
+
+/// The table textures: a re-render from the saved states on two training textures changes the
+/// table's pixels and nothing else (every other key copied, depth equal to the collected depth
+/// to the millimetre, since the states are the same), and records the texture per demo; an
+/// evaluation with shuffled backgrounds draws from the evaluation split, never a training
+/// texture, and says which.
+#[test]
+fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
+    use seeker_sim::background::{rerender, RerenderConfig, Split, TableTextures};
+    use seeker_sim::eval::{evaluate, EvalConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("Lift.hdf5");
+    let mut config = CollectConfig::new(Task::Lift, 2, out.clone());
+    config.image_size = 64;
+    config.depth = Some(32);
+    config.cameras = vec!["agentview".into()];
+    collect(&config, &server(), &()).unwrap();
+
+    let train = TableTextures::load(Split::Train, None, 3).unwrap();
+    let eval = TableTextures::load(Split::Eval, None, 3).unwrap();
+    for i in 0..3 {
+        for j in 0..3 {
+            assert_ne!(
+                train.image(i),
+                eval.image(j),
+                "train {i} and eval {j} coincide"
+            );
+        }
+    }
+    let tex = dir.path().join("Lift_tex.hdf5");
+    let report = rerender(
+        &RerenderConfig {
+            dataset: out.clone(),
+            out: tex.clone(),
+            every: 1,
+            textures: train,
+        },
+        &server(),
+        &(),
+    )
+    .unwrap();
+    assert_eq!(
+        report.textures_used,
+        ["procedural-train-00", "procedural-train-01"]
+    );
+    let (a, b) = (Dataset::open(&out).unwrap(), Dataset::open(&tex).unwrap());
+    assert_eq!(a.demos().len(), b.demos().len());
+    for d in 0..2 {
+        assert_eq!(
+            b.demo_string_attr(d, "table_texture").as_deref(),
+            Some(format!("procedural-train-0{d}").as_str())
+        );
+        for key in [
+            "actions",
+            "states",
+            "obs/agentview_depth",
+            "obs/oracle_bbox_agentview",
+        ] {
+            let (x, y) = (rows(&a, d, key), rows(&b, d, key));
+            let diff = x.iter().zip(&y).filter(|(p, q)| p != q).count();
+            assert!(
+                x.len() == y.len() && diff == 0,
+                "demo {d} {key}: {diff} values differ"
+            );
+        }
+        let (ia, ib) = (
+            rows(&a, d, "obs/agentview_image"),
+            rows(&b, d, "obs/agentview_image"),
+        );
+        assert_eq!(ia.len(), ib.len());
+        let changed = ia
+            .iter()
+            .zip(&ib)
+            .filter(|(x, y)| (*x - *y).abs() > 20.0)
+            .count();
+        assert!(
+            changed * 4 > ia.len(),
+            "the table covers much of agentview: {changed} of {} values changed",
+            ia.len()
+        );
+    }
+    let env = b.env_args().unwrap();
+    assert_eq!(env["seeker"]["table_textures"]["demos_per_texture"], 1);
+
+    let mut ec = EvalConfig::new(Task::Lift, 2);
+    ec.seed = 100_000;
+    ec.background = Some(std::sync::Arc::new(eval));
+    let make =
+        || -> Box<dyn seeker_sim::Policy> { Box::new(seeker_sim::Expert::new(Task::Lift, 0)) };
+    let r = evaluate(&ec, &server(), "expert", &make, &|_| {}).unwrap();
+    let labels: Vec<String> = r
+        .episodes
+        .iter()
+        .filter_map(|e| e.table_texture.clone())
+        .collect();
+    assert_eq!(labels.len(), 2);
+    assert!(
+        labels.iter().all(|l| l.starts_with("procedural-eval-")),
+        "{labels:?}"
+    );
+    assert!(r.table_textures.is_some());
+}

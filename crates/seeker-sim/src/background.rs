@@ -1,0 +1,355 @@
+//! Table backgrounds (paper §"background generalisation"; the authors' `env/mjcf_texture.py`
+//! and `scripts/rerender_dataset.py`): the table's texture swapped for training demos, and an
+//! unseen one at every evaluation episode.
+//!
+//! - Two disjoint sets of textures: the training split and the evaluation split, either the
+//!   `train/` and `eval/` subfolders of a texture folder (the authors' layout) or procedural
+//!   textures from two different seeds (labelled `procedural-train-<i>` / `procedural-eval-<i>`).
+//! - [`rerender`]: a collected dataset re-rendered from its saved states, demo `r` (in file
+//!   order) on training texture `(r / every) mod n` (the authors: every 4 demos, 25 textures over
+//!   100 demos); every other key is copied. Each demo records its texture in the attribute
+//!   `table_texture`, the file in `env_args["seeker"]["table_textures"]`.
+//! - [`shuffled_order`]: the evaluation split in a seeded permutation; episode `j` of an
+//!   evaluation gets texture `order[j mod n]` (the authors' seed 0).
+//!
+//! The server writes the texture into the model's texture memory, fitted to robosuite's table
+//! texture, and keeps it over resets (`set_table_texture`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use seeker_data::image::{Image, TextureBank};
+use seeker_data::{Dataset, DatasetWriter, Dtype, WriteOptions};
+
+use crate::client::{ServerConfig, SimClient};
+use crate::collect::Progress;
+use crate::error::{Result, SimError};
+use crate::task::Task;
+
+/// Which of the two disjoint texture sets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    Train,
+    Eval,
+}
+
+impl Split {
+    fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Eval => "eval",
+        }
+    }
+
+    /// Seeds of the procedural sets; different, so the two sets never share a texture.
+    fn seed(self) -> u64 {
+        match self {
+            Split::Train => 0x7AB1_E000,
+            Split::Eval => 0xE7A1_0000,
+        }
+    }
+}
+
+/// The authors' count of training textures (25 over 100 demos).
+pub const TRAIN_TEXTURES: usize = 25;
+
+/// Side of a procedural table texture.
+const PROCEDURAL_PX: usize = 256;
+
+/// A split's textures with their labels.
+#[derive(Clone, Debug)]
+pub struct TableTextures {
+    bank: TextureBank,
+    labels: Vec<String>,
+    /// `DIR/train`, or `procedural:<count>:<seed>`.
+    pub source: String,
+}
+
+impl TableTextures {
+    /// The `split` subfolder of `dir` (every image in it, sorted by name), or `count`
+    /// procedural textures of the split's own seed.
+    pub fn load(split: Split, dir: Option<&Path>, count: usize) -> Result<Self> {
+        match dir {
+            Some(dir) => {
+                let sub = dir.join(split.name());
+                let bank = TextureBank::from_folder(&sub).map_err(|e| {
+                    SimError::Invalid(format!(
+                        "{}: table textures ({e}); the folder needs train/ and eval/ subfolders",
+                        sub.display()
+                    ))
+                })?;
+                let labels = (0..bank.len())
+                    .map(|i| bank.label(i).unwrap_or("?").to_string())
+                    .collect();
+                Ok(TableTextures {
+                    bank,
+                    labels,
+                    source: sub.display().to_string(),
+                })
+            }
+            None => {
+                if count == 0 {
+                    return Err(SimError::Invalid(
+                        "at least one table texture is needed".into(),
+                    ));
+                }
+                let bank = TextureBank::procedural(count, PROCEDURAL_PX, split.seed())
+                    .map_err(|e| SimError::Invalid(format!("procedural textures: {e}")))?;
+                let labels = (0..count)
+                    .map(|i| format!("procedural-{}-{i:02}", split.name()))
+                    .collect();
+                Ok(TableTextures {
+                    bank,
+                    labels,
+                    source: format!("procedural:{count}:{}", split.seed()),
+                })
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.bank.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bank.is_empty()
+    }
+
+    pub fn label(&self, i: usize) -> &str {
+        self.labels.get(i).map(String::as_str).unwrap_or("?")
+    }
+
+    pub fn image(&self, i: usize) -> Option<&Image<u8>> {
+        self.bank.get(i)
+    }
+
+    /// Puts texture `i` on the table of `client`'s environment.
+    pub fn apply(&self, client: &mut SimClient, i: usize) -> Result<()> {
+        let img = self
+            .image(i)
+            .ok_or_else(|| SimError::Invalid(format!("no table texture {i} of {}", self.len())))?;
+        client.set_table_texture(Some((img.data(), img.height(), img.width())))
+    }
+}
+
+/// The training texture of demo `rank` (file order) when it changes every `every` demos.
+pub fn texture_of_demo(rank: usize, every: usize, count: usize) -> usize {
+    (rank / every.max(1)) % count.max(1)
+}
+
+/// The evaluation textures in a seeded permutation (the authors use seed 0).
+pub fn shuffled_order(count: usize, seed: u64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..count).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+    order
+}
+
+/// What [`rerender`] does.
+pub struct RerenderConfig {
+    pub dataset: PathBuf,
+    pub out: PathBuf,
+    /// Demos per texture (the authors: 4).
+    pub every: usize,
+    pub textures: TableTextures,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RerenderReport {
+    pub dataset: String,
+    pub out: String,
+    pub demos: usize,
+    pub frames: usize,
+    pub textures_used: Vec<String>,
+    pub seconds: f64,
+}
+
+/// Re-renders every demo of a collected dataset from its saved states with the table texture
+/// changed every `every` demos, into a new file (written atomically); every key but the
+/// cameras' images and depth is copied unchanged. Each demo is re-rendered in the model its
+/// seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
+pub fn rerender(
+    config: &RerenderConfig,
+    server: &ServerConfig,
+    progress: &dyn Progress,
+) -> Result<RerenderReport> {
+    let start = Instant::now();
+    if config.every == 0 {
+        return Err(SimError::Invalid(
+            "--table-texture-every must be at least 1".into(),
+        ));
+    }
+    if config.out == config.dataset {
+        return Err(SimError::Invalid(format!(
+            "{}: the re-rendered file must be another file",
+            config.out.display()
+        )));
+    }
+    let ds = Dataset::open(&config.dataset)?;
+    let path = config.dataset.display().to_string();
+    let env = ds
+        .env_args()
+        .cloned()
+        .unwrap_or_else(|| serde_json::json!({}));
+    let task = env
+        .pointer("/seeker/task")
+        .and_then(|v| v.as_str())
+        .or(ds.env_name())
+        .ok_or_else(|| SimError::Invalid(format!("{path}: env_args names no task")))
+        .and_then(Task::parse)?;
+    let first = ds
+        .demos()
+        .first()
+        .ok_or_else(|| SimError::Invalid(format!("{path}: no demos")))?;
+    // The cameras and sizes the file was rendered with.
+    let mut cameras = Vec::new();
+    let mut image_size = 0;
+    let mut depth_size = None;
+    for a in ds.arrays(0)? {
+        let key = a.key().rsplit('/').next().unwrap_or("").to_string();
+        if let (Some(cam), [_, h, w, 3]) = (key.strip_suffix("_image"), a.shape()) {
+            if h != w {
+                return Err(SimError::Invalid(format!("{path}: {key} is not square")));
+            }
+            cameras.push(cam.to_string());
+            image_size = *h;
+        }
+        if let (Some(_), [_, h, _, 1], Dtype::U16) =
+            (key.strip_suffix("_depth"), a.shape(), a.dtype())
+        {
+            depth_size = Some(*h as u32);
+        }
+    }
+    if cameras.is_empty() {
+        return Err(SimError::Invalid(format!(
+            "{path}: data/{}: no obs/<camera>_image to re-render",
+            first.name
+        )));
+    }
+    let mut client = SimClient::spawn(server)?;
+    client.make(
+        task.name(),
+        None,
+        &cameras,
+        image_size as u32,
+        depth_size,
+        true,
+    )?;
+
+    let n_tex = config.textures.len();
+    let demos = ds.demos().len();
+    let mut used: Vec<String> = Vec::new();
+    for r in 0..demos {
+        let label = config
+            .textures
+            .label(texture_of_demo(r, config.every, n_tex))
+            .to_string();
+        if !used.contains(&label) {
+            used.push(label);
+        }
+    }
+    let mut env_out = env.clone();
+    if let Some(root) = env_out.as_object_mut() {
+        let seeker = root
+            .entry("seeker")
+            .or_insert_with(|| serde_json::json!({}));
+        if let Some(seeker) = seeker.as_object_mut() {
+            seeker.insert(
+                "table_textures".into(),
+                serde_json::json!({
+                    "demos_per_texture": config.every,
+                    "source": config.textures.source,
+                    "used": used,
+                }),
+            );
+        }
+    }
+    let mut w = DatasetWriter::create(&config.out, &env_out, WriteOptions::default())?;
+    let mut frames = 0;
+    for (r, d) in ds.demos().iter().enumerate() {
+        let tex = texture_of_demo(r, config.every, n_tex);
+        config.textures.apply(&mut client, tex)?;
+        let label = config.textures.label(tex).to_string();
+        // The model of the demo's own seed: robosuite draws object sizes (Lift's cube) when it
+        // builds the model, and the states hold only poses. Collection rendered in it too.
+        let seed = ds.demo_int_attr(r, "seed");
+        if let Some(seed) = seed {
+            client.reset(Some(seed as u64), false)?;
+        }
+        let states = ds.array(r, "states")?;
+        let width = states.shape().get(1).copied().unwrap_or(0);
+        if states.shape() != [d.len, width] || width == 0 {
+            return Err(SimError::Invalid(format!(
+                "{path}: data/{}/states: expected [{}, state], found {:?}",
+                d.name,
+                d.len,
+                states.shape()
+            )));
+        }
+        let values: Vec<f64> = states.read_rows(0, d.len)?;
+        let mut images: Vec<Vec<u8>> = vec![Vec::new(); cameras.len()];
+        let mut depths: Vec<Vec<u16>> = vec![Vec::new(); cameras.len()];
+        for state in values.chunks_exact(width) {
+            seeker_data::atomic::check_interrupt()?;
+            let obs = client.set_state(state, true)?;
+            for (k, cam) in cameras.iter().enumerate() {
+                let f = obs.cameras.get(cam).ok_or_else(|| {
+                    SimError::Protocol(format!("set_state rendered no camera `{cam}`"))
+                })?;
+                images[k].extend_from_slice(&f.image);
+                if let Some(raw) = &f.depth_mm {
+                    depths[k].extend(
+                        raw.chunks_exact(2)
+                            .map(|b| u16::from_le_bytes([b[0], b[1]])),
+                    );
+                }
+            }
+        }
+        let mut demo = w.demo()?;
+        let replaced = |key: &str| {
+            cameras.iter().any(|c| {
+                key == format!("obs/{c}_image")
+                    || (depth_size.is_some() && key == format!("obs/{c}_depth"))
+            })
+        };
+        demo.copy_from_except(&ds, r, &replaced)?;
+        for (k, cam) in cameras.iter().enumerate() {
+            demo.write(
+                &format!("obs/{cam}_image"),
+                &[d.len, image_size, image_size, 3],
+                &images[k],
+            )?;
+            if let Some(side) = depth_size {
+                let side = side as usize;
+                demo.write(
+                    &format!("obs/{cam}_depth"),
+                    &[d.len, side, side, 1],
+                    &depths[k],
+                )?;
+            }
+        }
+        if let Some(seed) = seed {
+            demo.int_attr("seed", seed)?;
+        }
+        if let Some(objects) = ds.demo_string_attr(r, "objects") {
+            demo.string_attr("objects", &objects)?;
+        }
+        demo.string_attr("table_texture", &label)?;
+        demo.finish()?;
+        frames += d.len;
+        progress.demo_done(r + 1, demos);
+    }
+    client.close();
+    drop(ds);
+    w.finish()?;
+    Ok(RerenderReport {
+        dataset: path,
+        out: config.out.display().to_string(),
+        demos,
+        frames,
+        textures_used: used,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
