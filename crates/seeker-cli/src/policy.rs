@@ -1292,6 +1292,11 @@ mod tests {
             weights: "w.safetensors".into(),
             seeker_weights: None,
             out: None,
+            background: crate::sim::Background::Original,
+            textures: crate::sim::TextureArgs {
+                table_textures: None,
+                texture_count: seeker_sim::background::TRAIN_TEXTURES,
+            },
             server: ServerArgs {
                 python: None,
                 step_timeout: 60,

@@ -92,7 +92,9 @@ fn fake(behaviour: Behaviour, after: usize, timeout: Duration) -> SimClient {
                     v["ok"] = true.into();
                     v
                 }
-                Request::Ping | Request::Close => serde_json::json!({"ok": true}),
+                Request::Ping | Request::Close | Request::SetTableTexture { .. } => {
+                    serde_json::json!({"ok": true})
+                }
             };
             write_frame(&mut rep_w, &reply).unwrap();
         }
