@@ -18,7 +18,7 @@ use burn::tensor::Distribution;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::scheduler::{denoise, Scheduler};
+use crate::scheduler::{denoise, Prediction, Scheduler};
 use crate::unet::{ConditionalUnet1d, UnetConfig};
 
 /// What the action head is trained with (paper §6 compares the ROIs of all four).
@@ -104,15 +104,16 @@ impl DiffusionHead {
         rng: &mut R,
     ) -> Tensor<1> {
         match objective {
-            Objective::Diffusion => self.epsilon_loss(cond, actions, scheduler, rng),
+            Objective::Diffusion => self.denoising_loss(cond, actions, scheduler, rng),
             Objective::Regression => self.regression_loss(cond, actions),
             Objective::FlowMatching => self.flow_matching_loss(cond, actions, rng),
             Objective::Imle => self.imle_loss(cond, actions, imle_samples),
         }
     }
 
-    /// DDPM ε-prediction: `x_k = √ᾱ_k·a + √(1 − ᾱ_k)·ε`, the U-Net predicts ε.
-    fn epsilon_loss<R: Rng>(
+    /// DDPM: `x_k = √ᾱ_k·a + √(1 − ᾱ_k)·ε`; the U-Net predicts ε (the paper's), or the
+    /// actions `a` themselves when the scheduler's schedule says `Prediction::Sample` (DP3's).
+    fn denoising_loss<R: Rng>(
         &self,
         cond: Tensor<2>,
         actions: Tensor<3>,
@@ -125,10 +126,15 @@ impl DiffusionHead {
             .map(|_| rng.random_range(0..scheduler.train_steps()))
             .collect();
         let noise = Tensor::<3>::random([b, t, a], Distribution::Normal(0.0, 1.0), &device);
+        let sample_target = match scheduler.schedule().prediction {
+            Prediction::Epsilon => None,
+            Prediction::Sample => Some(actions.clone()),
+        };
         let noisy = scheduler.add_noise(actions, noise.clone(), &steps);
         let timesteps: Vec<f32> = steps.iter().map(|&k| k as f32).collect();
         let pred = self.unet.forward(noisy, &timesteps, cond);
-        (pred - noise).powi_scalar(2).mean()
+        let target = sample_target.unwrap_or(noise);
+        (pred - target).powi_scalar(2).mean()
     }
 
     /// Direct regression (the BC ablation of paper §6): the same U-Net maps a zero chunk at

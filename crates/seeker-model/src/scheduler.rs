@@ -16,6 +16,17 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, SeekerError};
 
+/// What the denoising network predicts (diffusers' `prediction_type`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The noise ε (Diffusion Policy's, the paper's).
+    #[default]
+    Epsilon,
+    /// The clean sample x₀ (DP3's `prediction_type: sample`).
+    Sample,
+}
+
 /// The β schedule of the forward process and the products `ᾱ_t = ∏_{s ≤ t} (1 − β_s)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NoiseSchedule {
@@ -23,6 +34,8 @@ pub struct NoiseSchedule {
     pub alphas_cumprod: Vec<f64>,
     /// Clip the predicted x̂₀ to [-1, 1] in every reverse step.
     pub clip_sample: bool,
+    /// What the network's output is.
+    pub prediction: Prediction,
 }
 
 /// `ᾱ(t) = cos²(((t + 0.008) / 1.008) · π/2)`, the cosine schedule of Nichol & Dhariwal.
@@ -51,7 +64,14 @@ impl NoiseSchedule {
             betas,
             alphas_cumprod,
             clip_sample: true,
+            prediction: Prediction::Epsilon,
         }
+    }
+
+    /// The same schedule for a network that predicts `prediction`.
+    pub fn with_prediction(mut self, prediction: Prediction) -> Self {
+        self.prediction = prediction;
+        self
     }
 
     /// Diffusion Policy's default: 100 steps.
@@ -79,15 +99,34 @@ impl NoiseSchedule {
         }
     }
 
-    /// x̂₀ from an ε-prediction: `(x_t − √(1 − ᾱ_t)·ε) / √ᾱ_t`, clipped to [-1, 1] when
-    /// `clip_sample`. `eps`, `sample`: `[B, horizon, A]` → `[B, horizon, A]`.
-    fn predict_x0(&self, eps: Tensor<3>, t: usize, sample: Tensor<3>) -> Tensor<3> {
+    /// x̂₀ from the network's output: `(x_t − √(1 − ᾱ_t)·ε) / √ᾱ_t` for an ε-prediction, the
+    /// output itself for a sample prediction; clipped to [-1, 1] when `clip_sample`.
+    /// model_output, sample: `[B, horizon, A]` → `[B, horizon, A]`.
+    fn predict_x0(&self, model_output: Tensor<3>, t: usize, sample: Tensor<3>) -> Tensor<3> {
         let a_t = self.alphas_cumprod[t];
-        let x0 = (sample - eps.mul_scalar((1.0 - a_t).sqrt())).div_scalar(a_t.sqrt());
+        let x0 = match self.prediction {
+            Prediction::Epsilon => {
+                (sample - model_output.mul_scalar((1.0 - a_t).sqrt())).div_scalar(a_t.sqrt())
+            }
+            Prediction::Sample => model_output,
+        };
         if self.clip_sample {
             x0.clamp(-1.0, 1.0)
         } else {
             x0
+        }
+    }
+
+    /// ε from the network's output, before any clipping (diffusers' `pred_epsilon`): the output
+    /// itself for an ε-prediction, `(x_t − √ᾱ_t·x̂₀) / √(1 − ᾱ_t)` for a sample prediction.
+    /// model_output, sample: `[B, horizon, A]` → `[B, horizon, A]`.
+    fn predict_eps(&self, model_output: Tensor<3>, t: usize, sample: Tensor<3>) -> Tensor<3> {
+        match self.prediction {
+            Prediction::Epsilon => model_output,
+            Prediction::Sample => {
+                let a_t = self.alphas_cumprod[t];
+                (sample - model_output.mul_scalar(a_t.sqrt())).div_scalar((1.0 - a_t).sqrt())
+            }
         }
     }
 }
@@ -292,12 +331,11 @@ impl Scheduler for DdimScheduler {
         noise: Option<Tensor<3>>,
     ) -> Tensor<3> {
         let (c_x0, c_eps, std) = self.coeffs(t);
-        let x0 = self.schedule.predict_x0(model_output.clone(), t, sample);
-        with_noise(
-            x0.mul_scalar(c_x0) + model_output.mul_scalar(c_eps),
-            std,
-            noise,
-        )
+        let x0 = self
+            .schedule
+            .predict_x0(model_output.clone(), t, sample.clone());
+        let eps = self.schedule.predict_eps(model_output, t, sample);
+        with_noise(x0.mul_scalar(c_x0) + eps.mul_scalar(c_eps), std, noise)
     }
 }
 
@@ -505,6 +543,39 @@ mod tests {
             let a = host(p.step_with_noise(eps.clone(), t, xt.clone(), Some(z.clone())));
             let b = host(q.step_with_noise(eps.clone(), t, xt, Some(z.clone())));
             assert!(max_diff(&a, &b) < 1e-5, "t={t}: {}", max_diff(&a, &b));
+        }
+    }
+
+    /// DP3's `prediction_type: sample`: fed the true x₀, a sample-predicting DDIM (DP3's 10
+    /// steps) and DDPM step exactly as the ε-predicting ones fed the true ε, wherever x₀ is
+    /// inside the clip.
+    #[test]
+    fn a_sample_prediction_steps_as_the_matching_noise_prediction() {
+        let device = Device::flex();
+        let x0v: Vec<f32> = points(B * H * A, 6).iter().map(|v| v * 0.9).collect();
+        let (x0, eps) = (
+            tensor(&x0v, &device),
+            tensor(&normals(B * H * A, 7), &device),
+        );
+        let z = tensor(&normals(B * H * A, 8), &device);
+        let sample = NoiseSchedule::diffusion_policy().with_prediction(Prediction::Sample);
+        let pairs: [(Box<dyn Scheduler>, Box<dyn Scheduler>); 2] = [
+            (
+                Box::new(ddim(10, 0.0)),
+                Box::new(DdimScheduler::new(sample.clone(), 10)),
+            ),
+            (
+                Box::new(ddpm(100)),
+                Box::new(DdpmScheduler::new(sample, 100)),
+            ),
+        ];
+        for (by_eps, by_x0) in &pairs {
+            for t in by_eps.timesteps().into_iter().step_by(3) {
+                let xt = by_eps.add_noise(x0.clone(), eps.clone(), &[t; B]);
+                let a = host(by_eps.step_with_noise(eps.clone(), t, xt.clone(), Some(z.clone())));
+                let b = host(by_x0.step_with_noise(x0.clone(), t, xt, Some(z.clone())));
+                assert!(max_diff(&a, &b) < 2e-4, "t={t}: {}", max_diff(&a, &b));
+            }
         }
     }
 

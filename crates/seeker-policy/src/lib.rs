@@ -6,7 +6,7 @@
 //!
 //! | layer | modules | what |
 //! | --- | --- | --- |
-//! | 0 | `pool`, `film` | keypoint pooling of a token map; box FiLM |
+//! | 0 | `pool`, `film`, `dp3` | keypoint pooling of a token map; box FiLM; DP3's point-cloud and state encoder |
 //! | 1 | `encoder` | both views + proprioception → the U-Net's condition |
 //! | 2 | `policy` | encoder + `seeker_model::diffusion_head`: loss, sampling, the executed chunk |
 //! | 3 | `config` | the experiment file of a row, the authors' defaults |
@@ -17,6 +17,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod dp3;
 pub mod encoder;
 pub mod film;
 pub mod policy;
