@@ -325,7 +325,7 @@ pub fn read_cameras_sized(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use std::path::Path;
 
     use super::*;
@@ -333,7 +333,7 @@ mod tests {
 
     /// A camera at (0, 0, 1) looking down the world's -z axis: camera x = world x,
     /// camera y = world -y, camera z = world -z.
-    fn down_camera() -> Camera {
+    pub(crate) fn down_camera() -> Camera {
         Camera {
             k: [100.0, 0.0, 50.0, 0.0, 100.0, 40.0, 0.0, 0.0, 1.0],
             world_from_camera: [

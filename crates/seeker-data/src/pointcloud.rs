@@ -558,19 +558,7 @@ mod tests {
     use super::*;
 
     /// A camera at (0, 0, 1) looking down the world's -z axis, 100×80 px, f = 100 px.
-    fn down_camera() -> Camera {
-        Camera {
-            k: [100.0, 0.0, 50.0, 0.0, 100.0, 40.0, 0.0, 0.0, 1.0],
-            world_from_camera: [
-                1.0, 0.0, 0.0, 0.0, //
-                0.0, -1.0, 0.0, 0.0, //
-                0.0, 0.0, -1.0, 1.0, //
-                0.0, 0.0, 0.0, 1.0,
-            ],
-            width: 100,
-            height: 80,
-        }
-    }
+    use crate::camera::tests::down_camera;
 
     fn cloud_of(points: &[[f32; 3]]) -> Cloud {
         let mut c = Cloud::default();
