@@ -134,7 +134,60 @@ impl Dp3EncoderConfig {
     }
 }
 
+/// Our parameter paths ← a DP3 policy's state-dict keys (under `obs_encoder.`), for the XYZ
+/// encoder; the colour one adds `mlp.9` (its 512 layer, no norm after it).
+const DP3_KEYS: [(&str, &str); 11] = [
+    ("points.layers.0.linear.", "extractor.mlp.0."),
+    ("points.layers.0.norm.", "extractor.mlp.1."),
+    ("points.layers.1.linear.", "extractor.mlp.3."),
+    ("points.layers.1.norm.", "extractor.mlp.4."),
+    ("points.layers.2.linear.", "extractor.mlp.6."),
+    ("points.layers.2.norm.", "extractor.mlp.7."),
+    ("points.projection.", "extractor.final_projection.0."),
+    ("points.final_norm.", "extractor.final_projection.1."),
+    ("state_in.", "state_mlp.0."),
+    ("state_out.", "state_mlp.2."),
+    ("points.layers.3.linear.", "extractor.mlp.9."),
+];
+
 impl Dp3Encoder {
+    /// Loads a DP3 policy's encoder from a PyTorch state dict (read by burn's pickle reader,
+    /// never executed): the tensors under `prefix` (DP3's `obs_encoder.`), renamed to ours,
+    /// PyTorch's `[out, in]` linear weights transposed by burn's adapter. A missing tensor or
+    /// one of another shape is refused naming it.
+    pub fn load_dp3(
+        &mut self,
+        path: &std::path::Path,
+        prefix: &str,
+    ) -> seeker_model::error::Result<()> {
+        use burn::store::{ModuleSnapshot, PytorchStore};
+        use seeker_model::error::SeekerError;
+        let escape = |s: &str| s.replace('.', "\\.");
+        // Every parameter of ours must come from the file; its other tensors (the U-Net, the
+        // optimiser) stay unused.
+        let mut store = PytorchStore::from_file(path).allow_partial(false);
+        for (ours, theirs) in DP3_KEYS {
+            store =
+                store.with_key_remapping(format!("^{}{}", escape(prefix), escape(theirs)), ours);
+        }
+        // Loaded into a copy, so that a refused file leaves the encoder as it was.
+        let mut module = self.clone();
+        let result = module.load_from(&mut store).map_err(|e| {
+            SeekerError::file(path, format!("loading {prefix}*: {e}").replace('\n', " "))
+        })?;
+        if let Some((k, _)) = result.missing.first() {
+            return Err(SeekerError::file(
+                path,
+                format!("no tensor for our `{k}` under {prefix}"),
+            ));
+        }
+        if let Some(e) = result.errors.first() {
+            return Err(SeekerError::file(path, format!("{e:?}").replace('\n', " ")));
+        }
+        *self = module;
+        Ok(())
+    }
+
     /// points `[B, n_obs, P, C]` (normalised), state `[B, n_obs, S]` (normalised) → the global
     /// condition `[B, n_obs · (point + state)]`, each frame's point feature then its state
     /// feature.
@@ -223,5 +276,60 @@ mod tests {
             .err()
             .unwrap();
         assert!(err.contains("3 (XYZ) or 6 (XYZRGB)"), "{err}");
+    }
+
+    /// Parity with DP3's encoder in PyTorch (`scripts/fixtures/make_dp3_fixture.py`: seeded
+    /// weights in a DP3 policy's key layout, random points and states): to 1e-5.
+    #[test]
+    fn a_dp3_state_dict_loads_and_encodes_as_pytorch_does() {
+        let device = seeker_model::device::inference();
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/dp3");
+        let io: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("io.json")).unwrap()).unwrap();
+        let floats = |k: &str| -> Vec<f32> {
+            io[k]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+                .collect()
+        };
+        let (b, p, s) = (2, 32, 9);
+        let mut enc = Dp3EncoderConfig::new(s)
+            .with_n_obs(1)
+            .init(&device)
+            .unwrap();
+        enc.load_dp3(&dir.join("dp3_encoder.pth"), "obs_encoder.")
+            .unwrap();
+        let points =
+            Tensor::<1>::from_floats(floats("points").as_slice(), &device).reshape([b, 1, p, 3]);
+        let state =
+            Tensor::<1>::from_floats(floats("state").as_slice(), &device).reshape([b, 1, s]);
+        let got = tensor_vec(enc.forward(points, state)).unwrap();
+        let want = floats("out");
+        assert_eq!(got.len(), want.len());
+        let diff = got
+            .iter()
+            .zip(&want)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(diff < 1e-5, "max |Δ| {diff}");
+        // Under another prefix nothing is found, and the encoder is left as it was.
+        let before = tensor_vec(enc.forward(
+            Tensor::<4>::ones([1, 1, 4, 3], &device),
+            Tensor::<3>::ones([1, 1, s], &device),
+        ))
+        .unwrap();
+        let err = enc
+            .load_dp3(&dir.join("dp3_encoder.pth"), "policy.")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("dp3_encoder.pth"), "{err}");
+        let after = tensor_vec(enc.forward(
+            Tensor::<4>::ones([1, 1, 4, 3], &device),
+            Tensor::<3>::ones([1, 1, s], &device),
+        ))
+        .unwrap();
+        assert_eq!(before, after);
     }
 }
