@@ -16,6 +16,9 @@
 
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, Relu};
 use burn::prelude::*;
+use rand::Rng;
+use seeker_model::diffusion_head::{DiffusionHead, DiffusionHeadConfig, Objective};
+use seeker_model::scheduler::{DdimScheduler, NoiseSchedule, Prediction, Scheduler};
 
 #[derive(Config, Debug)]
 pub struct PointNetConfig {
@@ -205,6 +208,106 @@ impl Dp3Encoder {
     }
 }
 
+/// DP3 (`config/dp3.yaml`): the encoder above, the conditional U-Net with FiLM, horizon 16,
+/// two observation frames, eight executed actions, and the network predicting the clean
+/// actions (`prediction_type: sample`), sampled with DDIM in 10 steps.
+#[derive(Config, Debug)]
+pub struct Dp3PolicyConfig {
+    pub encoder: Dp3EncoderConfig,
+    pub action_dim: usize,
+    #[config(default = 16)]
+    pub horizon: usize,
+    #[config(default = 8)]
+    pub n_action_steps: usize,
+    /// DP3's U-Net widths (a GPU's size; a CPU run takes smaller ones).
+    #[config(default = "vec![512, 1024, 2048]")]
+    pub down_dims: Vec<usize>,
+    /// DP3's `diffusion_step_embed_dim`.
+    #[config(default = 128)]
+    pub step_embed_dim: usize,
+    /// DP3's `num_inference_steps`.
+    #[config(default = 10)]
+    pub inference_steps: usize,
+}
+
+#[derive(Module, Debug)]
+pub struct Dp3Policy {
+    pub encoder: Dp3Encoder,
+    pub head: DiffusionHead,
+    n_obs: usize,
+    n_action_steps: usize,
+}
+
+impl Dp3PolicyConfig {
+    /// Errors on shapes that cannot work together or a cloud of other than 3 or 6 channels.
+    pub fn init(&self, device: &Device) -> std::result::Result<Dp3Policy, String> {
+        let n_obs = self.encoder.n_obs;
+        if n_obs == 0 || self.n_action_steps == 0 || n_obs - 1 + self.n_action_steps > self.horizon
+        {
+            return Err(format!(
+                "n_obs {n_obs} and n_action_steps {} do not fit the horizon {}",
+                self.n_action_steps, self.horizon
+            ));
+        }
+        Ok(seeker_model::optim::materialise(Dp3Policy {
+            encoder: self.encoder.init(device)?,
+            head: DiffusionHeadConfig::new(self.action_dim, self.encoder.cond_dim())
+                .with_horizon(self.horizon)
+                .with_down_dims(self.down_dims.clone())
+                .with_step_embed_dim(self.step_embed_dim)
+                .init(device),
+            n_obs,
+            n_action_steps: self.n_action_steps,
+        }))
+    }
+
+    /// DP3's sampler: DDIM over DP's 100-step `squaredcos_cap_v2` schedule, x̂₀ clipped,
+    /// predicting samples, `inference_steps` reverse steps.
+    pub fn scheduler(&self) -> DdimScheduler {
+        DdimScheduler::new(
+            NoiseSchedule::diffusion_policy().with_prediction(Prediction::Sample),
+            self.inference_steps,
+        )
+    }
+}
+
+impl Dp3Policy {
+    /// DP3's loss: the U-Net predicts the clean actions from the noised ones. points
+    /// `[B, n_obs, P, C]`, state `[B, n_obs, S]`, actions `[B, horizon, A]` (normalised) →
+    /// `[1]`. Refuses a scheduler whose schedule predicts ε.
+    pub fn compute_loss<R: Rng>(
+        &self,
+        points: Tensor<4>,
+        state: Tensor<3>,
+        actions: Tensor<3>,
+        scheduler: &dyn Scheduler,
+        rng: &mut R,
+    ) -> seeker_model::error::Result<Tensor<1>> {
+        if scheduler.schedule().prediction != Prediction::Sample {
+            return Err(seeker_model::error::SeekerError::Invalid(
+                "DP3 predicts samples: its scheduler's schedule must say Prediction::Sample".into(),
+            ));
+        }
+        let cond = self.encoder.forward(points, state);
+        Ok(self
+            .head
+            .compute_loss(Objective::Diffusion, cond, actions, scheduler, 0, rng))
+    }
+
+    /// The actions to execute: `[B, n_action_steps, A]` normalised, from the last observation
+    /// frame on.
+    pub fn predict_action(
+        &self,
+        points: Tensor<4>,
+        state: Tensor<3>,
+        scheduler: &dyn Scheduler,
+    ) -> Tensor<3> {
+        let cond = self.encoder.forward(points, state);
+        let chunk = self.head.conditional_sample(cond, scheduler);
+        chunk.narrow(1, self.n_obs - 1, self.n_action_steps)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -331,5 +434,71 @@ mod tests {
         ))
         .unwrap();
         assert_eq!(before, after);
+    }
+
+    /// Where a cube of points sits decides the action chunk: DP3 trained with sample
+    /// prediction learns it, and its 10-step DDIM sample lands on the chunk.
+    #[test]
+    fn dp3_learns_the_chunk_a_cloud_implies() {
+        use burn::optim::{AdamWConfig, GradientsParams};
+        use rand::SeedableRng;
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let cfg = Dp3PolicyConfig::new(Dp3EncoderConfig::new(2).with_n_obs(1), 2)
+            .with_horizon(8)
+            .with_n_action_steps(4)
+            .with_down_dims(vec![16, 32]);
+        let mut policy = cfg.init(&device).unwrap();
+        let scheduler = cfg.scheduler();
+        let eps = DdimScheduler::new(NoiseSchedule::diffusion_policy(), 10);
+        let mut opt = AdamWConfig::new().init();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let (b, p) = (16, 24);
+        // Half the batch has its points at x = -0.5 (action -0.6), half at x = +0.5 (+0.6).
+        let batch = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let mut pts = Vec::with_capacity(b * p * 3);
+            let mut act = Vec::with_capacity(b * 16);
+            for i in 0..b {
+                let side = if i % 2 == 0 { -0.5 } else { 0.5 };
+                for _ in 0..p {
+                    pts.extend([
+                        side + rng.random_range(-0.1..0.1),
+                        rng.random_range(-0.1..0.1),
+                        0.0,
+                    ]);
+                }
+                act.extend(std::iter::repeat_n(side * 1.2, 16));
+            }
+            (
+                Tensor::<1>::from_floats(pts.as_slice(), &device).reshape([b, 1, p, 3]),
+                Tensor::<1>::from_floats(act.as_slice(), &device).reshape([b, 8, 2]),
+            )
+        };
+        let state = Tensor::<3>::zeros([b, 1, 2], &device);
+        let (pts, act) = batch(&mut rng);
+        assert!(policy
+            .compute_loss(pts, state.clone(), act, &eps, &mut rng)
+            .is_err());
+        let mut losses = Vec::new();
+        for _ in 0..150 {
+            let (pts, act) = batch(&mut rng);
+            let loss = policy
+                .compute_loss(pts, state.clone(), act, &scheduler, &mut rng)
+                .unwrap();
+            losses.push(loss.clone().into_scalar::<f32>());
+            let g = GradientsParams::from_grads(loss.backward(), &policy);
+            policy = opt.step(3e-3, policy, g);
+        }
+        let first = losses[..10].iter().sum::<f32>() / 10.0;
+        let last = losses[losses.len() - 10..].iter().sum::<f32>() / 10.0;
+        assert!(last < 0.3 * first, "loss {first} -> {last}");
+        let (pts, _) = batch(&mut rng);
+        let pred = tensor_vec(policy.predict_action(pts, state, &scheduler)).unwrap();
+        assert_eq!(pred.len(), b * 4 * 2);
+        for (i, chunk) in pred.chunks(8).enumerate() {
+            let want = if i % 2 == 0 { -0.6 } else { 0.6 };
+            let err = chunk.iter().map(|v| (v - want).abs()).fold(0.0, f32::max);
+            assert!(err < 0.25, "sample {i}: {chunk:?} vs {want}");
+        }
     }
 }
