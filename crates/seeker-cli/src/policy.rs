@@ -41,6 +41,9 @@ use seeker_vision::{Backbone, BackboneKind};
 use crate::sim::ServerArgs;
 use crate::train::{drive, Schedule};
 
+// Parsed once per process; the size of the largest variant (the evaluation's flags) costs
+// nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 pub enum PolicyCommand {
     /// Train a row's Diffusion Policy on the policy caches of its two views.

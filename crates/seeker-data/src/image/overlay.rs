@@ -317,7 +317,7 @@ pub fn work_mask(
     work_px: usize,
 ) -> Result<Vec<f32>> {
     let [top, left, side] = view;
-    if !(side > 0.0) || work_px == 0 {
+    if side.is_nan() || side <= 0.0 || work_px == 0 {
         return Err(ImageError::InvalidParameter {
             name: "ROI view side",
             expected: "positive",
