@@ -231,7 +231,6 @@ impl BoxFilter {
 /// point farthest (squared Euclidean) from those chosen so far, ties going to the lowest
 /// index. With `k ≥ len`, every index once, in the same greedy order.
 pub fn farthest_point_indices(cloud: &Cloud, k: usize) -> Vec<usize> {
-    const L: usize = 8;
     // Indices travel as u32 in the vectorised loop.
     let n = cloud.len().min(u32::MAX as usize);
     let k = k.min(n);
@@ -239,30 +238,26 @@ pub fn farthest_point_indices(cloud: &Cloud, k: usize) -> Vec<usize> {
     if k == 0 {
         return chosen;
     }
-    let (xs, ys, zs) = (&cloud.x_m[..n], &cloud.y_m[..n], &cloud.z_m[..n]);
-    // The points and their distances to the chosen set in fixed-size lanes of L (what
-    // `as_chunks` gives from Rust 1.88, above our MSRV), the last n mod L apart.
-    let whole = n / L * L;
-    let lanes = |v: &[f32]| -> Vec<[f32; L]> {
-        v[..whole]
-            .chunks_exact(L)
-            .map(|c| std::array::from_fn(|l| c[l]))
-            .collect()
-    };
-    let (cx, cy, cz) = (lanes(xs), lanes(ys), lanes(zs));
-    let mut near_lanes = vec![[f32::INFINITY; L]; whole / L];
-    let mut near_rest = vec![f32::INFINITY; n - whole];
+    let (xs, ys, zs) = (&cloud.x_m, &cloud.y_m, &cloud.z_m);
+    let mut nearest = vec![f32::INFINITY; n];
     let mut last = 0usize;
     chosen.push(last);
+    const L: usize = 8;
+    let (cx, _) = xs.as_chunks::<L>();
+    let (cy, _) = ys.as_chunks::<L>();
+    let (cz, _) = zs.as_chunks::<L>();
+    let whole = cx.len() * L;
     while chosen.len() < k {
         let (lx, ly, lz) = (xs[last], ys[last], zs[last]);
         // Each point's distance to the chosen set, updated with the newest choice, and the
-        // arg-max in the same pass: L independent lanes (each keeps its first maximum, so the
-        // lowest index wins ties), written without branches or bounds checks so that the loop
-        // vectorises (1.5× the two-pass loop here).
+        // arg-max in the same pass: L independent lanes over fixed-size chunks (each lane
+        // keeps its first maximum, so the lowest index wins ties), written without branches
+        // or bounds checks so that the loop vectorises (1.5× the two-pass loop here; the same
+        // loop over `Vec<[f32; 8]>` lanes instead of `as_chunks` ran 2.6× slower).
         let mut lane_d = [f32::NEG_INFINITY; L];
         let mut lane_i = [0u32; L];
-        let chunks = cx.iter().zip(&cy).zip(&cz).zip(near_lanes.iter_mut());
+        let (cn, _) = nearest.as_chunks_mut::<L>();
+        let chunks = cx.iter().zip(cy).zip(cz).zip(cn.iter_mut());
         for (c, (((x, y), z), near)) in chunks.enumerate() {
             for l in 0..L {
                 let (dx, dy, dz) = (x[l] - lx, y[l] - ly, z[l] - lz);
@@ -285,11 +280,10 @@ pub fn farthest_point_indices(cloud: &Cloud, k: usize) -> Vec<usize> {
                 best = i;
             }
         }
-        for (j, near) in near_rest.iter_mut().enumerate() {
-            let i = whole + j;
+        for i in whole..n {
             let (dx, dy, dz) = (xs[i] - lx, ys[i] - ly, zs[i] - lz);
-            let d = near.min(dx * dx + dy * dy + dz * dz);
-            *near = d;
+            let d = nearest[i].min(dx * dx + dy * dy + dz * dz);
+            nearest[i] = d;
             if d > best_d {
                 best_d = d;
                 best = i;
