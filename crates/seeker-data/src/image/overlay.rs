@@ -263,20 +263,22 @@ impl GuidedOverlay {
             });
         }
         // One pass: the noisy, clamped weight of a pixel and its three blended channels. The
-        // noise comes in pairs, one pair per two pixels.
+        // noise is inverse-transform sampling at 16-bit resolution: four draws from each
+        // 64-bit random word, each the N(0, 1) quantile at the middle of its 1/65 536 bin
+        // (the 50 000 draws of a 224² view cost a fifth of what a polar-method draw each does).
+        let table = normal_quantiles();
         let mut out = Vec::with_capacity(n * 3);
         let (src, bg) = (img.data(), tex.data());
-        let mut spare: Option<f32> = None;
+        let (mut word, mut left) = (0u64, 0u32);
         for ((&m, i3), t3) in mask.iter().zip(src.chunks_exact(3)).zip(bg.chunks_exact(3)) {
             let w = if self.noise_std > 0.0 {
-                let z = match spare.take() {
-                    Some(z) => z,
-                    None => {
-                        let (a, b) = standard_normal_pair(rng);
-                        spare = Some(b);
-                        a
-                    }
-                };
+                if left == 0 {
+                    word = rng.next_u64();
+                    left = 4;
+                }
+                let z = table[(word & 0xFFFF) as usize];
+                word >>= 16;
+                left -= 1;
                 (m + self.noise_std * z).clamp(0.0, 1.0)
             } else {
                 m
@@ -290,17 +292,63 @@ impl GuidedOverlay {
     }
 }
 
-/// Two independent draws of N(0, 1) (Marsaglia's polar method: one logarithm and one square
-/// root per pair, no trigonometry; `rand_distr` is not a dependency here).
-fn standard_normal_pair<R: Rng + ?Sized>(rng: &mut R) -> (f32, f32) {
-    loop {
-        let u = 2.0 * rng.random::<f32>() - 1.0;
-        let v = 2.0 * rng.random::<f32>() - 1.0;
-        let s = u * u + v * v;
-        if s > 0.0 && s < 1.0 {
-            let k = (-2.0 * s.ln() / s).sqrt();
-            return (u * k, v * k);
-        }
+/// The standard normal's quantiles at the centres of 65 536 equal-probability bins, `Φ⁻¹((i +
+/// ½) / 65 536)`: a uniform 16-bit index gives an N(0, 1) draw (inverse-transform sampling),
+/// within ±4.3 σ. Built once, by Acklam's rational approximation (relative error < 1.2e-9).
+fn normal_quantiles() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        (0..65_536)
+            .map(|i| inverse_normal_cdf((i as f64 + 0.5) / 65_536.0) as f32)
+            .collect()
+    })
+}
+
+/// `Φ⁻¹(p)` for `p` in (0, 1): P. J. Acklam's rational approximation in three regions.
+fn inverse_normal_cdf(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    const LOW: f64 = 0.02425;
+    if p < LOW {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - LOW {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     }
 }
 
@@ -708,5 +756,22 @@ mod tests {
         assert!(top > 0.95, "the map's maximum maps to 1: {top}");
         assert!(m[0] == 0.0 && m[223 * 224] == 0.0);
         assert!(work_mask(&map, &grid, [0.0, 0.0, 0.0], 240, 240, 224).is_err());
+    }
+
+    #[test]
+    fn the_noise_table_is_the_standard_normal() {
+        let t = normal_quantiles();
+        assert_eq!(t.len(), 65_536);
+        let mean = t.iter().map(|&z| f64::from(z)).sum::<f64>() / 65_536.0;
+        let var = t.iter().map(|&z| f64::from(z).powi(2)).sum::<f64>() / 65_536.0;
+        assert!(
+            mean.abs() < 1e-6 && (var - 1.0).abs() < 2e-3,
+            "{mean} {var}"
+        );
+        // Known quantiles: Φ⁻¹(0.975) = 1.959964, Φ⁻¹(0.5) = 0, Φ⁻¹(0.001) = −3.090232.
+        assert!((inverse_normal_cdf(0.975) - 1.959_964).abs() < 1e-6);
+        assert!(inverse_normal_cdf(0.5).abs() < 1e-12);
+        assert!((inverse_normal_cdf(0.001) + 3.090_232).abs() < 1e-6);
+        assert!(t.windows(2).all(|w| w[0] <= w[1]), "increasing");
     }
 }
