@@ -8,6 +8,8 @@
 #   ROWS="diffpo seeker" EPISODES=10 scripts/policy_table.sh
 #   ROWS="diffpo mirroraug" scripts/policy_table.sh   # MirrorAug: flipped caches, absolute actions
 #   RVT2=runs/rvt2 ROWS="rvt2_crop" scripts/policy_table.sh   # RVT2-Crop: boxes of `seeker rvt2`
+#   ROWS="seeker_guided rvt2_guided" BACKGROUND=shuffled scripts/policy_table.sh
+#       # the guided-overlay rows, evaluated on unseen table textures (eval_Stack_shuffled.json)
 #   SEEKER=runs/full SOURCE=data/full/Stack_train.hdf5 scripts/policy_table.sh
 #   SOURCE=data/authors/Stack_train.hdf5 FEATURES=data/authors/Stack_train.features \
 #     RVT2=runs/baselines/rvt2 ROWS="rvt2_crop mirroraug" scripts/policy_table.sh
@@ -25,6 +27,7 @@ SEEKER=${SEEKER:-runs/demo}     # the frozen Seeker whose boxes the Seeker rows 
 RVT2=${RVT2:-runs/rvt2}         # the RVT2 run whose boxes the RVT2-Crop row uses
 FEATURES=${FEATURES:-}          # an existing Seeker cache of the training demos for RVT2 to read
 ROWS=${ROWS:-"diffpo seeker oracle film_only lowres_crop"}
+BACKGROUND=${BACKGROUND:-original}  # original | shuffled: the table under evaluation
 WORKERS=${WORKERS:-2}
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
 S=target/release/seeker
@@ -33,7 +36,7 @@ D=data/policy
 P="$D/${TASK}_train"
 mkdir -p "$D" runs/policy
 [ -x "$S" ] || cargo build --release --locked -p seeker-cli
-NEEDS_SEEKER=""; for r in $ROWS; do case $r in seeker|film_only|lowres_crop) NEEDS_SEEKER=1 ;; esac; done
+NEEDS_SEEKER=""; for r in $ROWS; do case $r in seeker|seeker_guided|film_only|lowres_crop) NEEDS_SEEKER=1 ;; esac; done
 if [ -n "$NEEDS_SEEKER" ] && [ ! -f "$SEEKER/latest" ] && [ ! -f "$SEEKER/meta.json" ]; then
   echo "no Seeker checkpoint at $SEEKER: run scripts/demo.sh first, or set SEEKER=RUN" >&2
   exit 2
@@ -46,7 +49,7 @@ $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$W
   --out "$P.seeker.rois.hdf5"
 [ -f "$P.oracle.rois.hdf5" ] || $S roi oracle --dataset "$P.hdf5" --out "$P.oracle.rois.hdf5"
 $S roi stages --dataset "$P.hdf5"
-case " $ROWS " in *" rvt2_crop "*)
+case " $ROWS " in *" rvt2_crop "*|*" rvt2_guided "*)
   # RVT2 reads a Seeker cache (the centre view is enough) and the joint velocities.
   $S inspect "$P.hdf5" | grep -q robot0_joint_vel || $S sim annotate --dataset "$P.hdf5"
   if [ -z "$FEATURES" ]; then FEATURES="$P.features"
@@ -55,8 +58,9 @@ case " $ROWS " in *" rvt2_crop "*)
     --features "$FEATURES" --out "$P.rvt2.rois.hdf5" ;;
 esac
 
-cache() { # out camera view [rois | --flip]
+cache() { # out camera view [rois | --flip] [guiding rois]
   local extra=(); case "${4:-}" in "") ;; --flip) extra=(--flip) ;; *) extra=(--rois "$4") ;; esac
+  [ -z "${5:-}" ] || extra+=(--guided-rois "$5")
   $S features --dataset "$P.hdf5" --camera "$2" --view "$3" "${extra[@]}" --augment "$VIEWS" \
     --weights $W --out "$1"
 }
@@ -68,6 +72,10 @@ for row in $ROWS; do
     lowres_crop) cache "$P.agentview_lowres" agentview low-res-crop "$P.seeker.rois.hdf5" ;;
     oracle) cache "$P.agentview_oracle" agentview crop "$P.oracle.rois.hdf5" ;;
     rvt2_crop) cache "$P.agentview_rvt2" agentview crop "$P.rvt2.rois.hdf5" ;;
+    seeker_guided) cache "$P.agentview_seeker_guided" agentview crop "$P.seeker.rois.hdf5" \
+      "$P.seeker.rois.hdf5" ;;
+    rvt2_guided) cache "$P.agentview_rvt2_guided" agentview crop "$P.rvt2.rois.hdf5" \
+      "$P.rvt2.rois.hdf5" ;;
     mirroraug) cache "$P.agentview_whole" agentview whole
       cache "$P.agentview_whole_flip" agentview whole --flip
       cache "$P.eye_in_hand_flip" robot0_eye_in_hand whole --flip ;;
@@ -79,10 +87,11 @@ for row in $ROWS; do
   RUN=runs/policy/$row
   RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
   $S policy train --config configs/policy/$row.toml $RESUME --quiet
-  OUT="$RUN/eval_${TASK}.json"
-  SEEKER_ARG=(); case $row in seeker|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;;
-    rvt2_crop) SEEKER_ARG=(--rvt2 "$RVT2") ;; esac
+  OUT="$RUN/eval_${TASK}.json"; [ "$BACKGROUND" = original ] || OUT="$RUN/eval_${TASK}_$BACKGROUND.json"
+  SEEKER_ARG=(); case $row in seeker|seeker_guided|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;;
+    rvt2_crop|rvt2_guided) SEEKER_ARG=(--rvt2 "$RVT2") ;; esac
   [ -f "$OUT" ] || $S policy eval --run "$RUN" --task $TASK --episodes "$EPISODES" --seeds "$SEEDS" \
-    --workers "$WORKERS" "${SEEKER_ARG[@]}" --out "$OUT"
+    --workers "$WORKERS" "${SEEKER_ARG[@]}" --background "$BACKGROUND" --out "$OUT"
 done
-$S policy table --runs $(for r in $ROWS; do echo -n "runs/policy/$r "; done) --task $TASK
+$S policy table --runs $(for r in $ROWS; do echo -n "runs/policy/$r "; done) --task $TASK \
+  --background "$BACKGROUND"

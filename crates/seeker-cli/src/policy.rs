@@ -62,6 +62,10 @@ pub struct TableArgs {
     /// The task whose `eval_<task>.json` to read.
     #[arg(long)]
     pub task: String,
+    /// The evaluations under shuffled backgrounds (`eval_<task>_shuffled.json`, as
+    /// `scripts/policy_table.sh` names them) instead of the original table.
+    #[arg(long, value_enum, default_value_t = crate::sim::Background::Original)]
+    pub background: crate::sim::Background,
     /// Print the rows as JSON.
     #[arg(long)]
     pub json: bool,
@@ -881,10 +885,17 @@ fn table(args: TableArgs) -> Result<ExitCode> {
     let mut rows = Vec::new();
     for run in &args.runs {
         let ckpt = PolicyCheckpoint::open(run)?;
-        let path = run.join(format!("eval_{}.json", task.name()));
+        let path = run.join(match args.background {
+            crate::sim::Background::Original => format!("eval_{}.json", task.name()),
+            crate::sim::Background::Shuffled => format!("eval_{}_shuffled.json", task.name()),
+        });
         let text = std::fs::read_to_string(&path).with_context(|| {
+            let flag = match args.background {
+                crate::sim::Background::Original => "",
+                crate::sim::Background::Shuffled => " --background shuffled",
+            };
             format!(
-                "{}: no evaluation; run `seeker policy eval --run {} --task {} --out {}`",
+                "{}: no evaluation; run `seeker policy eval --run {} --task {}{flag} --out {}`",
                 path.display(),
                 run.display(),
                 task.name(),

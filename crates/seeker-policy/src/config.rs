@@ -320,11 +320,23 @@ eye_in_hand = "e"
             }
         }
         rows.sort();
-        for want in ["DiffPo", "MirrorAug", "Oracle ROI", "RVT2-Crop", "Seeker"] {
+        for want in [
+            "DiffPo",
+            "MirrorAug",
+            "Oracle ROI",
+            "RVT2-Crop",
+            "Seeker",
+            "Seeker-guided",
+            "RVT2-guided",
+        ] {
             assert!(
                 rows.iter().any(|r| r == want),
                 "{want} missing from {rows:?}"
             );
+        }
+        for guided in ["seeker_guided.toml", "rvt2_guided.toml"] {
+            let g = PolicyConfig::load(&dir.join(guided)).unwrap();
+            assert_eq!(g.schedule.overlay, OverlayKind::Guided, "{guided}");
         }
         let m = PolicyConfig::load(&dir.join("mirroraug.toml")).unwrap();
         assert!(m.mirror.enable && m.model.actions == ActionKind::Absolute);
