@@ -207,6 +207,7 @@ pub fn rerender(
     let mut cameras = Vec::new();
     let mut image_size = 0;
     let mut depth_size = None;
+    let mut depth_cams: Vec<String> = Vec::new();
     for a in ds.arrays(0)? {
         let key = a.key().rsplit('/').next().unwrap_or("").to_string();
         if let (Some(cam), [_, h, w, 3]) = (key.strip_suffix("_image"), a.shape()) {
@@ -216,10 +217,11 @@ pub fn rerender(
             cameras.push(cam.to_string());
             image_size = *h;
         }
-        if let (Some(_), [_, h, _, 1], Dtype::U16) =
+        if let (Some(cam), [_, h, _, 1], Dtype::U16) =
             (key.strip_suffix("_depth"), a.shape(), a.dtype())
         {
             depth_size = Some(*h as u32);
+            depth_cams.push(cam.to_string());
         }
     }
     if cameras.is_empty() {
@@ -309,10 +311,8 @@ pub fn rerender(
         }
         let mut demo = w.demo()?;
         let replaced = |key: &str| {
-            cameras.iter().any(|c| {
-                key == format!("obs/{c}_image")
-                    || (depth_size.is_some() && key == format!("obs/{c}_depth"))
-            })
+            cameras.iter().any(|c| key == format!("obs/{c}_image"))
+                || depth_cams.iter().any(|c| key == format!("obs/{c}_depth"))
         };
         demo.copy_from_except(&ds, r, &replaced)?;
         for (k, cam) in cameras.iter().enumerate() {
@@ -321,7 +321,7 @@ pub fn rerender(
                 &[d.len, image_size, image_size, 3],
                 &images[k],
             )?;
-            if let Some(side) = depth_size {
+            if let (Some(side), true) = (depth_size, depth_cams.contains(cam)) {
                 let side = side as usize;
                 demo.write(
                     &format!("obs/{cam}_depth"),
