@@ -53,6 +53,36 @@ pub struct DiffusionHeadConfig {
 }
 
 impl DiffusionHeadConfig {
+    /// Errors on a policy's chunk that cannot work with this head: `n_obs` observation frames
+    /// and `n_action_steps` executed actions must fit the horizon from the last frame on, and
+    /// the horizon must halve at every U-Net level.
+    pub fn check_chunk(
+        &self,
+        n_obs: usize,
+        n_action_steps: usize,
+    ) -> std::result::Result<(), String> {
+        if n_obs == 0 || n_action_steps == 0 {
+            return Err("n_obs and n_action_steps must be at least 1".into());
+        }
+        if n_obs - 1 + n_action_steps > self.horizon {
+            return Err(format!(
+                "n_obs - 1 + n_action_steps = {} exceeds the horizon {}",
+                n_obs - 1 + n_action_steps,
+                self.horizon
+            ));
+        }
+        if !self
+            .horizon
+            .is_multiple_of(1 << self.down_dims.len().saturating_sub(1))
+        {
+            return Err(format!(
+                "horizon {} must divide by 2^(levels - 1) for down_dims {:?}",
+                self.horizon, self.down_dims
+            ));
+        }
+        Ok(())
+    }
+
     pub fn init(&self, device: &Device) -> DiffusionHead {
         DiffusionHead {
             unet: UnetConfig::new(self.action_dim, self.cond_dim)

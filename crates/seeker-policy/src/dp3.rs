@@ -241,22 +241,15 @@ pub struct Dp3Policy {
 impl Dp3PolicyConfig {
     /// Errors on shapes that cannot work together or a cloud of other than 3 or 6 channels.
     pub fn init(&self, device: &Device) -> std::result::Result<Dp3Policy, String> {
-        let n_obs = self.encoder.n_obs;
-        if n_obs == 0 || self.n_action_steps == 0 || n_obs - 1 + self.n_action_steps > self.horizon
-        {
-            return Err(format!(
-                "n_obs {n_obs} and n_action_steps {} do not fit the horizon {}",
-                self.n_action_steps, self.horizon
-            ));
-        }
+        let head = DiffusionHeadConfig::new(self.action_dim, self.encoder.cond_dim())
+            .with_horizon(self.horizon)
+            .with_down_dims(self.down_dims.clone())
+            .with_step_embed_dim(self.step_embed_dim);
+        head.check_chunk(self.encoder.n_obs, self.n_action_steps)?;
         Ok(seeker_model::optim::materialise(Dp3Policy {
             encoder: self.encoder.init(device)?,
-            head: DiffusionHeadConfig::new(self.action_dim, self.encoder.cond_dim())
-                .with_horizon(self.horizon)
-                .with_down_dims(self.down_dims.clone())
-                .with_step_embed_dim(self.step_embed_dim)
-                .init(device),
-            n_obs,
+            head: head.init(device),
+            n_obs: self.encoder.n_obs,
             n_action_steps: self.n_action_steps,
         }))
     }

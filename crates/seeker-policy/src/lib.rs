@@ -6,9 +6,9 @@
 //!
 //! | layer | modules | what |
 //! | --- | --- | --- |
-//! | 0 | `pool`, `film`, `dp3` | keypoint pooling of a token map; box FiLM; DP3's point-cloud and state encoder |
+//! | 0 | `pool`, `film` | keypoint pooling of a token map; box FiLM |
 //! | 1 | `encoder` | both views + proprioception → the U-Net's condition |
-//! | 2 | `policy` | encoder + `seeker_model::diffusion_head`: loss, sampling, the executed chunk |
+//! | 2 | `policy`, `dp3` | encoder + `seeker_model::diffusion_head`: loss, sampling, the executed chunk; DP3's point-cloud and state encoder and its policy (sample prediction) |
 //! | 3 | `config` | the experiment file of a row, the authors' defaults |
 //! | 4 | `samples`, `checkpoint` | windows from the caches; what a checkpoint holds |
 //! | 5 | `train` | the loop |

@@ -37,37 +37,22 @@ pub struct DiffusionPolicy {
 impl DiffusionPolicyConfig {
     /// Errors on shapes that cannot work together.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        let n_obs = self.encoder.n_obs;
-        if n_obs == 0 || self.n_action_steps == 0 {
-            return Err("n_obs and n_action_steps must be at least 1".into());
-        }
-        if n_obs - 1 + self.n_action_steps > self.horizon {
-            return Err(format!(
-                "n_obs - 1 + n_action_steps = {} exceeds the horizon {}",
-                n_obs - 1 + self.n_action_steps,
-                self.horizon
-            ));
-        }
-        if !self
-            .horizon
-            .is_multiple_of(1 << self.down_dims.len().saturating_sub(1))
-        {
-            return Err(format!(
-                "horizon {} must divide by 2^(levels - 1) for down_dims {:?}",
-                self.horizon, self.down_dims
-            ));
-        }
-        Ok(())
+        self.head()
+            .check_chunk(self.encoder.n_obs, self.n_action_steps)
+    }
+
+    /// The diffusion head over the encoder's condition.
+    fn head(&self) -> DiffusionHeadConfig {
+        DiffusionHeadConfig::new(self.action_dim, self.encoder.cond_dim())
+            .with_horizon(self.horizon)
+            .with_down_dims(self.down_dims.clone())
     }
 
     /// A new policy; parameters drawn from the device generator in declaration order.
     pub fn init(&self, device: &Device) -> DiffusionPolicy {
         seeker_model::optim::materialise(DiffusionPolicy {
             encoder: self.encoder.init(device),
-            head: DiffusionHeadConfig::new(self.action_dim, self.encoder.cond_dim())
-                .with_horizon(self.horizon)
-                .with_down_dims(self.down_dims.clone())
-                .init(device),
+            head: self.head().init(device),
             n_obs: self.encoder.n_obs,
             n_action_steps: self.n_action_steps,
         })
