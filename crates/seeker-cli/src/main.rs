@@ -11,6 +11,7 @@ mod import;
 mod inspect;
 mod pointcloud;
 mod policy;
+mod policy_dp3;
 mod roi;
 mod rvt2;
 mod sim;

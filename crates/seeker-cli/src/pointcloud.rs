@@ -196,6 +196,7 @@ fn build(args: &PointcloudArgs) -> Result<Report> {
         "padding": padding,
         "filter": args.rois.as_ref().map(|p| p.display().to_string()),
         "filter_camera": args.rois.as_ref().map(|_| args.filter_camera.clone()),
+        "filter_source": rois.as_ref().map(|(f, _)| f.provenance().source.kind().to_string()),
     })
     .to_string();
 

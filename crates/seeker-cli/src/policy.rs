@@ -132,6 +132,9 @@ pub fn run(cmd: PolicyCommand) -> Result<ExitCode> {
 }
 
 fn train(args: crate::train::TrainArgs) -> Result<ExitCode> {
+    if seeker_policy::dp3_run::is_dp3_config(&args.config) {
+        return crate::policy_dp3::train(args);
+    }
     let mut cfg = PolicyConfig::load(&args.config)?;
     if let Some(s) = args.steps {
         cfg.schedule.steps = s;
@@ -350,7 +353,7 @@ fn centre_tokens(backbone: &Backbone, frame: &Image<u8>) -> Result<(Vec<f32>, Vi
 }
 
 /// A frozen Seeker running on the live agentview.
-struct LiveSeeker {
+pub(crate) struct LiveSeeker {
     extractor: Extractor,
     backbone: Backbone,
     normalizers: seeker_data::Normalizers,
@@ -359,7 +362,7 @@ struct LiveSeeker {
 }
 
 impl LiveSeeker {
-    fn load(checkpoint: &Path, weights: &Path, task: Task) -> Result<Self> {
+    pub(crate) fn load(checkpoint: &Path, weights: &Path, task: Task) -> Result<Self> {
         let ckpt = Checkpoint::open(checkpoint)?;
         let entry = ckpt.task(Some(task.description()), Some(task.name()))?;
         let t = &ckpt.meta.tokens;
@@ -374,7 +377,7 @@ impl LiveSeeker {
     }
 
     /// The Seeker box of a live frame, in its pixels: the readout on the centre crop's tokens.
-    fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
+    pub(crate) fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
         let (tokens, view) = centre_tokens(&self.backbone, frame)?;
         let raw = RawProprio {
             eef_pos: raw_state(obs, EEF_POS)?,
@@ -423,7 +426,7 @@ impl LiveRvt2 {
 }
 
 /// One proprioception key of a live observation, checked to be finite.
-fn raw_state(obs: &Observation, key: &str) -> Result<Vec<f32>> {
+pub(crate) fn raw_state(obs: &Observation, key: &str) -> Result<Vec<f32>> {
     let v: Vec<f32> = match key {
         EEF_POS => obs.eef_pos.iter().map(|&x| x as f32).collect(),
         EEF_QUAT => obs.eef_quat.iter().map(|&x| x as f32).collect(),
@@ -667,7 +670,7 @@ impl LivePolicy {
 
 /// The environment's 7-D actions of a predicted chunk: deltas unnormalised, or absolute goals
 /// `[pos 3, 6-D rotation, gripper]` as unnormalised position, axis-angle and gripper.
-fn env_actions(
+pub(crate) fn env_actions(
     v: &[f32],
     norm: &seeker_data::MinMaxNormalizer,
     kind: ActionKind,
@@ -722,7 +725,7 @@ fn state_frame(obs: &Observation, task: Task) -> Result<StateFrame> {
     })
 }
 
-fn sim_err(e: anyhow::Error) -> SimError {
+pub(crate) fn sim_err(e: anyhow::Error) -> SimError {
     SimError::Invalid(format!("{e:#}"))
 }
 
@@ -766,11 +769,23 @@ impl Policy for LivePolicy {
     }
 }
 
-fn eval(args: EvalArgs) -> Result<ExitCode> {
-    let task = Task::parse(&args.task)?;
-    let spec = Arc::new(live_spec(&args, task)?);
+/// A row ready for closed loop: its names, and a factory of live policies (one per worker).
+pub(crate) struct LiveRow {
+    pub name: String,
+    pub row: String,
+    pub step: usize,
+    pub checkpoint: PathBuf,
+    /// The sampler, as the report records it.
+    pub inference: serde_json::Value,
+    pub make: Box<dyn Fn() -> Box<dyn Policy> + Sync>,
+    /// What the row adds to the report once the episodes are done.
+    pub record: Box<dyn Fn() -> serde_json::Value>,
+}
+
+/// An image row of `args.run` ready for closed loop.
+fn image_row(args: &EvalArgs, task: Task) -> Result<LiveRow> {
+    let spec = Arc::new(live_spec(args, task)?);
     let row = PolicyCheckpoint::open(&args.run)?;
-    let name = format!("{} (step {})", row.meta.row, row.meta.step);
     // Load once here so that a bad checkpoint or weights file fails before any simulator starts.
     let mut probe = LivePolicy {
         spec: spec.clone(),
@@ -781,6 +796,33 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     };
     probe.loaded()?;
     drop(probe);
+    let make = move || -> Box<dyn Policy> {
+        Box::new(LivePolicy {
+            spec: spec.clone(),
+            loaded: None,
+            previous: None,
+            previous_inputs: None,
+            stages: StageTracker::new(),
+        })
+    };
+    Ok(LiveRow {
+        name: format!("{} (step {})", row.meta.row, row.meta.step),
+        row: row.meta.row.clone(),
+        step: row.meta.step,
+        checkpoint: row.dir.clone(),
+        inference: serde_json::to_value(&row.config.inference)?,
+        make: Box::new(make),
+        record: Box::new(|| serde_json::json!({})),
+    })
+}
+
+fn eval(args: EvalArgs) -> Result<ExitCode> {
+    let task = Task::parse(&args.task)?;
+    let live = if seeker_policy::dp3_run::is_dp3_checkpoint(&args.run) {
+        crate::policy_dp3::live(&args, task)?
+    } else {
+        image_row(&args, task)?
+    };
     let mut config = EvalConfig::new(task, args.episodes);
     config.seed = args.seed;
     config.seed_groups = args.seeds;
@@ -795,34 +837,29 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_prefix(task.name());
-    let make = {
-        let spec = spec.clone();
-        move || -> Box<dyn Policy> {
-            Box::new(LivePolicy {
-                spec: spec.clone(),
-                loaded: None,
-                previous: None,
-                previous_inputs: None,
-                stages: StageTracker::new(),
-            })
-        }
-    };
     let start = Instant::now();
-    let report = evaluate(&config, &args.server.config(), &name, &make, &|n| {
-        bar.set_position(n as u64)
-    })
+    let report = evaluate(
+        &config,
+        &args.server.config(),
+        &live.name,
+        &*live.make,
+        &|n| bar.set_position(n as u64),
+    )
     .with_context(|| format!("evaluating {} on {}", args.run.display(), task.name()))?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
-    let json = serde_json::json!({
+    let mut json = serde_json::json!({
         "report": report,
-        "row": row.meta.row,
-        "step": row.meta.step,
-        "checkpoint": row.dir,
+        "row": live.row,
+        "step": live.step,
+        "checkpoint": live.checkpoint,
         "seconds": secs,
         "episodes_per_hour": report.episodes.len() as f64 * 3600.0 / secs.max(1e-9),
-        "inference": row.config.inference,
+        "inference": live.inference,
     });
+    if let (Some(out), serde_json::Value::Object(extra)) = (json.as_object_mut(), (live.record)()) {
+        out.extend(extra);
+    }
     if let Some(out) = &args.out {
         seeker_data::atomic::write_bytes(out, serde_json::to_string_pretty(&json)?.as_bytes())
             .with_context(|| format!("writing {}", out.display()))?;
@@ -884,7 +921,20 @@ fn table(args: TableArgs) -> Result<ExitCode> {
     let task = Task::parse(&args.task)?;
     let mut rows = Vec::new();
     for run in &args.runs {
-        let ckpt = PolicyCheckpoint::open(run)?;
+        let (row, agentview, film, boxes, train_steps) =
+            if seeker_policy::dp3_run::is_dp3_checkpoint(run) {
+                crate::policy_dp3::table_columns(run)?
+            } else {
+                let ckpt = PolicyCheckpoint::open(run)?;
+                let a = &ckpt.meta.agentview;
+                (
+                    ckpt.meta.row.clone(),
+                    a.spec.view.mode.name().to_string(),
+                    ckpt.config.model.film,
+                    a.roi_source.clone().unwrap_or_else(|| "-".into()),
+                    ckpt.meta.step,
+                )
+            };
         let path = run.join(match args.background {
             crate::sim::Background::Original => format!("eval_{}.json", task.name()),
             crate::sim::Background::Shuffled => format!("eval_{}_shuffled.json", task.name()),
@@ -909,13 +959,12 @@ fn table(args: TableArgs) -> Result<ExitCode> {
             x.as_f64()
                 .with_context(|| format!("{}: `{what}` missing", path.display()))
         };
-        let a = &ckpt.meta.agentview;
         rows.push(TableRow {
-            row: ckpt.meta.row.clone(),
-            agentview: a.spec.view.mode.name().to_string(),
-            film: ckpt.config.model.film,
-            boxes: a.roi_source.clone().unwrap_or_else(|| "-".into()),
-            train_steps: ckpt.meta.step,
+            row,
+            agentview,
+            film,
+            boxes,
+            train_steps,
             train_s: train_seconds(run),
             episodes: r["episodes"].as_array().map_or(0, Vec::len),
             seed_groups: r["groups"].as_array().map_or(0, Vec::len),

@@ -39,6 +39,16 @@ pub struct RerenderArgs {
     pub table_texture_every: usize,
     #[command(flatten)]
     pub textures: TextureArgs,
+    /// Keep robosuite's table and the stored images (with --depth: only add depth).
+    #[arg(long)]
+    pub keep_table: bool,
+    /// Also render depth for every camera at --depth-size, stored as `sim collect --depth`
+    /// stores it (uint16 millimetres), for the point clouds of a DP3 policy.
+    #[arg(long)]
+    pub depth: bool,
+    /// Side of the square depth image (DP3: 84).
+    #[arg(long, default_value_t = 84)]
+    pub depth_size: u32,
     #[command(flatten)]
     pub server: ServerArgs,
     /// Print the report as JSON.
@@ -288,18 +298,31 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
                 .unwrap_or_default();
             args.out.with_file_name(format!("{stem}_tex{used}.hdf5"))
         });
-        rerender_run(&args.out, &out, every, textures, &args.server, args.json)?;
+        rerender_run(
+            &args.out,
+            &out,
+            every,
+            Some(textures),
+            None,
+            &args.server,
+            args.json,
+        )?;
     }
     Ok(ExitCode::SUCCESS)
 }
 
 fn rerender_cmd(args: RerenderArgs) -> Result<ExitCode> {
-    let textures = args.textures.load(seeker_sim::background::Split::Train)?;
+    let textures = if args.keep_table {
+        None
+    } else {
+        Some(args.textures.load(seeker_sim::background::Split::Train)?)
+    };
     rerender_run(
         &args.dataset,
         &args.out,
         args.table_texture_every,
         textures,
+        args.depth.then_some(args.depth_size),
         &args.server,
         args.json,
     )?;
@@ -310,13 +333,14 @@ fn rerender_run(
     dataset: &std::path::Path,
     out: &std::path::Path,
     every: usize,
-    textures: seeker_sim::background::TableTextures,
+    textures: Option<seeker_sim::background::TableTextures>,
+    depth: Option<u32>,
     server: &ServerArgs,
     json: bool,
 ) -> Result<()> {
     let demos = seeker_data::Dataset::open(dataset)?.demos().len();
     let bar = ProgressBar::new(demos as u64).with_style(
-        ProgressStyle::with_template("  textures {bar:30} {pos}/{len} demos [{elapsed_precise}]")
+        ProgressStyle::with_template("  re-render {bar:30} {pos}/{len} demos [{elapsed_precise}]")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let config = seeker_sim::background::RerenderConfig {
@@ -324,20 +348,31 @@ fn rerender_run(
         out: out.to_path_buf(),
         every,
         textures,
+        depth,
     };
     let report = seeker_sim::background::rerender(&config, &server.config(), &Bar(bar.clone()))
-        .with_context(|| format!("re-rendering {} with table textures", dataset.display()))?;
+        .with_context(|| format!("re-rendering {}", dataset.display()))?;
     bar.finish_and_clear();
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
+    } else if config.textures.is_some() {
         println!(
-            "{}: {} demos ({} frames) re-rendered on {} table textures, {} demos each, in {:.1} s",
+            "{}: {} demos ({} frames) re-rendered on {} table textures, {} demos each{}, in {:.1} s",
             report.out,
             report.demos,
             report.frames,
             report.textures_used.len(),
             every,
+            depth.map_or(String::new(), |d| format!(", with {d} px depth")),
+            report.seconds
+        );
+    } else {
+        println!(
+            "{}: {} demos ({} frames) re-rendered on the original table with {} px depth, in {:.1} s",
+            report.out,
+            report.demos,
+            report.frames,
+            depth.unwrap_or(0),
             report.seconds
         );
     }

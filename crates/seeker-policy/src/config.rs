@@ -183,7 +183,7 @@ pub struct PolicyConfig {
 }
 
 /// The authors' optimisation: DP's AdamW and EMA with batch 128.
-fn policy_optim() -> OptimConfig {
+pub(crate) fn policy_optim() -> OptimConfig {
     OptimConfig {
         batch_size: 128,
         ..OptimConfig::default()

@@ -11,13 +11,14 @@
 //! | 2 | `policy`, `dp3` | encoder + `seeker_model::diffusion_head`: loss, sampling, the executed chunk; DP3's point-cloud and state encoder and its policy (sample prediction) |
 //! | 3 | `config` | the experiment file of a row, the authors' defaults |
 //! | 4 | `samples`, `checkpoint` | windows from the caches; what a checkpoint holds |
-//! | 5 | `train` | the loop |
+//! | 5 | `train`, `dp3_run` | the loops; a DP3 run's experiment, windows from point-cloud files, checkpoint and loop |
 //!
 //! Closed-loop evaluation lives in the binary, which alone knows the simulator.
 
 pub mod checkpoint;
 pub mod config;
 pub mod dp3;
+pub mod dp3_run;
 pub mod encoder;
 pub mod film;
 pub mod policy;

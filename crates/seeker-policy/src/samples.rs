@@ -130,12 +130,48 @@ struct MirrorData {
 }
 
 /// One demo's proprioception (one array per [`STATE_KEYS`] entry) and actions as stored.
-struct RawDemo {
-    parts: Vec<Vec<f32>>,
-    actions: Vec<f32>,
+pub(crate) struct RawDemo {
+    pub(crate) parts: Vec<Vec<f32>>,
+    pub(crate) actions: Vec<f32>,
 }
 
 impl RawDemo {
+    /// Demo `i`'s [`STATE_KEYS`] (`dims` wide) and `kind`'s actions (`raw_dim` wide), checked
+    /// for their length and for non-finite values.
+    pub(crate) fn read(
+        ds: &Dataset,
+        i: usize,
+        dims: &[usize],
+        kind: ActionKind,
+        raw_dim: usize,
+    ) -> Result<RawDemo> {
+        let d = &ds.demos()[i];
+        let path = ds.path();
+        let read = |key: &str, dim: usize| -> Result<Vec<f32>> {
+            let v = ds.array(i, key)?.read_all_f32()?;
+            if v.len() != d.len * dim {
+                return Err(SeekerError::file(
+                    path,
+                    format!(
+                        "data/{}/{key}: expected {} x {dim} values, found {}",
+                        d.name,
+                        d.len,
+                        v.len()
+                    ),
+                ));
+            }
+            check_finite(path, &d.name, key, &v, dim)?;
+            Ok(v)
+        };
+        let parts = STATE_KEYS
+            .iter()
+            .zip(dims)
+            .map(|(key, dim)| read(key, *dim))
+            .collect::<Result<Vec<_>>>()?;
+        let actions = read(kind.key(), raw_dim)?;
+        Ok(RawDemo { parts, actions })
+    }
+
     /// The same demo in the mirror: positions and orientations reflected, fingers and the
     /// gripper command unchanged. Actions must be absolute (position, axis-angle, gripper).
     fn mirrored(&self, f: &MirrorFrame) -> RawDemo {
@@ -179,7 +215,7 @@ impl RawDemo {
     /// Normalised `[T, S]` proprioception (keys side by side per frame) and `[T, A]` actions:
     /// deltas min–max normalised, or absolute goals as normalised position, 6-D rotation and
     /// normalised gripper.
-    fn normalised(
+    pub(crate) fn normalised(
         &self,
         normalizers: &Normalizers,
         dims: &[usize],
@@ -247,7 +283,13 @@ pub struct PolicySet {
 }
 
 /// Errors on a non-finite value, naming the key and the frame.
-fn check_finite(path: &Path, demo: &str, key: &str, v: &[f32], dim: usize) -> Result<()> {
+pub(crate) fn check_finite(
+    path: &Path,
+    demo: &str,
+    key: &str,
+    v: &[f32],
+    dim: usize,
+) -> Result<()> {
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
         return Err(SeekerError::file(
             path,
@@ -479,39 +521,8 @@ impl PolicySet {
                     .map_err(|e| SeekerError::file(&spec.path, e.to_string()))?;
             }
             let mut list = Vec::with_capacity(ds.demos().len());
-            for (i, d) in ds.demos().iter().enumerate() {
-                let mut parts = Vec::new();
-                for (key, dim) in STATE_KEYS.iter().zip(&dims) {
-                    let v = ds.array(i, key)?.read_all_f32()?;
-                    if v.len() != d.len * dim {
-                        return Err(SeekerError::file(
-                            &spec.path,
-                            format!(
-                                "data/{}/{key}: expected {} x {dim} values, found {}",
-                                d.name,
-                                d.len,
-                                v.len()
-                            ),
-                        ));
-                    }
-                    check_finite(&spec.path, &d.name, key, &v, *dim)?;
-                    parts.push(v);
-                }
-                let actions = ds.array(i, kind.key())?.read_all_f32()?;
-                if actions.len() != d.len * raw_dim {
-                    return Err(SeekerError::file(
-                        &spec.path,
-                        format!(
-                            "data/{}/{}: expected {} x {raw_dim} values, found {}",
-                            d.name,
-                            kind.key(),
-                            d.len,
-                            actions.len()
-                        ),
-                    ));
-                }
-                check_finite(&spec.path, &d.name, kind.key(), &actions, raw_dim)?;
-                let raw = RawDemo { parts, actions };
+            for i in 0..ds.demos().len() {
+                let raw = RawDemo::read(ds, i, &dims, kind, raw_dim)?;
                 let mirrored = mirror_frame.as_ref().map(|f| raw.mirrored(f));
                 list.push((raw, mirrored));
             }

@@ -153,7 +153,11 @@ pub struct RerenderConfig {
     pub out: PathBuf,
     /// Demos per texture (the authors: 4).
     pub every: usize,
-    pub textures: TableTextures,
+    /// The table textures, or `None` to keep robosuite's table (and the stored images): a
+    /// re-render that only adds depth.
+    pub textures: Option<TableTextures>,
+    /// Also render depth of this side for every camera (DP3's 84), over any depth stored.
+    pub depth: Option<u32>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -167,8 +171,9 @@ pub struct RerenderReport {
 }
 
 /// Re-renders every demo of a collected dataset from its saved states with the table texture
-/// changed every `every` demos, into a new file (written atomically); every key but the
-/// cameras' images and depth is copied unchanged. Each demo is re-rendered in the model its
+/// changed every `every` demos (or the original table kept, with its stored images), and with
+/// `depth` added, into a new file (written atomically); every key but the re-rendered images
+/// and depth is copied unchanged. Each demo is re-rendered in the model its
 /// seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
 pub fn rerender(
     config: &RerenderConfig,
@@ -180,6 +185,14 @@ pub fn rerender(
         return Err(SimError::Invalid(
             "--table-texture-every must be at least 1".into(),
         ));
+    }
+    if config.textures.is_none() && config.depth.is_none() {
+        return Err(SimError::Invalid(
+            "a re-render keeping the table must add depth (--depth)".into(),
+        ));
+    }
+    if config.depth == Some(0) {
+        return Err(SimError::Invalid("--depth-size must be at least 1".into()));
     }
     if config.out == config.dataset {
         return Err(SimError::Invalid(format!(
@@ -230,6 +243,10 @@ pub fn rerender(
             first.name
         )));
     }
+    if let Some(side) = config.depth {
+        depth_size = Some(side);
+        depth_cams = cameras.clone();
+    }
     let mut client = SimClient::spawn(server)?;
     client.make(
         task.name(),
@@ -240,20 +257,21 @@ pub fn rerender(
         true,
     )?;
 
-    let n_tex = config.textures.len();
+    let n_tex = config.textures.as_ref().map_or(0, TableTextures::len);
     let demos = ds.demos().len();
     let mut used: Vec<String> = Vec::new();
-    for r in 0..demos {
-        let label = config
-            .textures
-            .label(texture_of_demo(r, config.every, n_tex))
-            .to_string();
-        if !used.contains(&label) {
-            used.push(label);
+    if let Some(textures) = &config.textures {
+        for r in 0..demos {
+            let label = textures
+                .label(texture_of_demo(r, config.every, n_tex))
+                .to_string();
+            if !used.contains(&label) {
+                used.push(label);
+            }
         }
     }
     let mut env_out = env.clone();
-    if let Some(root) = env_out.as_object_mut() {
+    if let (Some(root), Some(textures)) = (env_out.as_object_mut(), &config.textures) {
         let seeker = root
             .entry("seeker")
             .or_insert_with(|| serde_json::json!({}));
@@ -262,7 +280,7 @@ pub fn rerender(
                 "table_textures".into(),
                 serde_json::json!({
                     "demos_per_texture": config.every,
-                    "source": config.textures.source,
+                    "source": textures.source,
                     "used": used,
                 }),
             );
@@ -271,9 +289,14 @@ pub fn rerender(
     let mut w = DatasetWriter::create(&config.out, &env_out, WriteOptions::default())?;
     let mut frames = 0;
     for (r, d) in ds.demos().iter().enumerate() {
-        let tex = texture_of_demo(r, config.every, n_tex);
-        config.textures.apply(&mut client, tex)?;
-        let label = config.textures.label(tex).to_string();
+        let label = match &config.textures {
+            Some(textures) => {
+                let tex = texture_of_demo(r, config.every, n_tex);
+                textures.apply(&mut client, tex)?;
+                Some(textures.label(tex).to_string())
+            }
+            None => None,
+        };
         // The model of the demo's own seed: robosuite draws object sizes (Lift's cube) when it
         // builds the model, and the states hold only poses. Collection rendered in it too.
         let seed = ds.demo_int_attr(r, "seed");
@@ -310,17 +333,21 @@ pub fn rerender(
             }
         }
         let mut demo = w.demo()?;
+        // Without textures the stored images stay: only depth is new.
+        let new_images = config.textures.is_some();
         let replaced = |key: &str| {
-            cameras.iter().any(|c| key == format!("obs/{c}_image"))
+            (new_images && cameras.iter().any(|c| key == format!("obs/{c}_image")))
                 || depth_cams.iter().any(|c| key == format!("obs/{c}_depth"))
         };
         demo.copy_from_except(&ds, r, &replaced)?;
         for (k, cam) in cameras.iter().enumerate() {
-            demo.write(
-                &format!("obs/{cam}_image"),
-                &[d.len, image_size, image_size, 3],
-                &images[k],
-            )?;
+            if new_images {
+                demo.write(
+                    &format!("obs/{cam}_image"),
+                    &[d.len, image_size, image_size, 3],
+                    &images[k],
+                )?;
+            }
             if let (Some(side), true) = (depth_size, depth_cams.contains(cam)) {
                 let side = side as usize;
                 demo.write(
@@ -336,7 +363,9 @@ pub fn rerender(
         if let Some(objects) = ds.demo_string_attr(r, "objects") {
             demo.string_attr("objects", &objects)?;
         }
-        demo.string_attr("table_texture", &label)?;
+        if let Some(label) = &label {
+            demo.string_attr("table_texture", label)?;
+        }
         demo.finish()?;
         frames += d.len;
         progress.demo_done(r + 1, demos);

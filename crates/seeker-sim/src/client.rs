@@ -209,18 +209,19 @@ impl SimClient {
         ))
     }
 
-    /// [`SimClient::make`] without depth, whose step actions are absolute OSC goals
-    /// (world-frame position, axis-angle orientation, gripper) instead of deltas.
+    /// [`SimClient::make`] whose step actions are absolute OSC goals (world-frame position,
+    /// axis-angle orientation, gripper) instead of deltas.
     pub fn make_absolute(
         &mut self,
         task: &str,
         seed: Option<u64>,
         cameras: &[String],
         image_size: u32,
+        depth: Option<u32>,
         render: bool,
     ) -> Result<EnvInfo> {
         self.call(&make_request(
-            task, seed, cameras, image_size, None, render, false,
+            task, seed, cameras, image_size, depth, render, false,
         ))
     }
 

@@ -128,6 +128,7 @@ pub fn evaluate(
             cams.push("agentview".to_string());
         }
         let absolute = policy.absolute();
+        let depth = policy.depth();
         let mut sim = Restarting::new(config.max_retries, || {
             let mut c = SimClient::spawn(server)?;
             if absolute {
@@ -136,6 +137,7 @@ pub fn evaluate(
                     Some(config.seed),
                     &cams,
                     config.image_size,
+                    depth,
                     render,
                 )?;
             } else {
@@ -144,7 +146,7 @@ pub fn evaluate(
                     Some(config.seed),
                     &cams,
                     config.image_size,
-                    None,
+                    depth,
                     render,
                 )?;
             }

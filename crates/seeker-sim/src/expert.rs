@@ -47,6 +47,11 @@ pub trait Policy {
     fn absolute(&self) -> bool {
         false
     }
+    /// The side of the square depth image rendered with every camera the policy reads
+    /// (`None`: no depth; a point-cloud policy: DP3's 84).
+    fn depth(&self) -> Option<u32> {
+        None
+    }
 }
 
 /// What a policy returns for one decision.

@@ -463,7 +463,8 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
             dataset: out.clone(),
             out: tex.clone(),
             every: 1,
-            textures: train,
+            textures: Some(train),
+            depth: None,
         },
         &server(),
         &(),
@@ -511,6 +512,32 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
     }
     let env = b.env_args().unwrap();
     assert_eq!(env["seeker"]["table_textures"]["demos_per_texture"], 1);
+
+    // Keeping the table and adding depth of another size: the stored images stay as they
+    // were, the depth is the new size, and a re-render that changes nothing is refused.
+    let deep = dir.path().join("Lift_depth16.hdf5");
+    let keep = |depth| RerenderConfig {
+        dataset: out.clone(),
+        out: deep.clone(),
+        every: 4,
+        textures: None,
+        depth,
+    };
+    let err = rerender(&keep(None), &server(), &())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--depth"), "{err}");
+    rerender(&keep(Some(16)), &server(), &()).unwrap();
+    let c = Dataset::open(&deep).unwrap();
+    for d in 0..2 {
+        assert_eq!(
+            rows(&a, d, "obs/agentview_image"),
+            rows(&c, d, "obs/agentview_image")
+        );
+        let depth = c.array(d, "obs/agentview_depth").unwrap();
+        assert_eq!(&depth.shape()[1..], &[16, 16, 1]);
+        assert!(c.demo_string_attr(d, "table_texture").is_none());
+    }
 
     let mut ec = EvalConfig::new(Task::Lift, 2);
     ec.seed = 100_000;
