@@ -315,6 +315,15 @@ eye_in_hand = "e"
         for entry in std::fs::read_dir(&dir).unwrap() {
             let p = entry.unwrap().path();
             if p.extension().is_some_and(|e| e == "toml") {
+                if crate::dp3_run::is_dp3_config(&p) {
+                    let cfg = crate::dp3_run::Dp3Config::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                    assert!(
+                        PolicyConfig::load(&p).is_err(),
+                        "an image row refuses `kind`"
+                    );
+                    rows.push(cfg.row);
+                    continue;
+                }
                 let cfg = PolicyConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
                 rows.push(cfg.row);
             }
@@ -328,6 +337,8 @@ eye_in_hand = "e"
             "Seeker",
             "Seeker-guided",
             "RVT2-guided",
+            "DP3 + manual crop",
+            "DP3 + Seeker filter",
         ] {
             assert!(
                 rows.iter().any(|r| r == want),
