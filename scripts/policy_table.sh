@@ -13,6 +13,10 @@
 #   SEEKER=runs/full SOURCE=data/full/Stack_train.hdf5 scripts/policy_table.sh
 #   SOURCE=data/authors/Stack_train.hdf5 FEATURES=data/authors/Stack_train.features \
 #     RVT2=runs/baselines/rvt2 ROWS="rvt2_crop mirroraug" scripts/policy_table.sh
+#   TRAIN_SET=tex25 ROWS="diffpo mirroraug rvt2_guided seeker_guided" BACKGROUND=shuffled \
+#     scripts/policy_table.sh
+#       # the background table's second column: every row trained on the demos re-rendered with
+#       # 25 table textures (4 demos each; `seeker sim rerender`), runs in runs/policy_tex25/
 #
 # Every step resumes: collection adds missing demos, caches extend, training continues from
 # its latest checkpoint, an evaluation already written is kept (delete its JSON to redo it).
@@ -34,7 +38,9 @@ S=target/release/seeker
 W=weights/efficientnet-lite0.safetensors
 D=data/policy
 P="$D/${TASK}_train"
-mkdir -p "$D" runs/policy
+TRAIN_SET=${TRAIN_SET:-}       # tex25: train on the texture re-render of the demos
+RUNS=runs/policy${TRAIN_SET:+_$TRAIN_SET}
+mkdir -p "$D" "$RUNS"
 [ -x "$S" ] || cargo build --release --locked -p seeker-cli
 NEEDS_SEEKER=""; for r in $ROWS; do case $r in seeker|seeker_guided|film_only|lowres_crop) NEEDS_SEEKER=1 ;; esac; done
 if [ -n "$NEEDS_SEEKER" ] && [ ! -f "$SEEKER/latest" ] && [ ! -f "$SEEKER/meta.json" ]; then
@@ -45,6 +51,12 @@ fi
 # A collection made elsewhere with the same seeds (scripts/demo.sh --full) is linked, not redone.
 if [ -n "${SOURCE:-}" ] && [ -f "$SOURCE" ] && [ ! -e "$P.hdf5" ]; then ln "$SOURCE" "$P.hdf5"; fi
 $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$WORKERS" --seed 0
+if [ -n "$TRAIN_SET" ]; then
+  case $TRAIN_SET in tex25) ;; *) echo "TRAIN_SET is tex25 or empty, not $TRAIN_SET" >&2; exit 2 ;; esac
+  [ -f "${P}_$TRAIN_SET.hdf5" ] || $S sim rerender --dataset "$P.hdf5" --out "${P}_$TRAIN_SET.hdf5" \
+    --table-texture-every 4
+  P="${P}_$TRAIN_SET"; FEATURES=""   # the re-render's own ROIs, caches and tokens
+fi
 [ -z "$NEEDS_SEEKER" ] || [ -f "$P.seeker.rois.hdf5" ] || $S extract --checkpoint "$SEEKER" --dataset "$P.hdf5" --weights $W \
   --out "$P.seeker.rois.hdf5"
 [ -f "$P.oracle.rois.hdf5" ] || $S roi oracle --dataset "$P.hdf5" --out "$P.oracle.rois.hdf5"
@@ -84,14 +96,19 @@ for row in $ROWS; do
 done
 
 for row in $ROWS; do
-  RUN=runs/policy/$row
+  RUN=$RUNS/$row
+  CFG=configs/policy/$row.toml
+  if [ -n "$TRAIN_SET" ]; then  # the shipped row on the re-render's files
+    CFG="$RUNS/$row.toml"
+    sed -e "s|data/policy/${TASK}_train\.|$P.|g" -e "s|runs/policy/|$RUNS/|" "configs/policy/$row.toml" > "$CFG"
+  fi
   RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
-  $S policy train --config configs/policy/$row.toml $RESUME --quiet
+  $S policy train --config "$CFG" $RESUME --quiet
   OUT="$RUN/eval_${TASK}.json"; [ "$BACKGROUND" = original ] || OUT="$RUN/eval_${TASK}_$BACKGROUND.json"
   SEEKER_ARG=(); case $row in seeker|seeker_guided|film_only|lowres_crop) SEEKER_ARG=(--seeker "$SEEKER") ;;
     rvt2_crop|rvt2_guided) SEEKER_ARG=(--rvt2 "$RVT2") ;; esac
   [ -f "$OUT" ] || $S policy eval --run "$RUN" --task $TASK --episodes "$EPISODES" --seeds "$SEEDS" \
     --workers "$WORKERS" "${SEEKER_ARG[@]}" --background "$BACKGROUND" --out "$OUT"
 done
-$S policy table --runs $(for r in $ROWS; do echo -n "runs/policy/$r "; done) --task $TASK \
+$S policy table --runs $(for r in $ROWS; do echo -n "$RUNS/$r "; done) --task $TASK \
   --background "$BACKGROUND"
