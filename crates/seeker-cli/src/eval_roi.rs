@@ -50,7 +50,8 @@ pub struct EvalRoiArgs {
 /// Everything about one frame that the figures need.
 struct Frame {
     group: String,
-    stage: Stage,
+    /// `None` in a file without stage labels.
+    stage: Option<Stage>,
     roi: BoxPx,
     /// The fused map and the crop its tokens saw, when the file has them.
     fused: Option<(Vec<f32>, ViewCrop)>,
@@ -71,10 +72,11 @@ pub struct Row {
     pub whole_frame: RoiScores,
     /// A fixed centred box of the median area of `--rois`.
     pub centred_box: RoiScores,
-    /// A box of the oracle's median size centred on the projected end-effector.
-    pub eef_box_oracle_size: RoiScores,
+    /// A box of the oracle's median size centred on the projected end-effector (absent
+    /// without the end-effector position or the camera's calibration).
+    pub eef_box_oracle_size: Option<RoiScores>,
     /// A box of the median size of `--rois` centred on the projected end-effector.
-    pub eef_box_seeker_size: RoiScores,
+    pub eef_box_seeker_size: Option<RoiScores>,
     /// Mean best IoU a box of whole token cells can reach (ROI files with a token grid and
     /// views only).
     pub grid_ceiling: Option<f64>,
@@ -88,9 +90,114 @@ pub struct Report {
     pub source: String,
     pub camera: String,
     pub frames: usize,
+    /// What `hit_rate` counts: the centre of the box of the object the stage acts on
+    /// (`target`), or of the oracle box (`oracle_centre`) in a file without stage labels or
+    /// per-object boxes.
+    pub hit: String,
     pub rows: Vec<Row>,
     /// Mean IoU between the boxes of `--rois` and `--compare`, frame by frame.
     pub compare_iou: Option<f64>,
+    /// The figures the dataset cannot give, each with the key it lacks.
+    pub unavailable: Vec<Unavailable>,
+}
+
+/// A figure left out, and why.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Unavailable {
+    pub figure: String,
+    /// The first key (or attribute) of demo 0 that is missing.
+    pub missing: String,
+}
+
+/// Which figures a dataset supports, from the keys of its first demo; every demo must then
+/// have them.
+struct Supported {
+    stages: bool,
+    object_boxes: bool,
+    eef: bool,
+    unavailable: Vec<Unavailable>,
+}
+
+impl Supported {
+    fn of(ds: &Dataset, cam: &str) -> Result<Supported> {
+        let name = &ds.demos().first().context("holds no demos")?.name;
+        let oracle = format!("obs/oracle_bbox_{cam}");
+        if !ds.has(0, &oracle) {
+            bail!(
+                "{}: data/{name}/{oracle}: missing; every figure is against the oracle box (`seeker sim collect` records it; --camera picks another camera)",
+                ds.path().display()
+            );
+        }
+        let missing = |keys: &[String]| keys.iter().find(|k| !ds.has(0, k)).cloned();
+        let mut unavailable = Vec::new();
+        let mut note = |figure: &str, key: String| {
+            unavailable.push(Unavailable {
+                figure: figure.into(),
+                missing: format!("data/{name}/{key}"),
+            })
+        };
+        let stage_keys: Vec<String> = ["obs/stage", "obs/stage_object", "obs/stage_target"]
+            .map(String::from)
+            .to_vec();
+        let objects = ds.demo_string_attr(0, "objects");
+        let stages = match (missing(&stage_keys), &objects) {
+            (Some(k), _) => {
+                note("per-stage rows", k);
+                false
+            }
+            (None, None) => {
+                note("per-stage rows", ".attrs[objects]".into());
+                false
+            }
+            (None, Some(_)) => true,
+        };
+        let object_boxes = match (&objects, stages) {
+            (Some(o), true) => {
+                let keys: Vec<String> = o
+                    .split(',')
+                    .map(|x| format!("obs/{cam}_bbox_{x}"))
+                    .collect();
+                match missing(&keys) {
+                    Some(k) => {
+                        note("hit on the object the stage acts on", k);
+                        false
+                    }
+                    None => true,
+                }
+            }
+            _ => {
+                unavailable.push(Unavailable {
+                    figure: "hit on the object the stage acts on".into(),
+                    missing: unavailable
+                        .first()
+                        .map(|u| u.missing.clone())
+                        .unwrap_or_default(),
+                });
+                false
+            }
+        };
+        let eef_keys = [
+            reference::EEF_POS.to_string(),
+            format!("obs/{cam}_intrinsics"),
+            format!("obs/{cam}_world_from_camera"),
+        ];
+        let eef = match missing(&eef_keys) {
+            Some(k) => {
+                unavailable.push(Unavailable {
+                    figure: "end-effector reference boxes".into(),
+                    missing: format!("data/{name}/{k}"),
+                });
+                false
+            }
+            None => true,
+        };
+        Ok(Supported {
+            stages,
+            object_boxes,
+            eef,
+            unavailable,
+        })
+    }
 }
 
 /// The model's cell geometry from the plain numbers an ROI file stores.
@@ -157,7 +264,7 @@ pub fn matching_demo(ds: &Dataset, i: usize, rois: &RoiFile, camera: &str) -> Re
     Ok(j)
 }
 
-fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
+fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str, has: &Supported) -> Result<Vec<Frame>> {
     let group = ds.env_name().unwrap_or("dataset").to_string();
     let geometry = rois.provenance().grid.as_ref().map(cell_geometry);
     let mut frames = Vec::new();
@@ -166,16 +273,30 @@ fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
         let r = rois.demo(j)?;
         let (h, w) = image_size(ds, i, cam)?;
         let oracle = read_boxes(ds, i, &format!("obs/oracle_bbox_{cam}"))?;
-        let stages = DemoStages::read(ds, i)?;
-        let object_boxes = read_object_boxes(ds, i, cam, &stages)?;
-        let eef = reference::read_eef_positions(ds, i)?;
-        let cameras = read_cameras_sized(ds, i, cam, w, h)?;
+        let stages = if has.stages {
+            Some(DemoStages::read(ds, i)?)
+        } else {
+            None
+        };
+        let object_boxes = match &stages {
+            Some(s) if has.object_boxes => read_object_boxes(ds, i, cam, s)?,
+            _ => Vec::new(),
+        };
+        let (eef, cameras) = if has.eef {
+            (
+                reference::read_eef_positions(ds, i)?,
+                read_cameras_sized(ds, i, cam, w, h)?,
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
         for t in 0..d.len {
-            let stage = stages.stages[t];
-            let tgt = acted_on(stage, stages.picked[t], stages.target[t])
+            let stage = stages.as_ref().map(|s| s.stages[t]);
+            let tgt = stages
+                .as_ref()
+                .and_then(|s| acted_on(s.stages[t], s.picked[t], s.target[t]))
                 .and_then(|o| object_boxes.get(o)?.get(t).copied())
                 .unwrap_or(oracle[t]);
-            let p = eef[t];
             let view = r.view.as_ref().map(|v| ViewCrop {
                 top: v[t][0],
                 left: v[t][1],
@@ -191,7 +312,10 @@ fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
                 },
                 oracle: oracle[t],
                 target: tgt,
-                eef_px: cameras[t].project(p).map(|uv| [uv[0] as f32, uv[1] as f32]),
+                eef_px: match (eef.get(t), cameras.get(t)) {
+                    (Some(p), Some(c)) => c.project(*p).map(|uv| [uv[0] as f32, uv[1] as f32]),
+                    _ => None,
+                },
                 ceiling: match (&geometry, view) {
                     (Some(g), Some(v)) => Some(roi_metrics::grid_ceiling(&oracle[t], g, &v)),
                     _ => None,
@@ -205,7 +329,13 @@ fn load_frames(ds: &Dataset, rois: &RoiFile, cam: &str) -> Result<Vec<Frame>> {
     Ok(frames)
 }
 
-fn score_rows(frames: &[Frame], geometry: Option<&CellGeometry>, fw: f32, fh: f32) -> Vec<Row> {
+fn score_rows(
+    frames: &[Frame],
+    geometry: Option<&CellGeometry>,
+    fw: f32,
+    fh: f32,
+    eef: bool,
+) -> Vec<Row> {
     let mut areas: Vec<f32> = frames.iter().map(|f| f.roi.area() / (fw * fh)).collect();
     let median_area = roi_metrics::median(&mut areas);
     let oracle: Vec<BoxPx> = frames.iter().map(|f| f.oracle).collect();
@@ -217,7 +347,9 @@ fn score_rows(frames: &[Frame], geometry: Option<&CellGeometry>, fw: f32, fh: f3
     let mut seen = BTreeMap::new();
     for f in frames {
         seen.insert((f.group.clone(), "all".to_string()), ());
-        seen.insert((f.group.clone(), f.stage.name().to_string()), ());
+        if let Some(stage) = f.stage {
+            seen.insert((f.group.clone(), stage.name().to_string()), ());
+        }
     }
     let order = |s: &str| {
         Stage::ALL
@@ -233,7 +365,8 @@ fn score_rows(frames: &[Frame], geometry: Option<&CellGeometry>, fw: f32, fh: f3
             let mut s = [(); 5].map(|_| RoiScorer::default());
             let (mut ceiling, mut with_grid) = (0.0f64, 0usize);
             for f in frames.iter().filter(|f| {
-                (task == "all" || f.group == task) && (stage == "all" || f.stage.name() == stage)
+                (task == "all" || f.group == task)
+                    && (stage == "all" || f.stage.is_some_and(|s| s.name() == stage))
             }) {
                 if let Some(c) = f.ceiling {
                     ceiling += c as f64;
@@ -273,8 +406,8 @@ fn score_rows(frames: &[Frame], geometry: Option<&CellGeometry>, fw: f32, fh: f3
                 seeker: a,
                 whole_frame: b,
                 centred_box: c,
-                eef_box_oracle_size: d,
-                eef_box_seeker_size: e,
+                eef_box_oracle_size: eef.then_some(d),
+                eef_box_seeker_size: eef.then_some(e),
                 grid_ceiling: (with_grid > 0).then(|| ceiling / with_grid as f64),
             }
         })
@@ -311,10 +444,11 @@ pub fn evaluate(args: &EvalRoiArgs) -> Result<Report> {
     let ds = Dataset::open(&args.dataset)?;
     let rois = RoiFile::open(&args.rois)?;
     let cam = camera_of(args.camera.as_deref(), &rois)?;
-    let frames = load_frames(&ds, &rois, &cam)?;
+    let has = Supported::of(&ds, &cam).with_context(|| format!("{}", args.dataset.display()))?;
+    let frames = load_frames(&ds, &rois, &cam, &has)?;
     let (h, w) = image_size(&ds, 0, &cam)?;
     let geometry = rois.provenance().grid.as_ref().map(cell_geometry);
-    let rows = score_rows(&frames, geometry.as_ref(), w as f32, h as f32);
+    let rows = score_rows(&frames, geometry.as_ref(), w as f32, h as f32, has.eef);
     let compare_iou = match &args.compare {
         Some(p) => Some(compare_iou(&rois, &RoiFile::open(p)?)?),
         None => None,
@@ -325,8 +459,15 @@ pub fn evaluate(args: &EvalRoiArgs) -> Result<Report> {
         source: source_name(rois.provenance()),
         camera: cam,
         frames: frames.len(),
+        hit: if has.object_boxes {
+            "target"
+        } else {
+            "oracle_centre"
+        }
+        .into(),
         rows,
         compare_iou,
+        unavailable: has.unavailable,
     })
 }
 
@@ -347,8 +488,17 @@ pub fn print_table(r: &Report) {
         "{:<22} {:<8} {:>6} | {:>5} {:>5} {:>5} {:>5} | {:>5} {:>5} | {:>5} {:>5} | {:>5} {:>5} | {:>5}",
         "task", "stage", "frames", "hit%", "IoU", "area%", "peak%", "cIoU", "c-hit", "eIoU", "e-hit", "sIoU", "s-hit", "ceil"
     );
+    let missing = RoiScores {
+        frames: 0,
+        hit_rate: f64::NAN,
+        mean_iou: f64::NAN,
+        mean_area: f64::NAN,
+        peak_rate: None,
+    };
     for row in &r.rows {
         let s = &row.seeker;
+        let eo = row.eef_box_oracle_size.as_ref().unwrap_or(&missing);
+        let es = row.eef_box_seeker_size.as_ref().unwrap_or(&missing);
         println!(
             "{:<22} {:<8} {:>6} | {} {:>5.3} {} {} | {:>5.3} {} | {:>5.3} {} | {:>5.3} {} | {}",
             row.task,
@@ -360,16 +510,22 @@ pub fn print_table(r: &Report) {
             s.peak_rate.map(pct).unwrap_or_else(|| "    -".into()),
             row.centred_box.mean_iou,
             pct(row.centred_box.hit_rate),
-            row.eef_box_oracle_size.mean_iou,
-            pct(row.eef_box_oracle_size.hit_rate),
-            row.eef_box_seeker_size.mean_iou,
-            pct(row.eef_box_seeker_size.hit_rate),
+            eo.mean_iou,
+            pct(eo.hit_rate),
+            es.mean_iou,
+            pct(es.hit_rate),
             row.grid_ceiling
                 .map(|c| format!("{c:5.3}"))
                 .unwrap_or_else(|| "    -".into())
         );
     }
     println!("c: centred box of the ROIs' median area; e: end-effector box of the oracle's median size; s: end-effector box of the ROIs' median size; ceil: best IoU of whole-cell boxes; -: needs a fused map or a token grid, which the file has not. Whole frame: in --json.");
+    if r.hit == "oracle_centre" {
+        println!("hit%: the oracle box's centre inside the ROI (no per-object boxes with stages to name the object acted on)");
+    }
+    for u in &r.unavailable {
+        println!("not computed: {} (missing {})", u.figure, u.missing);
+    }
     if let Some(c) = r.compare_iou {
         println!("box IoU with the compared ROI file: {c:.3}");
     }

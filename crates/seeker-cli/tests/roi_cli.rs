@@ -504,3 +504,77 @@ fn bad_roi_files_give_one_line_errors_naming_the_file() {
     ]);
     assert_eq!(code, 0, "{err}");
 }
+
+/// A file with robomimic's keys and the oracle boxes only (no stage labels, per-object boxes,
+/// end-effector or calibration, as a MimicGen file with oracle boxes has): eval-roi scores what
+/// it can (IoU, area, the oracle-centre hit), and names each figure it left out with the key
+/// it lacks; without the oracle box it refuses in one line.
+#[test]
+fn eval_roi_scores_what_a_foreign_file_supports_and_names_the_rest() {
+    let (dir, data) = setup();
+    let rois = dir.path().join("oracle.rois.hdf5");
+    assert_eq!(
+        roi(&["oracle", "--dataset", s(&data), "--out", s(&rois)]).0,
+        0
+    );
+    let full = eval(&data, &rois, &[]);
+    assert_eq!(full["hit"], "target");
+    assert!(full["unavailable"].as_array().unwrap().is_empty());
+    assert!(full["rows"].as_array().unwrap().len() > 2, "per-stage rows");
+
+    // Without the per-object boxes: the stage rows stay, the hit is on the oracle's centre.
+    h5py(
+        &data,
+        "[f['data'][d]['obs'].pop(k) for d in f['data'] for k in ('agentview_bbox_cubeA', 'agentview_bbox_cubeB')]",
+    );
+    let r = eval(&data, &rois, &[]);
+    assert_eq!(r["hit"], "oracle_centre");
+    let u = r["unavailable"].as_array().unwrap();
+    assert_eq!(u.len(), 1, "{u:?}");
+    assert_eq!(u[0]["missing"], "data/demo_0/obs/agentview_bbox_cubeA");
+    assert!(r["rows"].as_array().unwrap().len() > 2);
+
+    // Oracle boxes alone.
+    h5py(
+        &data,
+        "[f['data'][d]['obs'].pop(k) for d in f['data'] for k in ('stage', 'stage_object', 'stage_target', 'robot0_eef_pos', 'agentview_intrinsics', 'agentview_world_from_camera')]",
+    );
+    let r = eval(&data, &rois, &[]);
+    let rows = r["rows"].as_array().unwrap();
+    assert!(rows.iter().all(|x| x["stage"] == "all"), "{rows:?}");
+    let all = &rows[0]["seeker"];
+    assert_eq!(all["frames"], 35);
+    assert!((all["mean_iou"].as_f64().unwrap() - 1.0).abs() < 1e-6);
+    assert_eq!(all["hit_rate"], 1.0);
+    assert!(rows[0]["eef_box_oracle_size"].is_null());
+    assert!(rows[0]["centred_box"]["mean_iou"].as_f64().is_some());
+    let missing: Vec<&str> = r["unavailable"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|u| u["missing"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        missing,
+        [
+            "data/demo_0/obs/stage",
+            "data/demo_0/obs/stage",
+            "data/demo_0/obs/robot0_eef_pos"
+        ]
+    );
+    let (code, table, err) = seeker(&["eval-roi", "--dataset", s(&data), "--rois", s(&rois)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        table.contains("not computed: per-stage rows (missing data/demo_0/obs/stage)"),
+        "{table}"
+    );
+
+    h5py(
+        &data,
+        "[f['data'][d]['obs'].pop('oracle_bbox_agentview') for d in f['data']]",
+    );
+    let (code, _, err) = seeker(&["eval-roi", "--dataset", s(&data), "--rois", s(&rois)]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(err.contains("obs/oracle_bbox_agentview"), "{err}");
+}
