@@ -1,5 +1,6 @@
-//! `seeker policy train | eval`: the downstream policy of a row (DiffPo, FiLM only, low-res
-//! crop, Seeker, Oracle ROI), trained on policy caches and run in closed loop.
+//! `seeker policy train | eval | table`: the downstream policy of a row (DiffPo, FiLM only,
+//! low-res crop, Seeker, Oracle ROI, RVT2-Crop, MirrorAug, the guided rows), trained on policy
+//! caches and run in closed loop; DP3 rows (`kind = "dp3"`) go to `policy_dp3`.
 //!
 //! In closed loop, each decision renders the two cameras (only the last two observations of
 //! every eight-action chunk are rendered), computes the box of the live agentview the way
@@ -46,7 +47,8 @@ use crate::train::{drive, Schedule};
 #[allow(clippy::large_enum_variant)]
 #[derive(Subcommand, Debug)]
 pub enum PolicyCommand {
-    /// Train a row's Diffusion Policy on the policy caches of its two views.
+    /// Train a row's Diffusion Policy on the policy caches of its two views, or a DP3 row
+    /// (`kind = "dp3"`) on its point clouds.
     Train(crate::train::TrainArgs),
     /// Closed-loop success of a trained policy in the simulator.
     Eval(EvalArgs),
@@ -94,7 +96,8 @@ pub struct EvalArgs {
     /// One GIF per episode with the live ROI drawn.
     #[arg(long)]
     pub video: Option<PathBuf>,
-    /// The Seeker checkpoint for rows whose boxes came from Seeker (`seeker extract`).
+    /// The Seeker checkpoint for rows whose boxes came from Seeker (`seeker extract`), and
+    /// for a DP3 row trained on the Seeker filter.
     #[arg(long)]
     pub seeker: Option<PathBuf>,
     /// The RVT2 run for the RVT2-Crop row (boxes from `seeker rvt2 extract`); its backbone
