@@ -42,6 +42,10 @@ pub struct EvalRoiArgs {
     /// version-1 files, which record none].
     #[arg(long)]
     pub camera: Option<String>,
+    /// How the dataset names our keys (a TOML of `seeker_data::key_map`: key patterns, object
+    /// names, intrinsics in an attribute), for files with a naming of their own.
+    #[arg(long)]
+    pub keys: Option<PathBuf>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -130,10 +134,12 @@ impl Supported {
         }
         let missing = |keys: &[String]| keys.iter().find(|k| !ds.has(0, k)).cloned();
         let mut unavailable = Vec::new();
+        // Named as the file would name it.
+        let theirs = |k: &str| ds.key_map().map_or(k.to_string(), |m| m.resolve(k));
         let mut note = |figure: &str, key: String| {
             unavailable.push(Unavailable {
                 figure: figure.into(),
-                missing: format!("data/{name}/{key}"),
+                missing: format!("data/{name}/{}", theirs(&key)),
             })
         };
         let stage_keys: Vec<String> = ["obs/stage", "obs/stage_object", "obs/stage_target"]
@@ -176,16 +182,13 @@ impl Supported {
                 false
             }
         };
-        let eef_keys = [
-            reference::EEF_POS.to_string(),
-            format!("obs/{cam}_intrinsics"),
-            format!("obs/{cam}_world_from_camera"),
-        ];
-        let eef = match missing(&eef_keys) {
+        let eef_missing = missing(&[reference::EEF_POS.to_string()])
+            .or_else(|| seeker_data::camera::missing_calibration(ds, 0, cam));
+        let eef = match eef_missing {
             Some(k) => {
                 unavailable.push(Unavailable {
                     figure: "end-effector reference boxes".into(),
-                    missing: format!("data/{name}/{k}"),
+                    missing: format!("data/{name}/{}", theirs(&k)),
                 });
                 false
             }
@@ -441,7 +444,10 @@ fn compare_iou(a: &RoiFile, b: &RoiFile) -> Result<f64> {
 }
 
 pub fn evaluate(args: &EvalRoiArgs) -> Result<Report> {
-    let ds = Dataset::open(&args.dataset)?;
+    let mut ds = Dataset::open(&args.dataset)?;
+    if let Some(p) = &args.keys {
+        ds = ds.with_key_map(seeker_data::key_map::KeyMap::load(p)?);
+    }
     let rois = RoiFile::open(&args.rois)?;
     let cam = camera_of(args.camera.as_deref(), &rois)?;
     let has = Supported::of(&ds, &cam).with_context(|| format!("{}", args.dataset.display()))?;

@@ -504,3 +504,137 @@ fn train_resume_extract_evaluate_and_draw() {
     );
     assert!(!dir.path().join("y.hdf5").exists());
 }
+
+fn python() -> PathBuf {
+    if let Ok(p) = std::env::var("SEEKER_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.exists(),
+        "no Python with h5py: run scripts/setup.sh or set SEEKER_PYTHON"
+    );
+    venv
+}
+
+/// A file written by h5py (not our writer) in robomimic's layout, whose ground truth has a
+/// naming of its own: the oracle box as `obs/<camera>_target_box`, per-object boxes under
+/// `obs/boxes/<object>/<camera>`, the stage as `obs/phase` with object indices of its own
+/// names, the camera pose as `[T, 4, 4]`, K as an attribute of `data`, no `objects` attribute.
+/// `features` → `train` → `extract` work on it as on any robomimic file; `eval-roi --keys`
+/// then scores the ROIs with every figure, the same as on our naming of the same scene.
+#[test]
+fn a_foreign_file_trains_extracts_and_scores_through_a_key_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let ours = dir.path().join("ours.hdf5");
+    make_dataset(&ours, &[16]);
+    let foreign = dir.path().join("foreign.hdf5");
+    let script = r#"
+import sys, json, h5py, numpy as np
+src, dst = sys.argv[1], sys.argv[2]
+with h5py.File(src, 'r') as a, h5py.File(dst, 'w') as b:
+    d = b.create_group('data')
+    d.attrs['env_args'] = json.dumps({'env_name': 'Stack', 'type': 1, 'env_kwargs': {}})
+    d.attrs['agentview_K'] = a['data/demo_0/obs/agentview_intrinsics'][0].astype(np.float64)
+    total = 0
+    for name in a['data']:
+        s, g = a['data'][name], d.create_group(name)
+        n = s['actions'].shape[0]
+        total += n
+        g.attrs['num_samples'] = n
+        g['actions'] = s['actions'][()]
+        o = g.create_group('obs')
+        for k in ('agentview_image', 'robot0_eye_in_hand_image', 'robot0_eef_pos', 'robot0_gripper_qpos'):
+            o[k] = s['obs'][k][()]
+        o['agentview_target_box'] = s['obs/oracle_bbox_agentview'][()]
+        o['boxes/red/agentview'] = s['obs/agentview_bbox_cubeA'][()]
+        o['boxes/green/agentview'] = s['obs/agentview_bbox_cubeB'][()]
+        o['phase'] = s['obs/stage'][()]
+        o['grasped'] = s['obs/stage_object'][()]
+        o['placed'] = s['obs/stage_target'][()]
+        o['agentview_extrinsics'] = s['obs/agentview_world_from_camera'][()].reshape(n, 4, 4)
+    d.attrs['total'] = total
+"#;
+    let out = std::process::Command::new(python())
+        .arg("-c")
+        .arg(script)
+        .arg(&ours)
+        .arg(&foreign)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let keys = dir.path().join("keys.toml");
+    std::fs::write(
+        &keys,
+        r#"objects = ["red", "green"]
+intrinsics_attr = "{camera}_K"
+[keys]
+"obs/oracle_bbox_{camera}" = "obs/{camera}_target_box"
+"obs/{camera}_bbox_{object}" = "obs/boxes/{object}/{camera}"
+"obs/stage" = "obs/phase"
+"obs/stage_object" = "obs/grasped"
+"obs/stage_target" = "obs/placed"
+"obs/{camera}_world_from_camera" = "obs/{camera}_extrinsics"
+"#,
+    )
+    .unwrap();
+    let feats = dir.path().join("foreign.features");
+    features(&foreign, &feats);
+    let run = dir.path().join("run");
+    let cfg = config(dir.path(), &foreign, &feats, &run);
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    let rois = dir.path().join("foreign.rois.hdf5");
+    let (code, err) = extract(&run, &foreign, "--features", &feats, &rois);
+    assert_eq!(code, 0, "{err}");
+    let score = |data: &Path, extra: &[&str]| -> serde_json::Value {
+        let mut a = vec![
+            "eval-roi",
+            "--dataset",
+            s(data),
+            "--rois",
+            s(&rois),
+            "--json",
+        ];
+        a.extend_from_slice(extra);
+        let (code, out, err) = seeker(&a);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str(&out).unwrap()
+    };
+    // Without the map: only the box figures, each left-out one named with its key.
+    let (code, _, err) = seeker(&["eval-roi", "--dataset", s(&foreign), "--rois", s(&rois)]);
+    assert_ne!(code, 0, "no oracle box under our name");
+    assert!(err.contains("obs/oracle_bbox_agentview"), "{err}");
+    let mapped = score(&foreign, &["--keys", s(&keys)]);
+    assert_eq!(mapped["hit"], "target");
+    assert!(
+        mapped["unavailable"].as_array().unwrap().is_empty(),
+        "{mapped}"
+    );
+    // The same ROIs scored on our naming of the same scene give the same figures.
+    let native = score(&ours, &[]);
+    let (a, b) = (
+        mapped["rows"].as_array().unwrap(),
+        native["rows"].as_array().unwrap(),
+    );
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 2, "per-stage rows");
+    for (x, y) in a.iter().zip(b) {
+        assert_eq!(x["stage"], y["stage"]);
+        for fig in ["seeker", "eef_box_oracle_size", "centred_box"] {
+            same_scores(&x[fig], &y[fig]);
+        }
+    }
+}
+
+/// Two eval-roi score records agree (to float rounding).
+fn same_scores(a: &serde_json::Value, b: &serde_json::Value) {
+    for k in ["frames", "hit_rate", "mean_iou", "mean_area"] {
+        let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+        assert!((x - y).abs() < 1e-5, "{k}: {a} vs {b}");
+    }
+}

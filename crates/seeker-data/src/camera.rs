@@ -263,7 +263,9 @@ fn read_calibration(
     let t = ds.demos().get(demo).map(|d| d.len).unwrap_or(0);
     let a = ds.array(demo, key)?;
     let full = format!("data/{}/{key}", name(ds, demo));
-    if a.shape() != [t, width] {
+    // A matrix per frame, flat or square (row-major either way).
+    let square = (width == 9 && a.shape() == [t, 3, 3]) || (width == 16 && a.shape() == [t, 4, 4]);
+    if a.shape() != [t, width] && !square {
         return Err(DataError::layout(
             ds.path(),
             &full,
@@ -291,6 +293,21 @@ pub fn read_cameras(ds: &Dataset, demo: usize, camera: &str) -> Result<Vec<Camer
     read_cameras_sized(ds, demo, camera, width, height)
 }
 
+/// The first calibration key of `camera` that demo `demo` lacks (none: the camera can be read),
+/// the key map's intrinsics attribute standing in for per-frame intrinsics.
+pub fn missing_calibration(ds: &Dataset, demo: usize, camera: &str) -> Option<String> {
+    let intrinsics = format!("obs/{camera}_intrinsics");
+    let by_attr = ds
+        .key_map()
+        .and_then(|m| m.intrinsics_attr(camera))
+        .is_some_and(|a| ds.data_attr_f64(&a).is_some());
+    if !ds.has(demo, &intrinsics) && !by_attr {
+        return Some(intrinsics);
+    }
+    let pose = format!("obs/{camera}_world_from_camera");
+    (!ds.has(demo, &pose)).then_some(pose)
+}
+
 /// [`read_cameras`] for a file whose images are elsewhere (`width × height` given).
 pub fn read_cameras_sized(
     ds: &Dataset,
@@ -299,13 +316,28 @@ pub fn read_cameras_sized(
     width: usize,
     height: usize,
 ) -> Result<Vec<Camera>> {
-    let k = read_calibration(
-        ds,
-        demo,
-        &format!("obs/{camera}_intrinsics"),
-        9,
-        "a row-major 3×3 K",
-    )?;
+    let key = format!("obs/{camera}_intrinsics");
+    let k = match ds.key_map().and_then(|m| m.intrinsics_attr(camera)) {
+        Some(attr) if !ds.has(demo, &key) => {
+            let v = ds.data_attr_f64(&attr).ok_or_else(|| {
+                DataError::layout(
+                    ds.path(),
+                    format!("data.attrs[{attr}]"),
+                    "missing: the key map's intrinsics_attr names it (a row-major 3×3 K)",
+                )
+            })?;
+            if v.len() != 9 || !v.iter().all(|x| x.is_finite()) {
+                return Err(DataError::layout(
+                    ds.path(),
+                    format!("data.attrs[{attr}]"),
+                    format!("expected 9 finite numbers (a row-major 3×3 K), found {v:?}"),
+                ));
+            }
+            let t = ds.demos().get(demo).map(|d| d.len).unwrap_or(0);
+            v.repeat(t)
+        }
+        _ => read_calibration(ds, demo, &key, 9, "a row-major 3×3 K")?,
+    };
     let m = read_calibration(
         ds,
         demo,

@@ -12,6 +12,7 @@ pub mod error;
 mod h5;
 pub mod image;
 pub mod inspect;
+pub mod key_map;
 pub mod keyframe_rule;
 pub mod loader;
 pub mod mirror;

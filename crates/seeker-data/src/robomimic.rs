@@ -70,6 +70,8 @@ pub struct DemoInfo {
 #[derive(Clone, Debug)]
 pub struct Dataset {
     inner: Arc<DatasetInner>,
+    /// A foreign file's names for our keys (`Dataset::with_key_map`).
+    keys: Option<Arc<crate::key_map::KeyMap>>,
 }
 
 #[derive(Debug)]
@@ -229,6 +231,7 @@ impl Dataset {
                     total_attr,
                     filter_keys,
                 }),
+                keys: None,
             },
             problems,
         ))
@@ -236,6 +239,31 @@ impl Dataset {
 
     pub fn path(&self) -> &Path {
         &self.inner.path
+    }
+
+    /// The same file read through `map`: every reader's key becomes the file's own name for
+    /// it, and the map's object names and camera intrinsics stand in for ours.
+    pub fn with_key_map(mut self, map: crate::key_map::KeyMap) -> Dataset {
+        self.keys = Some(Arc::new(map));
+        self
+    }
+
+    pub fn key_map(&self) -> Option<&crate::key_map::KeyMap> {
+        self.keys.as_deref()
+    }
+
+    /// The file's key for our `key`.
+    fn resolve<'a>(&self, key: &'a str) -> std::borrow::Cow<'a, str> {
+        match &self.keys {
+            Some(m) => std::borrow::Cow::Owned(m.resolve(key)),
+            None => std::borrow::Cow::Borrowed(key),
+        }
+    }
+
+    /// A numeric attribute of the `data` group, as f64 values.
+    pub fn data_attr_f64(&self, name: &str) -> Option<Vec<f64>> {
+        let group = self.inner.file.group("data").ok()?;
+        group.attr(name).ok()?.read_raw::<f64>().ok()
     }
 
     /// Demonstrations in numeric order (`demo_2` before `demo_10`).
@@ -305,6 +333,7 @@ impl Dataset {
                 self.inner.demos.len()
             ))
         })?;
+        let key = self.resolve(key);
         let full = format!("data/{}/{key}", info.name);
         let ds = self
             .inner
@@ -323,7 +352,7 @@ impl Dataset {
     /// Whether demo `demo` has an array at `key` (a path inside the demo group).
     pub fn has(&self, demo: usize, key: &str) -> bool {
         self.inner.demos.get(demo).is_some_and(|info| {
-            let full = format!("data/{}/{key}", info.name);
+            let full = format!("data/{}/{}", info.name, self.resolve(key));
             self.inner.file.link_exists(&full) && self.inner.file.dataset(&full).is_ok()
         })
     }
@@ -355,10 +384,15 @@ impl Dataset {
     }
 
     /// A string attribute of a demo group.
+    /// With a key map that names the objects, `objects` falls back to them.
     pub fn demo_string_attr(&self, demo: usize, name: &str) -> Option<String> {
         let info = self.inner.demos.get(demo)?;
         let group = self.inner.file.group(&format!("data/{}", info.name)).ok()?;
-        read_string_attr(&group.attr(name).ok()?)
+        let stored = group.attr(name).ok().and_then(|a| read_string_attr(&a));
+        match (stored, self.key_map().and_then(|m| m.objects.as_ref())) {
+            (None, Some(objects)) if name == "objects" => Some(objects.join(",")),
+            (s, _) => s,
+        }
     }
 
     /// The underlying HDF5 file (for writers that add keys next to it).
