@@ -236,4 +236,22 @@ mod tests {
             Some("agentview_K")
         );
     }
+
+    #[test]
+    fn the_shipped_example_loads_and_the_more_specific_pattern_wins() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/keys/example.toml");
+        let m = KeyMap::load(&p).unwrap();
+        assert_eq!(
+            m.resolve("obs/agentview_bbox_red_cube_visible"),
+            "obs/boxes/red_cube/agentview_valid"
+        );
+        assert_eq!(
+            m.resolve("obs/agentview_bbox_red_cube"),
+            "obs/boxes/red_cube/agentview"
+        );
+        assert_eq!(
+            m.resolve("obs/oracle_bbox_agentview"),
+            "obs/agentview_target_box"
+        );
+    }
 }
