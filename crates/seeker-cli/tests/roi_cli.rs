@@ -9,7 +9,7 @@ use std::process::Command;
 
 use seeker_data::image::BoxPx;
 use seeker_data::{Dataset, DatasetWriter, KeyTarget, KeyWriter, RoiFile, WriteOptions};
-use support::seeker;
+use support::{python, seeker};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -368,18 +368,6 @@ fn a_version_1_file_still_opens_and_scores() {
     ]);
     assert_eq!(code, 0, "{err}");
     assert!(viz.join("heads.svg").exists());
-}
-
-fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("SEEKER_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python with h5py: run scripts/setup.sh or set SEEKER_PYTHON"
-    );
-    venv
 }
 
 /// Changes an ROI file with h5py (`f` is the open file).

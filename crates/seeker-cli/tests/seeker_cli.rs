@@ -6,7 +6,7 @@ mod support;
 use std::path::{Path, PathBuf};
 
 use seeker_data::{DatasetWriter, WriteOptions};
-use support::seeker;
+use support::{python, seeker};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -503,18 +503,6 @@ fn train_resume_extract_evaluate_and_draw() {
         "{err}"
     );
     assert!(!dir.path().join("y.hdf5").exists());
-}
-
-fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("SEEKER_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(
-        venv.exists(),
-        "no Python with h5py: run scripts/setup.sh or set SEEKER_PYTHON"
-    );
-    venv
 }
 
 /// A file written by h5py (not our writer) in robomimic's layout, whose ground truth has a

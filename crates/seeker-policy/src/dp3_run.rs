@@ -513,15 +513,8 @@ impl Dp3Set {
             }
             demos.push(out);
         }
-        let window = WindowConfig {
-            n_obs_steps: cfg.model.n_obs,
-            horizon: cfg.model.horizon,
-            pad_after: cfg
-                .model
-                .n_action_steps
-                .saturating_sub(1)
-                .min(cfg.model.horizon - 1),
-        };
+        let m = &cfg.model;
+        let window = crate::samples::policy_window(m.n_obs, m.horizon, m.n_action_steps);
         let episodes: Vec<Vec<usize>> = demos
             .iter()
             .map(|l| l.iter().map(|d| d.len).collect())

@@ -243,6 +243,18 @@ impl RawDemo {
     }
 }
 
+/// Diffusion Policy's windows: `n_obs` observations ending at `t`, `horizon` actions from the
+/// first of them, padded after the demo's end by up to `n_action_steps - 1` frames.
+pub(crate) fn policy_window(n_obs: usize, horizon: usize, n_action_steps: usize) -> WindowConfig {
+    WindowConfig {
+        n_obs_steps: n_obs,
+        horizon,
+        pad_after: n_action_steps
+            .saturating_sub(1)
+            .min(horizon.saturating_sub(1)),
+    }
+}
+
 /// Widens each normaliser to the range of the mirrored demos too (fitted once, on a new run).
 fn widen(normalizers: &mut Normalizers, keys: &[&str], mirrored: &[&RawDemo]) -> Result<()> {
     for (k, key) in keys.iter().enumerate() {
@@ -613,15 +625,7 @@ impl PolicySet {
             .iter()
             .map(|(_, ds, _, _, _)| ds.env_name().map(str::to_string))
             .collect();
-        let window = WindowConfig {
-            n_obs_steps: cfg.model.n_obs,
-            horizon: cfg.model.horizon,
-            pad_after: cfg
-                .model
-                .n_action_steps
-                .saturating_sub(1)
-                .min(cfg.model.horizon - 1),
-        };
+        let window = policy_window(cfg.model.n_obs, cfg.model.horizon, cfg.model.n_action_steps);
         let episodes: Vec<Vec<usize>> = demos
             .iter()
             .map(|l| l.iter().map(|d| d.len).collect())

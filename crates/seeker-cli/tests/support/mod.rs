@@ -1,5 +1,6 @@
 //! Running the real `seeker` binary from the integration tests.
 
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Run `seeker ARGS`: (exit code, stdout, stderr).
@@ -13,4 +14,19 @@ pub fn seeker(args: &[&str]) -> (i32, String, String) {
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+/// The Python with h5py and numpy the tests write foreign files with: `$SEEKER_PYTHON`, else
+/// the checkout's `.venv` (`scripts/setup.sh`).
+#[allow(dead_code)] // not every test file writes with h5py
+pub fn python() -> PathBuf {
+    if let Ok(p) = std::env::var("SEEKER_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    assert!(
+        venv.exists(),
+        "no Python with h5py: run scripts/setup.sh or set SEEKER_PYTHON"
+    );
+    venv
 }
