@@ -9,7 +9,7 @@ use std::process::Command;
 
 use seeker_data::image::BoxPx;
 use seeker_data::{Dataset, DatasetWriter, KeyTarget, KeyWriter, RoiFile, WriteOptions};
-use support::{python, seeker};
+use support::{python, same_scores, seeker};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -75,14 +75,6 @@ fn make_dataset(path: &Path, lens: &[usize]) {
         d.finish().unwrap();
     }
     w.finish().unwrap();
-}
-
-/// Two eval-roi score records agree (to float rounding).
-fn same_scores(a: &serde_json::Value, b: &serde_json::Value) {
-    for k in ["frames", "hit_rate", "mean_iou", "mean_area"] {
-        let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
-        assert!((x - y).abs() < 1e-5, "{k}: {a} vs {b}");
-    }
 }
 
 fn eval(data: &Path, rois: &Path, extra: &[&str]) -> serde_json::Value {

@@ -6,7 +6,7 @@ mod support;
 use std::path::{Path, PathBuf};
 
 use seeker_data::{DatasetWriter, WriteOptions};
-use support::{python, seeker};
+use support::{python, same_scores, seeker};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -616,13 +616,5 @@ intrinsics_attr = "{camera}_K"
         for fig in ["seeker", "eef_box_oracle_size", "centred_box"] {
             same_scores(&x[fig], &y[fig]);
         }
-    }
-}
-
-/// Two eval-roi score records agree (to float rounding).
-fn same_scores(a: &serde_json::Value, b: &serde_json::Value) {
-    for k in ["frames", "hit_rate", "mean_iou", "mean_area"] {
-        let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
-        assert!((x - y).abs() < 1e-5, "{k}: {a} vs {b}");
     }
 }

@@ -23,14 +23,12 @@ use std::path::{Path, PathBuf};
 
 use burn::optim::ModuleOptimizer;
 use burn::prelude::*;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use seeker_data::normalize::RunningMinMax;
 use seeker_data::pointcloud::Padding;
 use seeker_data::{Dataset, Normalizers, WindowConfig, WindowSampler};
 use seeker_model::diffusion_head::DiffusionHeadConfig;
 use seeker_model::error::{ConfigError, Result, SeekerError};
-use seeker_model::optim::{adamw, apply, ema_update, OptimConfig};
+use seeker_model::optim::{adamw, OptimConfig};
 use seeker_model::proprio::ActionKind;
 use seeker_model::run::{CheckpointDir, RunDir};
 use seeker_model::scheduler::{DdpmScheduler, NoiseSchedule, Prediction};
@@ -743,11 +741,7 @@ impl Dp3Trainer {
         let step = self.step;
         let cfg = &self.cfg;
         let lr = cfg.optim.lr_at(step, cfg.schedule.steps);
-        let seed = cfg.schedule.seed;
-        self.device
-            .seed(seed.wrapping_add(1 + step as u64).wrapping_mul(0x9E37_79B9));
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+        let mut rng = crate::train::step_rng(&self.device, cfg.schedule.seed, step);
         let batch = self.data.batch(step, cfg.optim.batch_size, &self.device)?;
         let loss = self.model.compute_loss(
             batch.points,
@@ -756,18 +750,16 @@ impl Dp3Trainer {
             &self.scheduler,
             &mut rng,
         )?;
-        let value = loss.clone().into_scalar::<f32>();
-        if !value.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {value} at step {step}; lower optim.lr"
-            )));
-        }
-        let mut grads = loss.backward();
-        let model = self.model.clone();
-        self.model = apply(&mut self.optim, lr, model, &mut grads);
         let decay = cfg.optim.ema_decay_after(step);
-        let ema = self.ema.clone();
-        self.ema = ema_update(ema, &self.model, decay);
+        let value = crate::train::descend(
+            loss,
+            step,
+            lr,
+            decay,
+            &mut self.optim,
+            &mut self.model,
+            &mut self.ema,
+        )?;
         self.step += 1;
         Ok(Dp3StepLog {
             step,

@@ -16,6 +16,36 @@ use crate::config::PolicyConfig;
 use crate::policy::DiffusionPolicy;
 use crate::samples::{PolicySet, STATE_KEYS};
 
+/// Step `step`'s randomness: the device's seed (the diffusion noise drawn on the device) and
+/// the host generator (timesteps), both from the run's seed, so a resumed run draws the same.
+pub(crate) fn step_rng(device: &Device, seed: u64, step: usize) -> ChaCha8Rng {
+    device.seed(seed.wrapping_add(1 + step as u64).wrapping_mul(0x9E37_79B9));
+    ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407))
+}
+
+/// One descent on `loss` (`[1]`): refused when it is not finite, else the optimizer step on
+/// `model` and the EMA blend with `decay`. Returns the loss.
+pub(crate) fn descend<M: burn::module::Module>(
+    loss: Tensor<1>,
+    step: usize,
+    lr: f64,
+    decay: f64,
+    optim: &mut ModuleOptimizer,
+    model: &mut M,
+    ema: &mut M,
+) -> Result<f32> {
+    let value = loss.clone().into_scalar::<f32>();
+    if !value.is_finite() {
+        return Err(SeekerError::Invalid(format!(
+            "loss is {value} at step {step}; lower optim.lr"
+        )));
+    }
+    let mut grads = loss.backward();
+    *model = apply(optim, lr, model.clone(), &mut grads);
+    *ema = ema_update(ema.clone(), model, decay);
+    Ok(value)
+}
+
 /// One logged step.
 #[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
 pub struct PolicyStepLog {
@@ -104,29 +134,23 @@ impl PolicyTrainer {
         let cfg = &self.cfg;
         let lr = cfg.optim.lr_at(step, cfg.schedule.steps);
         let overlay_p = cfg.schedule.overlay_at(step);
-        let seed = cfg.schedule.seed;
-        self.device
-            .seed(seed.wrapping_add(1 + step as u64).wrapping_mul(0x9E37_79B9));
-        let mut rng =
-            ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407));
+        let mut rng = step_rng(&self.device, cfg.schedule.seed, step);
         let batch = self
             .data
             .batch(step, cfg.optim.batch_size, overlay_p, true, &self.device)?;
         let loss = self
             .model
             .compute_loss(batch.obs, batch.actions, &self.scheduler, &mut rng)?;
-        let value = loss.clone().into_scalar::<f32>();
-        if !value.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {value} at step {step}; lower optim.lr"
-            )));
-        }
-        let mut grads = loss.backward();
-        let model = self.model.clone();
-        self.model = apply(&mut self.optim, lr, model, &mut grads);
         let decay = cfg.optim.ema_decay_after(step);
-        let ema = self.ema.clone();
-        self.ema = ema_update(ema, &self.model, decay);
+        let value = descend(
+            loss,
+            step,
+            lr,
+            decay,
+            &mut self.optim,
+            &mut self.model,
+            &mut self.ema,
+        )?;
         self.step += 1;
         Ok(PolicyStepLog {
             step,

@@ -30,3 +30,12 @@ pub fn python() -> PathBuf {
     );
     venv
 }
+
+/// Two eval-roi score records agree (to float rounding).
+#[allow(dead_code)] // only the eval-roi tests compare scores
+pub fn same_scores(a: &serde_json::Value, b: &serde_json::Value) {
+    for k in ["frames", "hit_rate", "mean_iou", "mean_area"] {
+        let (x, y) = (a[k].as_f64().unwrap(), b[k].as_f64().unwrap());
+        assert!((x - y).abs() < 1e-5, "{k}: {a} vs {b}");
+    }
+}
