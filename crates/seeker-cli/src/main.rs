@@ -3,6 +3,7 @@
 mod bench;
 mod bench_backbone;
 mod bench_readout;
+mod check;
 mod embed;
 mod eval_roi;
 mod extract;
@@ -34,6 +35,9 @@ struct Cli {
 enum Command {
     /// Summarise a robomimic HDF5 dataset: demos, frames, keys with dtype and shape, attrs.
     Inspect(inspect::InspectArgs),
+    /// Read every value of a file (dataset, ROI file, safetensors, .pth, .npz, experiment
+    /// TOML) with the readers the other verbs use: `ok`, or a one-line error.
+    Check(check::CheckArgs),
     /// Patch tokens of a few images with a frozen backbone, written as .npz.
     Embed(embed::EmbedArgs),
     /// Cache frozen-backbone tokens for every frame of a dataset (resumable).
@@ -91,6 +95,7 @@ fn tune_allocator() {
 
 fn main() -> ExitCode {
     tune_allocator();
+    seeker_data::report_hdf5_crashes();
     let cli = Cli::parse();
     // Ctrl-C asks running jobs to stop at their next check; they remove partial outputs.
     // A second Ctrl-C exits at once.
@@ -103,6 +108,7 @@ fn main() -> ExitCode {
     });
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(args),
+        Command::Check(args) => check::run(args),
         Command::Embed(args) => embed::run(args),
         Command::Features(args) => features::run(args),
         Command::Train(args) => train::run(args),

@@ -1160,6 +1160,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         server: ServerArgs {
             python: None,
             step_timeout: 60,
+            stall_seconds: 20,
         },
         json: false,
     };
@@ -1366,6 +1367,7 @@ mod tests {
             server: ServerArgs {
                 python: None,
                 step_timeout: 60,
+                stall_seconds: 20,
             },
             json: false,
         }

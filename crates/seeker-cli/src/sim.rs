@@ -148,9 +148,14 @@ pub struct ServerArgs {
     /// Python with robosuite 1.4.1 + mujoco 2.3.2 (default: $SEEKER_PYTHON, else .venv/bin/python).
     #[arg(long)]
     pub python: Option<PathBuf>,
-    /// Seconds to wait for one step before the server is declared hung and restarted.
+    /// Ceiling in seconds on one step, however busy the server is; past it the server is
+    /// restarted.
     #[arg(long, default_value_t = 60)]
     pub step_timeout: u64,
+    /// Seconds a server may use no CPU at all while a command is pending before it is declared
+    /// hung and restarted (a slow machine slows the server but does not stop its CPU clock).
+    #[arg(long, default_value_t = 20)]
+    pub stall_seconds: u64,
 }
 
 impl ServerArgs {
@@ -160,6 +165,7 @@ impl ServerArgs {
             c.python = p.clone();
         }
         c.timeout = Duration::from_secs(self.step_timeout.max(1));
+        c.stall = Duration::from_secs(self.stall_seconds.max(1));
         c
     }
 }

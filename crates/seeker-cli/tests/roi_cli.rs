@@ -185,6 +185,30 @@ fn roi_oracle_scores_perfectly_and_box_only_files_skip_the_map_figures() {
     assert_eq!(image::open(viz.join("strip.png")).unwrap().width(), 3 * 244);
     assert!(viz.join("rois.gif").exists() && viz.join("index.html").exists());
     assert!(!viz.join("heads.svg").exists());
+
+    // The page as a browser draws it: not blank, and every picture on it loaded and drawn at
+    // its own size (one frame of the GIF, whichever is showing).
+    let page = viz.join("index.html");
+    let sources = support::img_sources(&std::fs::read_to_string(&page).unwrap());
+    assert_eq!(sources, ["strip.png", "rois.gif"]);
+    let shot = support::screenshot(&page, 1600, 1600);
+    support::assert_not_blank(&shot);
+    for src in &sources {
+        let frames = support::frames_of(&viz.join(src));
+        assert!(
+            frames.iter().any(|f| support::shows(&shot, f)),
+            "{src} is not drawn on the page"
+        );
+    }
+    // The check can fail: with the strip gone, the page no longer shows it (the GIF, whose
+    // frames are the strip's, still loads).
+    let strip = support::frames_of(&viz.join("strip.png")).remove(0);
+    std::fs::rename(viz.join("strip.png"), dir.path().join("strip.png")).unwrap();
+    let shot = support::screenshot(&page, 1600, 1600);
+    assert!(
+        !support::shows(&shot, &strip),
+        "a missing picture was found on the page"
+    );
 }
 
 #[test]

@@ -180,6 +180,62 @@ struct ChunkedLayout {
     index: RwLock<HashMap<u64, Option<ChunkLoc>>>,
 }
 
+/// How many times its stored bytes an array may declare: zlib's ceiling is about 1 032 to 1
+/// (LZF's is far lower), so a file of honest compressed data stays under it.
+const MAX_EXPANSION: u64 = 1100;
+/// Declared bytes allowed beyond that: small arrays, fill values of unwritten chunks.
+const SLACK_BYTES: u64 = 64 << 20;
+
+/// Refuses, before anything is allocated, an array whose declared shape its file cannot hold:
+/// a size that overflows, more than [`MAX_EXPANSION`] times its stored bytes, or contiguous
+/// data that runs past the end of the file. Damaged and hostile files declare such shapes
+/// (a flipped bit in a dimension), and reading them would ask for exabytes.
+fn check_declared_size(
+    path: &Path,
+    key: &str,
+    ds: &hdf5::Dataset,
+    shape: &[usize],
+    raw: &File,
+    esize: usize,
+) -> Result<()> {
+    let declared = shape
+        .iter()
+        .try_fold(esize.max(1) as u64, |n, &d| n.checked_mul(d as u64));
+    let Some(declared) = declared else {
+        return Err(DataError::layout(
+            path,
+            key,
+            format!("declares shape {shape:?}, whose size in bytes overflows; the file is damaged"),
+        ));
+    };
+    let stored = ds.storage_size();
+    if declared
+        > stored
+            .saturating_mul(MAX_EXPANSION)
+            .saturating_add(SLACK_BYTES)
+    {
+        return Err(DataError::layout(
+            path,
+            key,
+            format!(
+                "declares shape {shape:?} ({declared} bytes) but stores {stored} bytes; the file is damaged"
+            ),
+        ));
+    }
+    if let (Some(off), Ok(meta)) = (ds.offset(), raw.metadata()) {
+        if ds.filters().is_empty() && off.saturating_add(declared) > meta.len() && declared > 0 {
+            return Err(DataError::NotHdf5 {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{key}: data ends early, the file is truncated ({declared} bytes at offset {off}, file of {})",
+                    meta.len()
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 /// A per-frame array in an HDF5 file, read by row ranges.
 #[derive(Clone, Debug)]
 pub struct StoredArray {
@@ -221,6 +277,7 @@ impl StoredArray {
             hdf5::datatype::ByteOrder::LittleEndian | hdf5::datatype::ByteOrder::None
         );
         let shape = ds.shape();
+        check_declared_size(path, key, &ds, &shape, &raw, dtype_h5.size())?;
         let filters = ds.filters();
         let compression = describe_filters(&filters);
         let chunk_shape = ds.chunk();

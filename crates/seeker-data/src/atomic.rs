@@ -5,6 +5,10 @@
 //! looks whole. Long jobs poll [`check_interrupt`]; the binary's Ctrl-C handler calls
 //! [`request_interrupt`], the job returns [`DataError::Interrupted`], and the temporary
 //! file is removed when its guard drops.
+//!
+//! A process killed outright (SIGKILL, power loss) runs no guard, so its temporary file stays.
+//! The next writer of the same target removes every such leftover whose process is gone
+//! ([`TempPath::new`]): a job resumed after `kill -9` leaves no temporary file behind.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -58,6 +62,7 @@ impl TempPath {
                 std::io::Error::new(std::io::ErrorKind::NotFound, "its folder does not exist"),
             ));
         }
+        sweep_leftovers(&dir, &name.to_string_lossy());
         static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let temp = dir.join(format!(
@@ -105,6 +110,31 @@ impl Drop for TempPath {
     }
 }
 
+/// Removes `<dir>/.<name>.partial-<pid>-<n>` files left by processes that no longer run
+/// (a process that exists is never touched, whoever it is). Best effort: where processes
+/// cannot be checked (no `/proc`), nothing is removed.
+fn sweep_leftovers(dir: &Path, name: &str) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let prefix = format!(".{name}.partial-");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let Some(rest) = file.to_str().and_then(|f| f.strip_prefix(&prefix)) else {
+            continue;
+        };
+        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_file(entry.path());
+        }
+    }
+}
+
 /// Writes `bytes` to `path` atomically.
 pub fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
     let temp = TempPath::new(path)?;
@@ -129,5 +159,27 @@ mod tests {
         write_bytes(&target, b"whole").unwrap();
         assert_eq!(std::fs::read(&target).unwrap(), b"whole");
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn leftovers_of_dead_processes_are_swept_and_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("out.bin");
+        // A process that has exited: its pid no longer runs.
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        let stale = dir.path().join(format!(".out.bin.partial-{dead}-0"));
+        let live = dir
+            .path()
+            .join(format!(".out.bin.partial-{}-99", std::process::id()));
+        let other = dir.path().join(format!(".other.bin.partial-{dead}-0"));
+        for p in [&stale, &live, &other] {
+            std::fs::write(p, b"half").unwrap();
+        }
+        write_bytes(&target, b"whole").unwrap();
+        assert!(!stale.exists(), "a dead process's leftover is swept");
+        assert!(live.exists(), "a running process's file is kept");
+        assert!(other.exists(), "another target's file is not ours to sweep");
     }
 }

@@ -30,6 +30,7 @@ pub mod writer;
 pub use array::{Dtype, Element, ReadPath, StoredArray};
 pub use camera::Camera;
 pub use error::{DataError, Result};
+pub use h5::report_crashes as report_hdf5_crashes;
 pub use inspect::{inspect, Inspection};
 pub use loader::{Window, WindowReader};
 pub use normalize::{MinMaxNormalizer, Normalizers};

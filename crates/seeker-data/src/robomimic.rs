@@ -593,16 +593,20 @@ fn collect_dataset_keys(group: &hdf5::Group, prefix: &str, out: &mut Vec<String>
 
 /// Reads a string attribute however h5py stored it (variable-length UTF-8 or ASCII, or
 /// fixed-length bytes).
+/// Variable-length reads are [`crate::h5::watched`]: libhdf5 1.10 can loop on a damaged heap.
 pub(crate) fn read_string_attr(attr: &hdf5::Attribute) -> Option<String> {
-    if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
-        return Some(s.as_str().to_string());
-    }
-    if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
-        return Some(s.as_str().to_string());
-    }
-    attr.read_scalar::<FixedAscii<65536>>()
-        .ok()
-        .map(|s| s.as_str().trim_end_matches('\0').to_string())
+    let path = PathBuf::from(attr.filename());
+    crate::h5::watched(&path, || {
+        if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
+            return Some(s.as_str().to_string());
+        }
+        if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
+            return Some(s.as_str().to_string());
+        }
+        attr.read_scalar::<FixedAscii<65536>>()
+            .ok()
+            .map(|s| s.as_str().trim_end_matches('\0').to_string())
+    })
 }
 
 /// Reads `mask/<name>` string lists; a list naming a demo the file lacks is a problem.
@@ -624,21 +628,22 @@ fn read_filter_keys(
         let Ok(ds) = mask.dataset(&name) else {
             continue;
         };
-        let list: Option<Vec<String>> = ds
-            .read_raw::<VarLenUnicode>()
-            .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
-            .or_else(|_| {
-                ds.read_raw::<VarLenAscii>()
-                    .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
-            })
-            .or_else(|_| {
-                ds.read_raw::<FixedAscii<256>>().map(|v| {
-                    v.iter()
-                        .map(|s| s.as_str().trim_end_matches('\0').to_string())
-                        .collect()
+        let list: Option<Vec<String>> = crate::h5::watched(path, || {
+            ds.read_raw::<VarLenUnicode>()
+                .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+                .or_else(|_| {
+                    ds.read_raw::<VarLenAscii>()
+                        .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
                 })
-            })
-            .ok();
+                .or_else(|_| {
+                    ds.read_raw::<FixedAscii<256>>().map(|v| {
+                        v.iter()
+                            .map(|s| s.as_str().trim_end_matches('\0').to_string())
+                            .collect()
+                    })
+                })
+                .ok()
+        });
         match list {
             Some(list) => {
                 if let Some(missing) = list.iter().find(|n| !groups.contains(n)) {

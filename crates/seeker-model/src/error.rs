@@ -49,9 +49,24 @@ pub fn load_toml<T: serde::de::DeserializeOwned>(
         message,
     };
     let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-    let cfg: T = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
+    let cfg: T = toml::from_str(&text).map_err(|e| err(toml_message(&text, &e)))?;
     validate(&cfg).map_err(err)?;
     Ok(cfg)
+}
+
+/// A TOML error on one line: `line L, column C: message` (toml's own display quotes the
+/// offending line over several).
+pub fn toml_message(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().split_whitespace().collect::<Vec<_>>().join(" ");
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+            format!("line {line}, column {column}: {message}")
+        }
+        None => message,
+    }
 }
 
 /// An experiment as TOML, every default written out (what a run folder records in

@@ -111,6 +111,14 @@ pub struct ReadoutConfig {
     pub composer: ComposerKind,
 }
 
+/// `p` set to zero, still a trained parameter. (`Param::map` with a fresh tensor alone
+/// leaves the parameter detached: it would stay at zero for the whole run, as the FiLM
+/// generators' last layers did until the crash-safety harness caught a resumed run training
+/// them; docs/decisions.md.)
+fn zeroed<const D: usize>(p: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+    p.map(|t| t.zeros_like()).set_require_grad(true)
+}
+
 /// A linear layer drawn as the authors draw theirs: N(0, 0.02²) weights, zero bias.
 fn linear_authors(input: usize, output: usize, device: &Device) -> Linear {
     let l = LinearConfig::new(input, output)
@@ -121,7 +129,7 @@ fn linear_authors(input: usize, output: usize, device: &Device) -> Linear {
         .init(device);
     Linear {
         weight: l.weight,
-        bias: l.bias.map(|b| b.map(|t| t.zeros_like())),
+        bias: l.bias.map(zeroed),
     }
 }
 
@@ -155,8 +163,8 @@ impl FilmGenerator {
             ComposerKind::Paper => {
                 let out = LinearConfig::new(hidden, 2 * dim).init(device);
                 Linear {
-                    weight: out.weight.map(|w| w.zeros_like()),
-                    bias: out.bias.map(|b| b.map(|t| t.zeros_like())),
+                    weight: zeroed(out.weight),
+                    bias: out.bias.map(zeroed),
                 }
             }
             ComposerKind::Authors => linear_authors(hidden, 2 * dim, device),

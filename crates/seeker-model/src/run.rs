@@ -417,6 +417,66 @@ mod tests {
     use burn::nn::LinearConfig;
     use burn::prelude::*;
 
+    /// A checkpoint's optimizer state resumes exactly, for parameters of every rank (the U-Net's
+    /// convolutions are rank 3): one step after resuming equals one step without stopping.
+    #[test]
+    fn a_resumed_optimizer_takes_the_same_step() {
+        use burn::nn::conv::{Conv1d, Conv1dConfig};
+        #[derive(Module, Debug)]
+        struct Net {
+            conv: Conv1d,
+            linear: burn::nn::Linear,
+        }
+        let init = |device: &Device| Net {
+            conv: Conv1dConfig::new(2, 3, 3).init(device),
+            linear: LinearConfig::new(3, 2).init(device),
+        };
+        let device = crate::device::training();
+        let cfg = crate::optim::OptimConfig::default();
+        let x = Tensor::<3>::from_floats([[[1.0, -2.0, 0.5, 0.2], [0.3, 0.1, -1.0, 0.7]]], &device);
+        let loss = |m: &Net| {
+            let h = m.conv.forward(x.clone()).mean_dim(2).flatten::<2>(1, 2);
+            m.linear.forward(h).powi_scalar(2).mean()
+        };
+        let step = |optim: &mut ModuleOptimizer, m: Net| {
+            let mut g = loss(&m).backward();
+            crate::optim::apply(optim, 1e-2, m, &mut g)
+        };
+        let values = |m: &Net| {
+            let mut v = m.conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
+            v.extend(
+                m.linear
+                    .weight
+                    .val()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap(),
+            );
+            v
+        };
+        let mut model = crate::optim::materialise(init(&device));
+        let mut optim = crate::optim::adamw(&cfg);
+        for _ in 0..3 {
+            model = step(&mut optim, model);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path().join("run"));
+        let w = run.begin(3).unwrap();
+        w.json("meta.json", &serde_json::json!({ "step": 3 }))
+            .unwrap();
+        w.state("model", &model).unwrap();
+        w.optimizer(&optim).unwrap();
+        w.commit(2, &[]).unwrap();
+        let ckpt = run.start(true).unwrap().unwrap();
+        let mut fresh = init(&device);
+        ckpt.load_state("model", &mut fresh).unwrap();
+        let mut resumed = ckpt.optimizer(&cfg).unwrap();
+        assert_eq!(values(&fresh), values(&model));
+        let a = step(&mut optim, model);
+        let b = step(&mut resumed, fresh);
+        assert_eq!(values(&a), values(&b));
+    }
+
     #[test]
     fn checkpoints_are_atomic_pruned_and_resumable() {
         let dir = tempfile::tempdir().unwrap();

@@ -241,6 +241,78 @@ mod tests {
     use burn::optim::{AdamWConfig, GradientsParams};
     use rand::SeedableRng;
 
+    /// Every parameter of a fresh Seeker, under either composer, gets a gradient from the
+    /// action loss: none is left detached (the zero-initialised FiLM layers once were). The one
+    /// exception is the key bias, which the fast readout drops on purpose: it shifts every
+    /// token's score alike, which softmax and entmax ignore (`Readout::forward`).
+    #[test]
+    fn every_parameter_is_trained() {
+        use burn::module::ModuleVisitor;
+        /// Gradients, the path walked so far, the parameters without a gradient, the count.
+        struct Untrained<'a>(&'a burn::tensor::Gradients, Vec<String>, Vec<String>, usize);
+        impl ModuleVisitor for Untrained<'_> {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.1.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.1.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                self.3 += 1;
+                if param.val().grad(self.0).is_none() {
+                    self.2.push(self.1.join("."));
+                }
+            }
+        }
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        for composer in [
+            crate::readout::ComposerKind::Paper,
+            crate::readout::ComposerKind::Authors,
+        ] {
+            let readout = ReadoutConfig::new(4, 2, 2, 3, 4)
+                .with_film_hidden(8)
+                .with_dim(16)
+                .with_heads(4)
+                .with_composer(composer);
+            let cfg = SeekerConfig::new(readout, 2)
+                .with_horizon(4)
+                .with_down_dims(vec![16, 32])
+                .with_task_proj_dim(4);
+            let model = cfg.init(&device);
+            let batch = Batch {
+                tokens: Tensor::<4>::random(
+                    [3, 2, 4, 4],
+                    burn::tensor::Distribution::Default,
+                    &device,
+                ),
+                task: Tensor::<2>::ones([3, 4], &device),
+                state: Tensor::<3>::random([3, 2, 3], burn::tensor::Distribution::Default, &device),
+                head_state: None,
+                actions: Tensor::<3>::random(
+                    [3, 4, 2],
+                    burn::tensor::Distribution::Default,
+                    &device,
+                ),
+                first_view: None,
+            };
+            let scheduler = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            let (loss, _) = model
+                .loss(Objective::Diffusion, &batch, None, &scheduler, 1, &mut rng)
+                .unwrap();
+            let grads = loss.backward();
+            let mut v = Untrained(&grads, Vec::new(), Vec::new(), 0);
+            model.visit(&mut v);
+            assert!(v.3 > 20, "{composer:?}: {} parameters visited", v.3);
+            assert_eq!(
+                v.2,
+                ["readout.key.bias"],
+                "{composer:?}: the parameters without a gradient"
+            );
+        }
+    }
+
     #[test]
     fn the_first_views_context_reaches_the_head() {
         // The action is ±0.8 by the sign of the first view's context alone (tokens, state and

@@ -1,9 +1,17 @@
 //! The client side: starts `sim/server.py` as a child process and talks to it.
 //!
-//! Replies are read on a thread of their own, so every call has a timeout: a server that
-//! hangs is killed and reported ([`SimError::Timeout`]), one that crashes is reported with
-//! the end of its stderr ([`SimError::Died`]). Either way the caller may start a new one
-//! and retry (collection does, and counts the retries).
+//! Replies are read on a thread of their own, so every call is bounded twice:
+//! - a server that stops working (no CPU time for [`ServerConfig::stall`] while a command is
+//!   pending, read from `/proc/<pid>/stat`) is declared hung, killed and reported
+//!   ([`SimError::Stalled`]): this catches a server blocked on nothing within seconds, however
+//!   slowly the machine runs;
+//! - one that is still working when the command's ceiling ([`ServerConfig::timeout`]) passes is
+//!   killed too ([`SimError::Timeout`]): a busy loop that never answers.
+//!
+//! A loaded machine slows an honest command but does not stop its CPU clock, so the two never
+//! have to be traded against each other. One that crashes is reported with the end of its
+//! stderr ([`SimError::Died`]). In every case the caller may start a new server and retry
+//! (collection does, and counts the retries).
 
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Read, Write};
@@ -11,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use crate::error::{Result, SimError};
 use crate::protocol::{decode_reply, read_frame, write_frame, EnvInfo, Observation, Request};
@@ -23,8 +31,11 @@ pub struct ServerConfig {
     pub python: PathBuf,
     /// `sim/server.py`.
     pub script: PathBuf,
-    /// Longest wait for a step or reset reply.
+    /// Ceiling on one step or reset reply, however busy the server is.
     pub timeout: Duration,
+    /// How long a server may use no CPU at all while a command is pending before it is
+    /// declared hung (Linux; elsewhere only the ceilings apply).
+    pub stall: Duration,
     /// Longest wait for `make` (loading models and the renderer takes seconds).
     pub make_timeout: Duration,
     /// `MUJOCO_GL` for the child: `egl` or `osmesa`.
@@ -55,6 +66,7 @@ impl Default for ServerConfig {
             python,
             script,
             timeout: Duration::from_secs(60),
+            stall: Duration::from_secs(20),
             make_timeout: Duration::from_secs(300),
             mujoco_gl: std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
             extra_env: Vec::new(),
@@ -64,6 +76,25 @@ impl Default for ServerConfig {
 
 type Reply = Result<Option<Vec<u8>>>;
 
+/// Why a wait for a reply ended without one.
+enum Waited {
+    Disconnected,
+    Ceiling,
+    Stalled,
+}
+
+/// User plus system CPU time of process `pid` in clock ticks, from `/proc/<pid>/stat`
+/// (fields 14 and 15, counted after the parenthesised command name); `None` where there is
+/// no such file.
+fn cpu_ticks(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let mut fields = rest.split_whitespace().skip(11);
+    let user: u64 = fields.next()?.parse().ok()?;
+    let system: u64 = fields.next()?.parse().ok()?;
+    Some(user + system)
+}
+
 /// A connection to one server.
 pub struct SimClient {
     writer: Box<dyn Write + Send>,
@@ -72,6 +103,7 @@ pub struct SimClient {
     stderr_tail: Arc<Mutex<VecDeque<String>>>,
     timeout: Duration,
     make_timeout: Duration,
+    stall: Duration,
     broken: bool,
 }
 
@@ -121,6 +153,7 @@ impl SimClient {
         });
         let mut client = Self::from_streams(Box::new(stdout), Box::new(stdin), config.timeout);
         client.make_timeout = config.make_timeout;
+        client.stall = config.stall;
         client.child = Some(child);
         client.stderr_tail = tail;
         Ok(client)
@@ -150,6 +183,7 @@ impl SimClient {
             stderr_tail: Arc::new(Mutex::new(VecDeque::new())),
             timeout,
             make_timeout: timeout,
+            stall: timeout,
             broken: false,
         }
     }
@@ -172,9 +206,9 @@ impl SimClient {
         } else {
             self.timeout
         };
-        match self.replies.recv_timeout(wait) {
+        match self.wait_reply(wait) {
             Ok(Ok(Some(body))) => decode_reply(cmd, &body),
-            Ok(Ok(None)) | Err(RecvTimeoutError::Disconnected) => {
+            Ok(Ok(None)) | Err(Waited::Disconnected) => {
                 self.broken = true;
                 Err(self.died(cmd))
             }
@@ -182,13 +216,50 @@ impl SimClient {
                 self.broken = true;
                 Err(self.died_or(cmd, e))
             }
-            Err(RecvTimeoutError::Timeout) => {
+            Err(Waited::Ceiling) => {
                 self.broken = true;
                 self.kill();
                 Err(SimError::Timeout {
                     cmd: cmd.into(),
                     seconds: wait.as_secs_f64(),
                 })
+            }
+            Err(Waited::Stalled) => {
+                self.broken = true;
+                self.kill();
+                Err(SimError::Stalled {
+                    cmd: cmd.into(),
+                    seconds: self.stall.as_secs_f64(),
+                })
+            }
+        }
+    }
+
+    /// Waits for the next reply: at most `ceiling`, and at most [`ServerConfig::stall`] without
+    /// the child using any CPU (only where the child's CPU clock can be read).
+    fn wait_reply(&self, ceiling: Duration) -> std::result::Result<Reply, Waited> {
+        let start = Instant::now();
+        let pid = self.child.as_ref().map(|c| c.id());
+        let mut clock = pid.and_then(cpu_ticks);
+        let mut progressed = start;
+        let slice = Duration::from_millis(250);
+        loop {
+            let left = ceiling.saturating_sub(start.elapsed());
+            if left.is_zero() {
+                return Err(Waited::Ceiling);
+            }
+            match self.replies.recv_timeout(left.min(slice)) {
+                Ok(reply) => return Ok(reply),
+                Err(RecvTimeoutError::Disconnected) => return Err(Waited::Disconnected),
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+            let Some(before) = clock else { continue };
+            let now = pid.and_then(cpu_ticks);
+            if now.is_some_and(|t| t != before) {
+                clock = now;
+                progressed = Instant::now();
+            } else if progressed.elapsed() >= self.stall {
+                return Err(Waited::Stalled);
             }
         }
     }

@@ -14,6 +14,11 @@ pub enum SimError {
     /// No reply within the timeout; the server was killed.
     #[error("sim server did not answer `{cmd}` within {seconds:.0} s; it was stopped")]
     Timeout { cmd: String, seconds: f64 },
+    /// The server used no CPU for this long while a command was pending; it was stopped.
+    #[error(
+        "sim server stopped working on `{cmd}` (no CPU time for {seconds:.0} s); it was stopped"
+    )]
+    Stalled { cmd: String, seconds: f64 },
     /// The server exited (crashed) while we waited.
     #[error("sim server exited while answering `{cmd}`{}", stderr_tail.as_deref().map(|s| format!(": {s}")).unwrap_or_default())]
     Died {
@@ -39,6 +44,7 @@ impl SimError {
         matches!(
             self,
             SimError::Timeout { .. }
+                | SimError::Stalled { .. }
                 | SimError::Died { .. }
                 | SimError::Io(_)
                 | SimError::Protocol(_)

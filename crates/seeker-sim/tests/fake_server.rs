@@ -56,7 +56,7 @@ fn fake(behaviour: Behaviour, after: usize, timeout: Duration) -> SimClient {
                 match behaviour {
                     Behaviour::Answer => {}
                     Behaviour::Hang => {
-                        std::thread::sleep(Duration::from_secs(5));
+                        std::thread::sleep(Duration::from_secs(120));
                         return;
                     }
                     Behaviour::Die => return,
@@ -139,8 +139,10 @@ fn a_hung_server_times_out_and_the_client_stays_failed() {
     let t = Instant::now();
     let e = c.step(&[0.0; 7], false).unwrap_err();
     assert!(matches!(e, SimError::Timeout { .. }), "{e}");
+    // The fake sleeps 120 s: an answer well before that came from the timeout, however
+    // loaded the machine is.
     assert!(
-        t.elapsed() < Duration::from_secs(3),
+        t.elapsed() < Duration::from_secs(60),
         "no hang: {:?}",
         t.elapsed()
     );
@@ -153,24 +155,25 @@ fn a_hung_server_times_out_and_the_client_stays_failed() {
 
 #[test]
 fn a_dead_server_is_detected() {
-    let mut c = fake(Behaviour::Die, 2, Duration::from_secs(5));
+    let mut c = fake(Behaviour::Die, 2, Duration::from_secs(120));
     c.make("Lift", None, &[], 84, None, false).unwrap();
     c.reset(None, false).unwrap();
     let t = Instant::now();
     let e = c.step(&[0.0; 7], false).unwrap_err();
     assert!(matches!(e, SimError::Died { .. }), "{e}");
-    assert!(t.elapsed() < Duration::from_secs(3));
+    // Seen at once, not by the 120 s timeout.
+    assert!(t.elapsed() < Duration::from_secs(60));
     assert!(e.is_server_fault());
 }
 
 #[test]
 fn garbage_is_an_error_not_a_hang() {
-    let mut c = fake(Behaviour::Garbage, 0, Duration::from_secs(5));
+    let mut c = fake(Behaviour::Garbage, 0, Duration::from_secs(120));
     let t = Instant::now();
     let e = c.make("Lift", None, &[], 84, None, false).unwrap_err();
     assert!(matches!(e, SimError::Protocol(_)), "{e}");
     assert!(e.to_string().contains("over the"), "{e}");
-    assert!(t.elapsed() < Duration::from_secs(3));
+    assert!(t.elapsed() < Duration::from_secs(60));
 }
 
 #[test]
@@ -181,4 +184,56 @@ fn a_missing_server_script_is_a_clear_error() {
     };
     let e = SimClient::spawn(&config).err().expect("must fail");
     assert!(e.to_string().contains("/nonexistent/server.py"), "{e}");
+}
+
+/// A server child that runs `script` under `/bin/sh`.
+fn shell_server(
+    dir: &std::path::Path,
+    script: &str,
+    stall: Duration,
+    ceiling: Duration,
+) -> SimClient {
+    let path = dir.join("server.sh");
+    std::fs::write(&path, script).unwrap();
+    let config = ServerConfig {
+        python: "/bin/sh".into(),
+        script: path,
+        stall,
+        make_timeout: ceiling,
+        timeout: ceiling,
+        ..ServerConfig::default()
+    };
+    SimClient::spawn(&config).unwrap()
+}
+
+#[test]
+fn a_server_that_uses_no_cpu_is_stalled_long_before_its_ceiling() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = shell_server(
+        dir.path(),
+        "exec sleep 300\n",
+        Duration::from_secs(1),
+        Duration::from_secs(240),
+    );
+    let t = Instant::now();
+    let e = c.make("Lift", None, &[], 84, None, false).unwrap_err();
+    assert!(matches!(e, SimError::Stalled { .. }), "{e}");
+    assert!(e.is_server_fault());
+    assert!(e.to_string().contains("no CPU time"), "{e}");
+    // The ceiling is 240 s; the stall (1 s without CPU) ended it.
+    assert!(t.elapsed() < Duration::from_secs(120), "{:?}", t.elapsed());
+}
+
+#[test]
+fn a_busy_server_is_not_stalled_but_meets_its_ceiling() {
+    let dir = tempfile::tempdir().unwrap();
+    // Spins in the shell itself: CPU time goes up the whole time, so only the ceiling ends it.
+    let mut c = shell_server(
+        dir.path(),
+        "while :; do :; done\n",
+        Duration::from_secs(1),
+        Duration::from_secs(4),
+    );
+    let e = c.make("Lift", None, &[], 84, None, false).unwrap_err();
+    assert!(matches!(e, SimError::Timeout { .. }), "{e}");
 }

@@ -285,7 +285,9 @@ fn server_faults_are_survived_and_counted() {
             "SEEKER_SIM_FAULT".into(),
             format!("{kind}:10:{}", flag.display()),
         )];
-        server.timeout = std::time::Duration::from_secs(3);
+        // The injected hang sleeps: no CPU time for 3 s ends it, while an honest command on a
+        // loaded machine keeps its CPU clock running and keeps the default 60 s ceiling.
+        server.stall = std::time::Duration::from_secs(3);
         let mut config = CollectConfig::new(Task::Lift, 1, out.clone());
         config.image_size = 32;
         config.cameras = vec!["agentview".into()];
