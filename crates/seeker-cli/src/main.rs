@@ -18,6 +18,7 @@ mod rvt2;
 mod sim;
 mod train;
 mod viz;
+mod viz_rerun;
 
 use std::process::ExitCode;
 

@@ -34,7 +34,7 @@ use seeker_policy::{
     DiffusionPolicy, Observation as PolicyObs, PolicyCheckpoint, PolicyConfig, PolicyTrainer,
 };
 use seeker_sim::camera::Camera;
-use seeker_sim::eval::{evaluate, EvalConfig};
+use seeker_sim::eval::EvalConfig;
 use seeker_sim::{Observation, Policy, PolicyOutput, SimError, Task};
 use seeker_vision::cache::{crop_side, policy_input};
 use seeker_vision::{Backbone, BackboneKind};
@@ -96,6 +96,10 @@ pub struct EvalArgs {
     /// One GIF per episode with the live ROI drawn.
     #[arg(long)]
     pub video: Option<PathBuf>,
+    /// Also record every episode to this rerun file (`rerun FILE.rrd`): each camera's frames,
+    /// the live ROI box, the actions, the stage and the outcome, per step.
+    #[arg(long)]
+    pub rerun: Option<PathBuf>,
     /// The Seeker checkpoint for rows whose boxes came from Seeker (`seeker extract`), and
     /// for a DP3 row trained on the Seeker filter.
     #[arg(long)]
@@ -841,12 +845,13 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     );
     bar.set_prefix(task.name());
     let start = Instant::now();
-    let report = evaluate(
+    let report = crate::viz_rerun::evaluate(
         &config,
         &args.server.config(),
         &live.name,
         &*live.make,
         &|n| bar.set_position(n as u64),
+        args.rerun.as_deref(),
     )
     .with_context(|| format!("evaluating {} on {}", args.run.display(), task.name()))?;
     bar.finish_and_clear();
@@ -1147,6 +1152,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
         seed: 0,
         workers: 1,
         video: None,
+        rerun: None,
         seeker: args.seeker.clone(),
         rvt2: None,
         weights: args.weights.clone(),
@@ -1354,6 +1360,7 @@ mod tests {
             seed: 0,
             workers: 1,
             video: None,
+            rerun: None,
             seeker: seeker.map(Path::to_path_buf),
             rvt2: None,
             weights: "w.safetensors".into(),

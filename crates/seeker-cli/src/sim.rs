@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use seeker_sim::collect::{collect, CollectConfig, Progress};
-use seeker_sim::eval::{evaluate, EvalConfig};
+use seeker_sim::eval::EvalConfig;
 use seeker_sim::{Expert, Policy, ServerConfig, Task};
 
 #[derive(Subcommand, Debug)]
@@ -128,6 +128,10 @@ pub struct EvalArgs {
     /// Write one animated GIF of the agentview per episode into this folder.
     #[arg(long)]
     pub video: Option<PathBuf>,
+    /// Also record every episode to this rerun file (`rerun FILE.rrd`): each camera's frames,
+    /// the live ROI box, the actions, the stage and the outcome, per step.
+    #[arg(long)]
+    pub rerun: Option<PathBuf>,
     /// Image size for videos.
     #[arg(long, default_value_t = 240)]
     pub image_size: u32,
@@ -406,9 +410,14 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
     );
     bar.set_prefix(task.name());
     let make = move || -> Box<dyn Policy> { Box::new(Expert::new(task, 0)) };
-    let report = evaluate(&config, &args.server.config(), &args.policy, &make, &|n| {
-        bar.set_position(n as u64)
-    })
+    let report = crate::viz_rerun::evaluate(
+        &config,
+        &args.server.config(),
+        &args.policy,
+        &make,
+        &|n| bar.set_position(n as u64),
+        args.rerun.as_deref(),
+    )
     .with_context(|| format!("evaluating {} on {}", args.policy, task.name()))?;
     bar.finish_and_clear();
     if args.json {

@@ -5,7 +5,8 @@
 //!   box in cyan; under each, the per-head maps (thin white frame: a head kept at extraction).
 //! - `rois.gif`: every frame with the same overlay, 10 frames/s.
 //! - `heads.svg`: head weights and the keyframe score over time, stages shaded.
-//! - `index.html`: all of it on one page (plus the `seeker eval-roi --json` table when given).
+//! - `index.html`: all of it on one page (plus the `seeker eval-roi --json` table when given);
+//! - with `--rerun OUT.rrd`, the same demo as a rerun recording (`viz_rerun`).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -52,35 +53,43 @@ pub struct VizArgs {
     /// Page title.
     #[arg(long, default_value = "Seeker ROIs")]
     pub title: String,
+    /// Also write the demo as a rerun recording (open with `rerun FILE.rrd`): frames, ROI and
+    /// oracle boxes, the attention map and mask, per-head maps and weights, keyframe score and
+    /// stage on a `frame` timeline.
+    #[arg(long)]
+    pub rerun: Option<PathBuf>,
 }
 
 /// The token maps of a demo, when its ROI file has them.
-struct Maps {
-    geometry: CellGeometry,
-    views: Vec<ViewCrop>,
-    fused: Rows<f32>,
-    mask: Option<Rows<u8>>,
+pub(crate) struct Maps {
+    pub(crate) geometry: CellGeometry,
+    pub(crate) views: Vec<ViewCrop>,
+    pub(crate) fused: Rows<f32>,
+    pub(crate) mask: Option<Rows<u8>>,
 }
 
 /// Per-head maps and weights, when the file has both.
-struct Heads {
-    count: usize,
-    maps: Rows<f32>,
-    weights: Rows<f32>,
+pub(crate) struct Heads {
+    pub(crate) count: usize,
+    pub(crate) maps: Rows<f32>,
+    pub(crate) weights: Rows<f32>,
     drop_heads: usize,
 }
 
-struct DemoView {
+/// One demo's frames with everything its ROI file and dataset say about them.
+pub(crate) struct DemoView {
     name: String,
+    /// The camera the frames come from.
+    pub(crate) camera: String,
     /// What made the ROIs (the provenance's source kind).
     source: &'static str,
-    frames: Vec<Image<u8>>,
-    boxes: Vec<BoxPx>,
-    oracle: Option<Vec<BoxPx>>,
-    maps: Option<Maps>,
-    heads: Option<Heads>,
-    keyframe: Option<Vec<f32>>,
-    stages: Option<Vec<i64>>,
+    pub(crate) frames: Vec<Image<u8>>,
+    pub(crate) boxes: Vec<BoxPx>,
+    pub(crate) oracle: Option<Vec<BoxPx>>,
+    pub(crate) maps: Option<Maps>,
+    pub(crate) heads: Option<Heads>,
+    pub(crate) keyframe: Option<Vec<f32>>,
+    pub(crate) stages: Option<Vec<i64>>,
 }
 
 fn load(args: &VizArgs) -> Result<DemoView> {
@@ -150,6 +159,7 @@ fn load(args: &VizArgs) -> Result<DemoView> {
     };
     Ok(DemoView {
         name,
+        camera: camera.clone(),
         source: p.source.kind(),
         frames,
         boxes: r.boxes,
@@ -176,7 +186,7 @@ fn heat(v: f32) -> [f32; 3] {
 }
 
 /// The cell under frame pixel (x, y), if the pixel is inside the view.
-fn cell_at(g: &CellGeometry, view: &ViewCrop, x: f32, y: f32) -> Option<usize> {
+pub(crate) fn cell_at(g: &CellGeometry, view: &ViewCrop, x: f32, y: f32) -> Option<usize> {
     let s = g.input_px / view.side;
     let (ix, iy) = ((x - view.left) * s, (y - view.top) * s);
     if ix < 0.0 || iy < 0.0 || ix >= g.input_px || iy >= g.input_px {
@@ -513,6 +523,15 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
         write_strip(&d, &key, &args.out.join("keyframes.png"))?;
     }
     write_gif(&d, &args.out.join("rois.gif"))?;
+    if let Some(rrd) = &args.rerun {
+        let logged = crate::viz_rerun::write(&d, &d.camera, rrd)?;
+        eprintln!(
+            "viz: {} -> {} ({} entities)",
+            d.name,
+            rrd.display(),
+            logged.len()
+        );
+    }
     // The chart needs head weights or keyframe scores; the stages alone say nothing new.
     let svg = if d.heads.is_some() || d.keyframe.is_some() {
         let svg = chart(&d);

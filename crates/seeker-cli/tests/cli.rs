@@ -103,3 +103,48 @@ fn bench_data_agrees_with_h5py_on_what_it_read() {
         serde_json::json!(["agentview_image", "robot0_eye_in_hand_image"])
     );
 }
+
+/// `sim eval --rerun`: every episode's frames, actions, stage and outcome, step by step, in a
+/// recording rerun's own decoder reads back.
+#[test]
+fn sim_eval_records_every_episode_for_rerun() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("lift.rrd");
+    let json = dir.path().join("report.json");
+    let (code, out, err) = seeker(&[
+        "sim",
+        "eval",
+        "--task",
+        "Lift",
+        "--policy",
+        "expert",
+        "--episodes",
+        "1",
+        "--seed",
+        "3",
+        "--image-size",
+        "32",
+        "--rerun",
+        rrd.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    std::fs::write(&json, &out).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let steps = report["episodes"][0]["steps"].as_u64().unwrap() as usize;
+    assert!(steps > 10, "{out}");
+    let rows = support::rrd_rows(&rrd);
+    assert_eq!(rows.get("seed_3/agentview/image"), Some(&steps), "{rows:?}");
+    assert_eq!(rows.get("seed_3/action"), Some(&steps), "{rows:?}");
+    assert_eq!(rows.get("seed_3/success"), Some(&1), "{rows:?}");
+    assert!(
+        rows.keys().all(|k| k.starts_with("seed_3/")),
+        "only the one episode: {rows:?}"
+    );
+    // Written under a temporary name and renamed: nothing else is left in the folder.
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+}

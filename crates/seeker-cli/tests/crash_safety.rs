@@ -17,13 +17,14 @@
 mod support;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use seeker_data::{DatasetWriter, WriteOptions};
+use support::weights;
 
 /// Kills that must land per verb.
 const KILLS: usize = 20;
@@ -32,14 +33,6 @@ const KILLS_PER_ROUND: usize = 8;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn weights(rel: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../weights")
-        .join(rel);
-    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
-    p
 }
 
 fn seeker_cmd(args: &[String]) -> Command {
@@ -252,35 +245,16 @@ fn features_args(data: &Path, out: &Path) -> Vec<String> {
 }
 
 fn write_config(path: &Path, data: &Path, feats: &Path, run: &Path, steps: usize) {
-    let text = format!(
-        r#"run_dir = "{run}"
-text_encoder = "{te}"
-[[datasets]]
-path = "{data}"
-features = "{feats}"
-task = "push the red square"
-[model]
-dim = 32
-heads = 4
-film_hidden = 16
-task_proj_dim = 8
-down_dims = [16, 32]
-[optim]
-batch_size = 4
-warmup_steps = 2
-[schedule]
-steps = {steps}
-log_every = 1
-checkpoint_every = 2
-[trim]
-tau_steps = 4
-"#,
-        run = s(run),
-        te = s(&weights("all-MiniLM-L6-v2")),
-        data = s(data),
-        feats = s(feats),
-    );
-    std::fs::write(path, text).unwrap();
+    support::TinySeeker {
+        data,
+        features: feats,
+        run,
+        task: "push the red square",
+        steps,
+        checkpoint_every: 2,
+        tau_steps: 4,
+    }
+    .write(path);
 }
 
 /// step → loss, from a run's metrics log.

@@ -6,18 +6,10 @@ mod support;
 use std::path::{Path, PathBuf};
 
 use seeker_data::{DatasetWriter, WriteOptions};
-use support::{python, same_scores, seeker};
+use support::{python, same_scores, seeker, weights};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-fn weights(rel: &str) -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../weights")
-        .join(rel);
-    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
-    p
 }
 
 /// Demos of `lens` frames with everything `eval-roi` reads: a red square that moves (the
@@ -130,36 +122,17 @@ fn features_of(data: &Path, out: &Path, camera: &str) {
 }
 
 fn config(dir: &Path, data: &Path, feats: &Path, run: &Path) -> PathBuf {
-    let text = format!(
-        r#"run_dir = "{run}"
-text_encoder = "{te}"
-[[datasets]]
-path = "{data}"
-features = "{feats}"
-task = "stack the red cube on the green cube"
-[model]
-dim = 32
-heads = 4
-film_hidden = 16
-task_proj_dim = 8
-down_dims = [16, 32]
-[optim]
-batch_size = 4
-warmup_steps = 2
-[schedule]
-steps = 6
-log_every = 1
-checkpoint_every = 1
-[trim]
-tau_steps = 2
-"#,
-        run = s(run),
-        te = s(&weights("all-MiniLM-L6-v2")),
-        data = s(data),
-        feats = s(feats),
-    );
     let p = dir.join("seeker.toml");
-    std::fs::write(&p, text).unwrap();
+    support::TinySeeker {
+        data,
+        features: feats,
+        run,
+        task: "stack the red cube on the green cube",
+        steps: 6,
+        checkpoint_every: 1,
+        tau_steps: 2,
+    }
+    .write(&p);
     p
 }
 
@@ -455,8 +428,26 @@ fn train_resume_extract_evaluate_and_draw() {
         "4",
         "--eval-json",
         s(&eval_json),
+        "--rerun",
+        s(&viz.join("demo.rrd")),
     ]);
     assert_eq!(code, 0, "{err}");
+    // The rerun recording, read back with rerun's own decoder: every entity once per frame.
+    let rows = support::rrd_rows(&viz.join("demo.rrd"));
+    let mut want: Vec<String> = ["image", "roi", "oracle", "attention", "mask"]
+        .iter()
+        .map(|e| format!("agentview/{e}"))
+        .collect();
+    for k in 0..4 {
+        want.extend([format!("heads/{k}/map"), format!("heads/{k}/weight")]);
+    }
+    want.extend(["keyframe".into(), "stage".into()]);
+    want.sort();
+    assert_eq!(rows.keys().cloned().collect::<Vec<_>>(), want, "{rows:?}");
+    assert!(
+        rows.values().all(|&n| n == 18),
+        "one row per frame of demo_1: {rows:?}"
+    );
     let strip = image::open(viz.join("strip.png")).unwrap();
     assert_eq!(strip.width(), 4 * 244);
     let html = std::fs::read_to_string(viz.join("index.html")).unwrap();

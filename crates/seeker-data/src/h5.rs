@@ -17,7 +17,7 @@
 //! [`HANG_SECONDS`] of the HDF5 lock (honest reads of such a string take microseconds).
 
 use std::path::Path;
-use std::sync::atomic::{AtomicPtr, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicUsize, Ordering};
 
 use hdf5::OpenMode;
 
@@ -52,34 +52,39 @@ fn set_cloexec(file: &hdf5::File) {
     });
 }
 
-/// The message a fault prints: set (and leaked, a few hundred bytes per distinct file) when a
-/// file is opened, read by the signal handler without locks or allocation.
+/// The message a fault prints: made (and leaked, a few hundred bytes per distinct file) when
+/// a file is opened, read by the signal handler without locks or allocation.
 static CRASH_MESSAGE: AtomicPtr<u8> = AtomicPtr::new(std::ptr::null_mut());
 static CRASH_LEN: AtomicUsize = AtomicUsize::new(0);
-static LAST_PATH: std::sync::Mutex<Option<std::path::PathBuf>> = std::sync::Mutex::new(None);
+type Messages = std::collections::HashMap<std::path::PathBuf, &'static [u8]>;
+static MESSAGES: std::sync::Mutex<Option<Messages>> = std::sync::Mutex::new(None);
+/// Whether the binary asked for fault reports ([`report_crashes`]); the hang watchdog only
+/// runs then, so a library user's process is never ended from here.
+static REPORTING: AtomicBool = AtomicBool::new(false);
 
 fn note_open(path: &Path) {
-    let Ok(mut last) = LAST_PATH.lock() else {
-        return;
-    };
-    if last.as_deref() == Some(path) {
+    if !REPORTING.load(Ordering::SeqCst) {
         return;
     }
-    *last = Some(path.to_path_buf());
-    let message = format!(
-        "error: {}: the process crashed (invalid memory access) while reading this HDF5 file; \
-         libhdf5 1.10 faults on some damaged files: the file is damaged, recreate it or check it \
-         with a newer HDF5 (h5py)\n",
-        path.display()
-    )
-    .into_bytes()
-    .into_boxed_slice();
-    let len = message.len();
-    let ptr = Box::leak(message).as_mut_ptr();
+    let Ok(mut messages) = MESSAGES.lock() else {
+        return;
+    };
+    let message: &'static [u8] = messages
+        .get_or_insert_with(Default::default)
+        .entry(path.to_path_buf())
+        .or_insert_with(|| {
+            let text = format!(
+                "error: {}: the process crashed (invalid memory access) while reading this HDF5 file; \
+                 libhdf5 1.10 faults on some damaged files: the file is damaged, recreate it or check it \
+                 with a newer HDF5 (h5py)\n",
+                path.display()
+            );
+            Box::leak(text.into_bytes().into_boxed_slice())
+        });
     // Never a pointer with another message's length: clear, set the length, then publish.
     CRASH_MESSAGE.store(std::ptr::null_mut(), Ordering::SeqCst);
-    CRASH_LEN.store(len, Ordering::SeqCst);
-    CRASH_MESSAGE.store(ptr, Ordering::SeqCst);
+    CRASH_LEN.store(message.len(), Ordering::SeqCst);
+    CRASH_MESSAGE.store(message.as_ptr() as *mut u8, Ordering::SeqCst);
 }
 
 extern "C" fn on_fault(sig: libc::c_int) {
@@ -100,9 +105,11 @@ extern "C" fn on_fault(sig: libc::c_int) {
 
 /// Once HDF5 files have been opened, a segmentation fault or bus error (inside libhdf5, on a
 /// damaged file) prints a one-line error naming the last file opened and exits with status
-/// 1; before that, faults keep their default action. For binaries (`seeker` calls it first
-/// thing); a library user keeps its own handlers.
+/// 1; before that, faults keep their default action. Also arms the hang watchdog of
+/// [`watched`]. For binaries (`seeker` calls it first thing); a library user keeps its own
+/// handlers and its process is never ended from here.
 pub fn report_crashes() {
+    REPORTING.store(true, Ordering::SeqCst);
     // SAFETY: installs a handler that only calls async-signal-safe functions; SA_ONSTACK runs
     // it on the alternate stack the Rust runtime sets up, so it works when the stack is gone.
     unsafe {
@@ -123,10 +130,14 @@ pub const HANG_SECONDS: u64 = 30;
 type Watches = std::collections::HashMap<u64, (std::time::Instant, String)>;
 static WATCHES: std::sync::Mutex<Option<Watches>> = std::sync::Mutex::new(None);
 
-/// Runs `read` (a libhdf5 call that may loop on a damaged `path`) under the HDF5 lock; a
-/// watchdog thread prints a one-line error and exits with status 1 if it has not returned
-/// after [`HANG_SECONDS`]. Time spent waiting for the lock is not counted.
+/// Runs `read` (a libhdf5 call that may loop on a damaged `path`) under the HDF5 lock; once
+/// [`report_crashes`] was called, a watchdog thread prints a one-line error and exits with
+/// status 1 if it has not returned after [`HANG_SECONDS`]. Time spent waiting for the lock is
+/// not counted.
 pub(crate) fn watched<T>(path: &Path, read: impl FnOnce() -> T) -> T {
+    if !REPORTING.load(Ordering::SeqCst) {
+        return read();
+    }
     static NEXT: AtomicUsize = AtomicUsize::new(0);
     static WATCHDOG: std::sync::Once = std::sync::Once::new();
     WATCHDOG.call_once(|| {

@@ -29,6 +29,9 @@ pub struct EvalConfig {
     pub workers: usize,
     /// Write an animated GIF of the agentview per episode here.
     pub video_dir: Option<PathBuf>,
+    /// Render every step (the policy's cameras and the agentview) so that each episode handed
+    /// to [`evaluate_with`]'s `on_rollout` carries every frame (a rerun recording).
+    pub record: bool,
     pub image_size: u32,
     pub max_retries: usize,
     /// `--background shuffled`: the evaluation split of the table textures, one per episode
@@ -45,6 +48,7 @@ impl EvalConfig {
             seed: 0,
             workers: 1,
             video_dir: None,
+            record: false,
             image_size: 240,
             max_retries: 3,
             background: None,
@@ -96,6 +100,26 @@ pub fn evaluate(
     make_policy: &(dyn Fn() -> Box<dyn Policy> + Sync),
     on_episode: &(dyn Fn(usize) + Sync),
 ) -> Result<EvalReport> {
+    evaluate_with(
+        config,
+        server,
+        policy_name,
+        make_policy,
+        on_episode,
+        &|_| Ok(()),
+    )
+}
+
+/// [`evaluate`], handing every finished episode to `on_rollout` (from the worker that ran it)
+/// before it is counted.
+pub fn evaluate_with(
+    config: &EvalConfig,
+    server: &ServerConfig,
+    policy_name: &str,
+    make_policy: &(dyn Fn() -> Box<dyn Policy> + Sync),
+    on_episode: &(dyn Fn(usize) + Sync),
+    on_rollout: &(dyn Fn(&crate::rollout::Episode) -> Result<()> + Sync),
+) -> Result<EvalReport> {
     if config.episodes == 0 || config.seed_groups == 0 || config.workers == 0 {
         return Err(SimError::Invalid(
             "episodes, seed groups and workers must be at least 1".into(),
@@ -121,10 +145,11 @@ pub fn evaluate(
         .unwrap_or_default();
     let worker = |abort: &AtomicBool| -> Result<()> {
         let mut policy = make_policy();
-        // Render for the policy's cameras, and agentview for videos.
+        // Render for the policy's cameras, and agentview for videos and recordings.
         let mut cams = policy.cameras();
-        let render = config.video_dir.is_some() || !cams.is_empty();
-        if config.video_dir.is_some() && !cams.iter().any(|c| c == "agentview") {
+        let every_step = config.video_dir.is_some() || config.record;
+        let render = every_step || !cams.is_empty();
+        if every_step && !cams.iter().any(|c| c == "agentview") {
             cams.push("agentview".to_string());
         }
         let absolute = policy.absolute();
@@ -157,7 +182,7 @@ pub fn evaluate(
             let Some(&(group, seed)) = jobs.get(j) else {
                 break;
             };
-            let video = config.video_dir.is_some();
+            let video = every_step;
             let texture = match (&config.background, order.get(j % order.len().max(1))) {
                 (Some(t), Some(&i)) => Some((t, i)),
                 _ => None,
@@ -168,6 +193,7 @@ pub fn evaluate(
                 }
                 rollout_rendering(c, policy.as_mut(), config.task, seed, render, video)
             })?;
+            on_rollout(&episode)?;
             if let Some(dir) = &config.video_dir {
                 write_gif(
                     &dir.join(format!("{}_seed{seed}.gif", config.task.name())),

@@ -199,3 +199,86 @@ pub fn frames_of(path: &Path) -> Vec<image::RgbaImage> {
         vec![image::open(path).unwrap().to_rgba8()]
     }
 }
+
+/// Rows logged per entity path of an `.rrd` (rerun's own properties left out).
+#[allow(dead_code)] // only the rerun tests read recordings
+pub fn rrd_rows(path: &Path) -> std::collections::BTreeMap<String, usize> {
+    use rerun::external::re_log_encoding::DecoderApp;
+    let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
+    let mut rows = std::collections::BTreeMap::new();
+    for msg in DecoderApp::decode_lazy(file) {
+        if let rerun::log::LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
+            let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).unwrap();
+            let entity = chunk.entity_path().to_string();
+            let entity = entity.trim_start_matches('/');
+            if !entity.starts_with("__") {
+                *rows.entry(entity.to_string()).or_default() += chunk.num_rows();
+            }
+        }
+    }
+    rows
+}
+
+/// A file of the weights `scripts/setup.sh` fetches.
+#[allow(dead_code)]
+pub fn weights(rel: &str) -> PathBuf {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../weights")
+        .join(rel);
+    assert!(p.exists(), "{}: run scripts/setup.sh", p.display());
+    p
+}
+
+/// A small Seeker experiment (32-wide, 4 heads, a [16, 32] U-Net, batch 4) on one dataset and
+/// its feature cache, logging every step.
+#[allow(dead_code)]
+pub struct TinySeeker<'a> {
+    pub data: &'a Path,
+    pub features: &'a Path,
+    pub run: &'a Path,
+    pub task: &'a str,
+    pub steps: usize,
+    pub checkpoint_every: usize,
+    pub tau_steps: usize,
+}
+
+#[allow(dead_code)]
+impl TinySeeker<'_> {
+    /// Writes the experiment to `path`.
+    pub fn write(&self, path: &Path) {
+        let s = |p: &Path| p.to_str().unwrap().to_string();
+        let text = format!(
+            r#"run_dir = "{run}"
+text_encoder = "{te}"
+[[datasets]]
+path = "{data}"
+features = "{feats}"
+task = "{task}"
+[model]
+dim = 32
+heads = 4
+film_hidden = 16
+task_proj_dim = 8
+down_dims = [16, 32]
+[optim]
+batch_size = 4
+warmup_steps = 2
+[schedule]
+steps = {steps}
+log_every = 1
+checkpoint_every = {every}
+[trim]
+tau_steps = {tau}
+"#,
+            run = s(self.run),
+            te = s(&weights("all-MiniLM-L6-v2")),
+            data = s(self.data),
+            feats = s(self.features),
+            task = self.task,
+            steps = self.steps,
+            every = self.checkpoint_every,
+            tau = self.tau_steps,
+        );
+        std::fs::write(path, text).unwrap();
+    }
+}
