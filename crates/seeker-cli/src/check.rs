@@ -3,8 +3,8 @@
 //! weights, a PyTorch `.pth` (never unpickled by execution), an `.npz`, or an experiment TOML.
 //!
 //! It is what a user runs on a file of unknown origin before a long job, and the entry point
-//! of the hostile-input tests (`tests/hostile_input.rs`) and of the fuzz targets (`fuzz/`):
-//! every file ends in `ok` or in a one-line error, never a panic.
+//! of the hostile-input tests (`tests/hostile_input.rs`): every file ends in `ok` or in a
+//! one-line error, never a panic.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

@@ -6,8 +6,9 @@
 //! Every case must end in `ok` or in a one-line `error: …` with exit status 1: never a
 //! signal (a panic aborts nothing here, but a crash in C code or an allocation failure
 //! would), never a hang (60 s), never more than 2 GiB of address space (`prlimit --as`).
-//! This is the bounded replay that runs in CI; `fuzz/` holds the coverage-guided targets
-//! over the same readers.
+//! This is the bounded run CI makes; `SEEKER_HOSTILE_CASES` and `SEEKER_HOSTILE_SEED` make
+//! longer ones. (Coverage-guided `cargo fuzz` targets over the same readers are not written
+//! yet.)
 
 mod support;
 
