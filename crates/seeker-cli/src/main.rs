@@ -13,12 +13,12 @@ mod inspect;
 mod pointcloud;
 mod policy;
 mod policy_dp3;
+mod recording;
 mod roi;
 mod rvt2;
 mod sim;
 mod train;
 mod viz;
-mod viz_rerun;
 
 use std::process::ExitCode;
 

@@ -845,7 +845,7 @@ fn eval(args: EvalArgs) -> Result<ExitCode> {
     );
     bar.set_prefix(task.name());
     let start = Instant::now();
-    let report = crate::viz_rerun::evaluate(
+    let report = crate::recording::evaluate(
         &config,
         &args.server.config(),
         &live.name,

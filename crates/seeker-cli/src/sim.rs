@@ -410,7 +410,7 @@ fn eval_cmd(args: EvalArgs) -> Result<ExitCode> {
     );
     bar.set_prefix(task.name());
     let make = move || -> Box<dyn Policy> { Box::new(Expert::new(task, 0)) };
-    let report = crate::viz_rerun::evaluate(
+    let report = crate::recording::evaluate(
         &config,
         &args.server.config(),
         &args.policy,

@@ -6,7 +6,7 @@
 //! - `rois.gif`: every frame with the same overlay, 10 frames/s.
 //! - `heads.svg`: head weights and the keyframe score over time, stages shaded.
 //! - `index.html`: all of it on one page (plus the `seeker eval-roi --json` table when given);
-//! - with `--rerun OUT.rrd`, the same demo as a rerun recording (`viz_rerun`).
+//! - with `--rerun OUT.rrd`, the same demo as a rerun recording (`recording`).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -524,7 +524,7 @@ pub fn run(args: VizArgs) -> Result<ExitCode> {
     }
     write_gif(&d, &args.out.join("rois.gif"))?;
     if let Some(rrd) = &args.rerun {
-        let logged = crate::viz_rerun::write(&d, &d.camera, rrd)?;
+        let logged = crate::recording::write(&d, &d.camera, rrd)?;
         eprintln!(
             "viz: {} -> {} ({} entities)",
             d.name,

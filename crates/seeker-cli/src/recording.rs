@@ -1,4 +1,4 @@
-//! rerun recordings (open with `rerun FILE.rrd`).
+//! rerun recordings of demos and of closed-loop episodes (open with `rerun FILE.rrd`).
 //!
 //! `seeker viz --rerun OUT.rrd`: one demo's ROIs, on a `frame` timeline.
 //!
