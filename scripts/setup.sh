@@ -3,6 +3,7 @@
 #   - Debian: libhdf5-dev and pkg-config (the hdf5 crate links Debian's libhdf5 1.10)
 #   - Debian: EGL/Mesa for offscreen MuJoCo rendering on the CPU (MUJOCO_GL=egl)
 #   - Debian: chromium, for the test that looks at `seeker viz`'s page as a browser draws it
+#   - Debian: ffmpeg (with dav1d), which decodes the videos of LeRobot v3 datasets
 #   - Python venv .venv with the pinned packages in scripts/requirements-dev.txt (h5py and numpy,
 #     for the fixtures the tests compare against and the h5py reference benchmark) and
 #     sim/requirements.txt (robosuite 1.4.1 + mujoco 2.3.2 for the sim server)
@@ -14,7 +15,7 @@ cd "$(dirname "$0")/.."
 
 need_apt=()
 dpkg -s libhdf5-dev >/dev/null 2>&1 || need_apt+=(libhdf5-dev)
-for pkg in pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri chromium; do
+for pkg in pkg-config libegl1 libegl-mesa0 libgl1-mesa-dri chromium ffmpeg; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -1,7 +1,8 @@
 //! `seeker extract --checkpoint RUN --dataset F.hdf5 [--features DIR | --weights W] [--out R.hdf5]`:
 //! the ROI of every frame, written next to the data (new `roi/*` keys per demo) or to a
 //! sidecar file with the same demo structure, as an ROI file (`seeker_data::roi_file`) of
-//! source `seeker`.
+//! source `seeker`. A LeRobot v3 folder gets the sidecar, and with `--lerobot-copy DIR` a copy
+//! of itself with the ROI as a per-frame feature.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -34,12 +35,22 @@ pub struct ExtractArgs {
     /// Without --features: the backbone weights, to embed the frames here (centre crop).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Sidecar file to write [default: add the keys to the dataset itself].
+    /// Sidecar file to write [default: add the keys to the dataset itself; for a LeRobot
+    /// folder, the sidecar `<folder>.rois.hdf5` beside it].
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// For a LeRobot folder: also write a copy of it here with the ROI as a new per-frame
+    /// feature, `observation.roi.<camera>` (`float32 [4]`: x_min, y_min, x_max, y_max in
+    /// pixels of the camera's frames).
+    #[arg(long)]
+    pub lerobot_copy: Option<PathBuf>,
     /// Task string [default: the checkpoint's task for the dataset's env_name].
     #[arg(long)]
     pub task: Option<String>,
+    /// How the dataset names our keys (a `seeker_data::key_map` TOML; e.g. for a LeRobot
+    /// folder, the proprioception's columns of `obs/state`).
+    #[arg(long)]
+    pub keys: Option<PathBuf>,
     /// Replace `roi/*` keys that already exist.
     #[arg(long)]
     pub overwrite: bool,
@@ -52,7 +63,7 @@ enum Source {
 
 pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     let ckpt = Checkpoint::open(&args.checkpoint)?;
-    let ds = Dataset::open(&args.dataset)?;
+    let ds = Dataset::open_with_keys(&args.dataset, args.keys.as_deref())?;
     if ds.demos().is_empty() {
         bail!("{}: holds no demos", args.dataset.display());
     }
@@ -80,9 +91,16 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     };
     let entry = ckpt.task(args.task.as_deref(), ds.env_name())?;
     let extractor = Extractor::new(&ckpt, entry.embedding.clone())?;
-    let target = match &args.out {
-        Some(p) => KeyTarget::Sidecar(p.clone()),
-        None => KeyTarget::InPlace,
+    if args.lerobot_copy.is_some() && !ds.is_lerobot() {
+        bail!(
+            "{}: --lerobot-copy needs a LeRobot v3 folder as --dataset",
+            args.dataset.display()
+        );
+    }
+    let target = match (&args.out, ds.is_lerobot()) {
+        (Some(p), _) => KeyTarget::Sidecar(p.clone()),
+        (None, true) => KeyTarget::Sidecar(lerobot_sidecar(&args.dataset)),
+        (None, false) => KeyTarget::InPlace,
     };
     let (h, w) = seeker_data::camera::image_size(&ds, 0, &t.camera)?;
     let g = &extractor.geometry;
@@ -168,6 +186,31 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
     }
     bar.finish_and_clear();
     let out = writer.commit()?;
+    if let Some(copy) = &args.lerobot_copy {
+        let rois = seeker_data::RoiFile::open(&out)?;
+        let name = format!("observation.roi.{}", t.camera);
+        let names: Vec<String> = ["x_min", "y_min", "x_max", "y_max"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        ds.write_lerobot_copy(
+            copy,
+            &name,
+            &names,
+            &|d| {
+                Ok(rois
+                    .boxes(d)?
+                    .iter()
+                    .flat_map(|b| [b.x_min, b.y_min, b.x_max, b.y_max])
+                    .collect())
+            },
+            args.overwrite,
+        )?;
+        eprintln!(
+            "extract: {name} added to a copy of the dataset -> {}",
+            copy.display()
+        );
+    }
     eprintln!(
         "extract: {} frames of {} demos in {:.1} s ({:.2} ms/frame) -> {}",
         total,
@@ -177,6 +220,16 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
         out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// `data/lerobot_folder` → `data/lerobot_folder.rois.hdf5`.
+fn lerobot_sidecar(folder: &std::path::Path) -> PathBuf {
+    let mut name = folder
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_else(|| "lerobot".into());
+    name.push(".rois.hdf5");
+    folder.with_file_name(name)
 }
 
 fn crop(v: &ViewSpec) -> ViewCrop {

@@ -67,7 +67,9 @@ fn render(r: &Inspection) -> String {
     let _ = writeln!(s, "  keys (per frame):");
     let width = r.keys.iter().map(|k| k.key.len()).max().unwrap_or(0);
     for k in &r.keys {
-        let chunks = if k.chunks.is_empty() {
+        let chunks = if k.read_path == seeker_data::ReadPath::Memory {
+            "read from the folder".to_string()
+        } else if k.chunks.is_empty() {
             "contiguous".to_string()
         } else {
             format!("chunks {:?}", k.chunks)
@@ -83,7 +85,7 @@ fn render(r: &Inspection) -> String {
         );
     }
     if r.problems.is_empty() {
-        let _ = writeln!(s, "  valid robomimic dataset");
+        let _ = writeln!(s, "  valid {} dataset", r.format);
     } else {
         let _ = writeln!(s, "  {} problem(s):", r.problems.len());
         for p in &r.problems {

@@ -609,3 +609,278 @@ intrinsics_attr = "{camera}_K"
         }
     }
 }
+
+/// `scripts/fixtures/make_lerobot.py SRC OUT [extra]`: `SRC`'s demos as a LeRobot v3 folder.
+fn make_lerobot(src: &Path, out: &Path, extra: &[&str]) {
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/fixtures/make_lerobot.py");
+    let done = std::process::Command::new(python())
+        .arg(script)
+        .arg(src)
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+}
+
+/// Mean absolute difference of two frames.
+fn mad(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// A LeRobot v3 folder (made by pyarrow and ffmpeg in LeRobot's layout: three episodes over
+/// two data files and one AV1 video, the wrist camera as PNGs in the parquet) reads as the
+/// robomimic file it came from, frame for frame; `inspect`, `features`, `train` and `extract`
+/// take it; the ROIs come back as a sidecar and as a new feature in a copy of the folder.
+#[test]
+fn a_lerobot_v3_folder_is_read_trained_on_and_gets_its_rois_back() {
+    use seeker_data::Dataset;
+    let dir = tempfile::tempdir().unwrap();
+    let ours = dir.path().join("ours.hdf5");
+    make_dataset(&ours, &[16, 12, 14]);
+    let lr = dir.path().join("lerobot");
+    make_lerobot(&ours, &lr, &[]);
+
+    let (code, out, err) = seeker(&["inspect", s(&lr), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(report["format"], "LeRobot v3.0");
+    assert_eq!(report["demos"], 3);
+    assert_eq!(report["env_name"], "stack the red cube on the green cube");
+    assert!(
+        report["problems"].as_array().unwrap().is_empty(),
+        "{report}"
+    );
+    let key = |k: &str| {
+        report["keys"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["key"] == k)
+            .cloned()
+            .unwrap_or_else(|| panic!("no {k} in {report}"))
+    };
+    assert_eq!(
+        key("obs/agentview_image")["frame_shape"],
+        serde_json::json!([240, 240, 3])
+    );
+    assert_eq!(key("obs/agentview_image")["dtype"], "uint8");
+    assert_eq!(key("obs/state")["frame_shape"], serde_json::json!([5]));
+    assert_eq!(key("actions")["frame_shape"], serde_json::json!([7]));
+
+    // Frame for frame against the source: numbers exact, the PNG camera exact, the AV1
+    // camera close to its own frame and farther from its neighbours (the timestamps line up).
+    let a = Dataset::open(&ours).unwrap();
+    let b = Dataset::open(&lr).unwrap();
+    assert_eq!(a.demos(), b.demos());
+    for d in 0..3 {
+        let t = a.demos()[d].len;
+        let f32s = |ds: &Dataset, k: &str| ds.array(d, k).unwrap().read_all_f32().unwrap();
+        assert_eq!(f32s(&a, "actions"), f32s(&b, "actions"));
+        let state = f32s(&b, "obs/state");
+        let eef = f32s(&a, "obs/robot0_eef_pos");
+        let grip = f32s(&a, "obs/robot0_gripper_qpos");
+        for i in 0..t {
+            assert_eq!(&state[i * 5..i * 5 + 3], &eef[i * 3..i * 3 + 3]);
+            assert_eq!(&state[i * 5 + 3..i * 5 + 5], &grip[i * 2..i * 2 + 2]);
+        }
+        let hand = |ds: &Dataset| -> Vec<u8> {
+            ds.array(d, "obs/robot0_eye_in_hand_image")
+                .unwrap()
+                .read_rows(0, t)
+                .unwrap()
+        };
+        assert_eq!(hand(&a), hand(&b), "PNG frames are lossless");
+        let src: Vec<u8> = a
+            .array(d, "obs/agentview_image")
+            .unwrap()
+            .read_rows(0, t)
+            .unwrap();
+        let video = b.array(d, "obs/agentview_image").unwrap();
+        // One frame at a time, out of order: every read seeks on its own.
+        let fb = 240 * 240 * 3;
+        for i in (0..t).rev() {
+            let got: Vec<u8> = video.read_rows(i, i + 1).unwrap();
+            let own = mad(&got, &src[i * fb..(i + 1) * fb]);
+            assert!(own < 3.0, "demo {d} frame {i}: {own}");
+            for j in [i.wrapping_sub(1), i + 1] {
+                if j < t {
+                    let other = mad(&got, &src[j * fb..(j + 1) * fb]);
+                    assert!(own < other, "demo {d} frame {i} is nearer frame {j}");
+                }
+            }
+        }
+    }
+
+    // features → train (proprioception from the state's columns) → extract.
+    let keys = dir.path().join("keys.toml");
+    std::fs::write(
+        &keys,
+        "[keys]\n\"obs/robot0_eef_pos\" = \"obs/state[0:3]\"\n\"obs/robot0_gripper_qpos\" = \"obs/state[3:5]\"\n",
+    )
+    .unwrap();
+    let feats = dir.path().join("lerobot.features");
+    features(&lr, &feats);
+    let run = dir.path().join("run");
+    let cfg = config(dir.path(), &lr, &feats, &run);
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("\n[model]", &format!("\nkeys = \"{}\"\n[model]", s(&keys)));
+    std::fs::write(&cfg, text).unwrap();
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    let copy = dir.path().join("lerobot_roi");
+    let (code, _, err) = seeker(&[
+        "extract",
+        "--checkpoint",
+        s(&run),
+        "--dataset",
+        s(&lr),
+        "--features",
+        s(&feats),
+        "--keys",
+        s(&keys),
+        "--lerobot-copy",
+        s(&copy),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let sidecar = dir.path().join("lerobot.rois.hdf5");
+    let rois = seeker_data::RoiFile::open(&sidecar).unwrap();
+    assert_eq!(rois.demos().len(), 3);
+
+    // The copy: our reader and pyarrow both see the new feature, equal to the sidecar's boxes.
+    let c = Dataset::open(&copy).unwrap();
+    for d in 0..3 {
+        let boxes: Vec<f32> = rois
+            .boxes(d)
+            .unwrap()
+            .iter()
+            .flat_map(|b| [b.x_min, b.y_min, b.x_max, b.y_max])
+            .collect();
+        let got = c
+            .array(d, "obs/roi_agentview")
+            .unwrap()
+            .read_all_f32()
+            .unwrap();
+        assert_eq!(got, boxes);
+        let same: Vec<u8> = c
+            .array(d, "obs/agentview_image")
+            .unwrap()
+            .read_rows(0, 1)
+            .unwrap();
+        let orig: Vec<u8> = b
+            .array(d, "obs/agentview_image")
+            .unwrap()
+            .read_rows(0, 1)
+            .unwrap();
+        assert_eq!(same, orig, "the video is the same file");
+    }
+    let check = r#"
+import sys, json, pyarrow.parquet as pq, glob, os
+root = sys.argv[1]
+info = json.load(open(os.path.join(root, 'meta/info.json')))
+f = info['features']['observation.roi.agentview']
+assert f['dtype'] == 'float32' and f['shape'] == [4], f
+assert f['names'] == ['x_min', 'y_min', 'x_max', 'y_max'], f
+stats = json.load(open(os.path.join(root, 'meta/stats.json')))
+assert stats['observation.roi.agentview']['count'] == [42], stats
+n = 0
+for p in sorted(glob.glob(os.path.join(root, 'data/*/*.parquet'))):
+    t = pq.read_table(p)
+    assert t.column_names[-5:] == ['timestamp', 'frame_index', 'episode_index', 'index', 'task_index']
+    assert str(t.schema.field('observation.roi.agentview').type) == 'fixed_size_list<item: float>[4]'
+    hf = json.loads(t.schema.metadata[b'huggingface'])
+    assert hf['info']['features']['observation.roi.agentview']['length'] == 4
+    n += t.num_rows
+assert n == 42
+"#;
+    let done = std::process::Command::new(python())
+        .arg("-c")
+        .arg(check)
+        .arg(&copy)
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+}
+
+/// LeRobot 0.4's `tasks.parquet` (pandas' unnamed index, `__index_level_0__`) reads too; a
+/// video time off by more than LeRobot's 1e-4 s tolerance, a missing video and an older
+/// version are each one line naming the file.
+#[test]
+fn lerobot_folders_that_differ_or_break_are_read_or_refused_in_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let ours = dir.path().join("ours.hdf5");
+    make_dataset(&ours, &[6, 5]);
+    let lr = dir.path().join("legacy");
+    make_lerobot(&ours, &lr, &["--legacy-tasks", "--episodes-per-file", "1"]);
+    let (code, out, err) = seeker(&["check", s(&lr), "--as", "dataset"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("2 demos, 11 frames"), "{out}");
+
+    // Shift episode 1's from_timestamp by 3 ms: its frames no longer match.
+    let shift = r#"
+import sys, pyarrow as pa, pyarrow.parquet as pq
+p = sys.argv[1] + '/meta/episodes/chunk-000/file-000.parquet'
+t = pq.read_table(p)
+k = 'videos/observation.images.agentview/from_timestamp'
+v = t.column(k).to_pylist(); v[1] += 0.003
+t = t.set_column(t.column_names.index(k), k, pa.array(v, pa.float64()))
+pq.write_table(t, p)
+"#;
+    let done = std::process::Command::new(python())
+        .arg("-c")
+        .arg(shift)
+        .arg(&lr)
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let (code, _, err) = seeker(&["check", s(&lr), "--as", "dataset"]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("file-000.mp4") && err.contains("episode 1"),
+        "{err}"
+    );
+    assert!(err.contains("tolerance"), "{err}");
+
+    let video = lr.join("videos/observation.images.agentview/chunk-000/file-000.mp4");
+    std::fs::remove_file(&video).unwrap();
+    let (code, _, err) = seeker(&["inspect", s(&lr)]);
+    assert_ne!(code, 0);
+    assert!(
+        err.contains("file-000.mp4") && err.contains("missing"),
+        "{err}"
+    );
+
+    let info = lr.join("meta/info.json");
+    let text = std::fs::read_to_string(&info).unwrap();
+    std::fs::write(&info, text.replace("\"v3.0\"", "\"v2.1\"")).unwrap();
+    let (code, _, err) = seeker(&[
+        "features",
+        "--dataset",
+        s(&lr),
+        "--weights",
+        "w",
+        "--out",
+        "o",
+    ]);
+    assert_ne!(code, 0);
+    assert!(err.contains("info.json") && err.contains("v2.1"), "{err}");
+}

@@ -151,6 +151,9 @@ pub enum ReadPath {
     DirectContiguous,
     /// HDF5's own hyperslab read.
     Hdf5,
+    /// Rows held or produced outside HDF5: a LeRobot dataset's parquet columns (in memory)
+    /// and video frames (decoded by ffmpeg on demand), or a column slice through a key map.
+    Memory,
 }
 
 /// One step of a chunk's filter pipeline that we undo ourselves.
@@ -242,12 +245,26 @@ pub struct StoredArray {
     inner: Arc<Inner>,
 }
 
+/// Where the rows of a [`ReadPath::Memory`] array come from: frames `[t0, t1)` as
+/// little-endian bytes of the array's dtype, `(t1 - t0) * row_len * size` of them.
+pub(crate) type RowSource = Box<dyn Fn(usize, usize) -> Result<Vec<u8>> + Send + Sync>;
+
+struct Memory(RowSource);
+
+impl std::fmt::Debug for Memory {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Memory(..)")
+    }
+}
+
 #[derive(Debug)]
 struct Inner {
     path: PathBuf,
     key: String,
-    ds: hdf5::Dataset,
-    raw: Arc<File>,
+    /// `None` for [`ReadPath::Memory`].
+    ds: Option<hdf5::Dataset>,
+    raw: Option<Arc<File>>,
+    memory: Option<Memory>,
     dtype: Dtype,
     shape: Vec<usize>,
     path_kind: ReadPath,
@@ -310,8 +327,9 @@ impl StoredArray {
             inner: Arc::new(Inner {
                 path: path.to_path_buf(),
                 key: key.to_string(),
-                ds,
-                raw,
+                ds: Some(ds),
+                raw: Some(raw),
+                memory: None,
                 dtype,
                 shape,
                 path_kind,
@@ -321,6 +339,55 @@ impl StoredArray {
                 chunk_shape,
             }),
         })
+    }
+
+    /// An array whose rows `rows(t0, t1)` produces (see [`RowSource`]); `key` names it in
+    /// errors as an HDF5 path would, `path` is the file or folder it comes from.
+    /// `storage` says in words how the rows are stored (`inspect` shows it).
+    pub(crate) fn from_rows(
+        path: &Path,
+        key: &str,
+        dtype: Dtype,
+        shape: Vec<usize>,
+        storage: &str,
+        rows: RowSource,
+    ) -> StoredArray {
+        StoredArray {
+            inner: Arc::new(Inner {
+                path: path.to_path_buf(),
+                key: key.to_string(),
+                ds: None,
+                raw: None,
+                memory: Some(Memory(rows)),
+                dtype,
+                shape,
+                path_kind: ReadPath::Memory,
+                chunked: None,
+                contiguous_offset: None,
+                compression: storage.into(),
+                chunk_shape: None,
+            }),
+        }
+    }
+
+    /// An array held in memory: `bytes` are all its rows, little-endian.
+    pub(crate) fn from_bytes(
+        path: &Path,
+        key: &str,
+        dtype: Dtype,
+        shape: Vec<usize>,
+        storage: &str,
+        bytes: Arc<Vec<u8>>,
+    ) -> StoredArray {
+        let row_bytes = shape.iter().skip(1).product::<usize>() * dtype.size();
+        StoredArray::from_rows(
+            path,
+            key,
+            dtype,
+            shape,
+            storage,
+            Box::new(move |t0, t1| Ok(bytes[t0 * row_bytes..t1 * row_bytes].to_vec())),
+        )
     }
 
     /// HDF5 path of the array inside its file, e.g. `data/demo_0/obs/agentview_image`.
@@ -409,12 +476,26 @@ impl StoredArray {
                 let off = inner.contiguous_offset.unwrap_or(0);
                 let row_bytes = (self.row_len() * inner.dtype.size()) as u64;
                 let bytes = bytemuck::cast_slice_mut::<T, u8>(&mut out);
-                inner
-                    .raw
-                    .read_exact_at(bytes, off + t0 as u64 * row_bytes)
+                let raw = inner.raw.as_ref().ok_or_else(|| self.no_file())?;
+                raw.read_exact_at(bytes, off + t0 as u64 * row_bytes)
                     .map_err(|e| self.truncated(e))?;
             }
             ReadPath::Hdf5 => return self.read_rows_hdf5(t0, t1),
+            ReadPath::Memory => {
+                let source = inner.memory.as_ref().ok_or_else(|| self.no_file())?;
+                let produced = (source.0)(t0, t1)?;
+                let bytes = bytemuck::cast_slice_mut::<T, u8>(&mut out);
+                if produced.len() != bytes.len() {
+                    return Err(DataError::Invalid(format!(
+                        "{}: {}: frames {t0}..{t1} came back as {} bytes, expected {}",
+                        inner.path.display(),
+                        inner.key,
+                        produced.len(),
+                        bytes.len()
+                    )));
+                }
+                bytes.copy_from_slice(&produced);
+            }
         }
         Ok(out)
     }
@@ -464,13 +545,21 @@ impl StoredArray {
         }
     }
 
+    fn no_file(&self) -> DataError {
+        DataError::Invalid(format!(
+            "{}: {}: the array has no storage to read",
+            self.inner.path.display(),
+            self.inner.key
+        ))
+    }
+
     fn read_rows_hdf5<T: Element>(&self, t0: usize, t1: usize) -> Result<Vec<T>> {
         let inner = &*self.inner;
+        let ds = inner.ds.as_ref().ok_or_else(|| self.no_file())?;
         let mut dims = vec![hdf5::SliceOrIndex::from(t0..t1)];
         dims.extend((1..inner.shape.len()).map(|_| hdf5::SliceOrIndex::from(..)));
         let selection = hdf5::Selection::from(hdf5::Hyperslab::from(dims));
-        let arr: ndarray::ArrayD<T> = inner
-            .ds
+        let arr: ndarray::ArrayD<T> = ds
             .read_slice(selection)
             .map_err(|e| DataError::hdf5(&inner.path, &inner.key, e))?;
         Ok(arr.into_raw_vec_and_offset().0)
@@ -562,7 +651,7 @@ impl StoredArray {
             .zip(&layout.chunk)
             .map(|(&c, &n)| (c * n) as u64)
             .collect();
-        let ds_id = self.inner.ds.id();
+        let ds_id = self.inner.ds.as_ref().ok_or_else(|| self.no_file())?.id();
         let (status, loc) = hdf5::sync::sync(|| {
             let mut mask: std::os::raw::c_uint = 0;
             let mut addr: hdf5_sys::h5::haddr_t = 0;
@@ -630,9 +719,8 @@ impl StoredArray {
             )));
         }
         buf.resize(loc.size as usize, 0);
-        inner
-            .raw
-            .read_exact_at(buf, loc.addr)
+        let raw = inner.raw.as_ref().ok_or_else(|| self.no_file())?;
+        raw.read_exact_at(buf, loc.addr)
             .map_err(|e| self.truncated(e))?;
         // Undo the pipeline in reverse; a set bit in the mask means that filter was skipped.
         for (i, step) in layout.steps.iter().enumerate().rev() {

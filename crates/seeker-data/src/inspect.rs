@@ -30,6 +30,8 @@ pub struct KeyReport {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Inspection {
     pub path: String,
+    /// `robomimic`, or `LeRobot v3.0` for a LeRobot folder.
+    pub format: String,
     pub demos: usize,
     pub frames_total: usize,
     pub frames_min: usize,
@@ -112,6 +114,10 @@ pub fn inspect(path: &Path) -> Result<Inspection> {
     let total = ds.total_frames();
     Ok(Inspection {
         path: path.display().to_string(),
+        format: match ds.env_args().and_then(|a| a.get("codebase_version")) {
+            Some(v) if ds.is_lerobot() => format!("LeRobot {}", v.as_str().unwrap_or("v3")),
+            _ => "robomimic".into(),
+        },
         demos: n,
         frames_total: total,
         frames_min: lens.iter().copied().min().unwrap_or(0),

@@ -14,6 +14,7 @@ pub mod image;
 pub mod inspect;
 pub mod key_map;
 pub mod keyframe_rule;
+pub mod lerobot;
 pub mod loader;
 pub mod mirror;
 pub mod normalize;

@@ -18,6 +18,7 @@
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::Read;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -77,17 +78,28 @@ pub struct Dataset {
 #[derive(Debug)]
 struct DatasetInner {
     path: PathBuf,
-    file: hdf5::File,
-    raw: Arc<File>,
-    base: u64,
+    store: Store,
     demos: Vec<DemoInfo>,
     env_args: Option<serde_json::Value>,
     total_attr: Option<u64>,
     filter_keys: BTreeMap<String, Vec<String>>,
 }
 
+/// What a dataset is read from.
+#[derive(Debug)]
+enum Store {
+    /// A robomimic HDF5 file, a plain handle on it and its user-block size.
+    Hdf5 {
+        file: hdf5::File,
+        raw: Arc<File>,
+        base: u64,
+    },
+    /// A LeRobot v3 folder (`crate::lerobot`).
+    LeRobot(crate::lerobot::LeRobot),
+}
+
 impl Dataset {
-    /// Opens and checks a robomimic file. Fails with one line naming the file and the key on
+    /// Opens and checks a robomimic file, or a LeRobot v3 folder (`crate::lerobot`). Fails with one line naming the file and the key on
     /// anything that is not the layout above, on `obs` lengths that differ from `actions`,
     /// on image keys that are not `uint8 [T, H, W, 3]` and on NaN or infinite actions.
     pub fn open(path: impl AsRef<Path>) -> Result<Dataset> {
@@ -98,11 +110,79 @@ impl Dataset {
         }
     }
 
+    /// [`Dataset::open`], read through the key map at `keys` when one is given.
+    pub fn open_with_keys(path: impl AsRef<Path>, keys: Option<&Path>) -> Result<Dataset> {
+        let ds = Self::open(path)?;
+        Ok(match keys {
+            Some(k) => ds.with_key_map(crate::key_map::KeyMap::load(k)?),
+            None => ds,
+        })
+    }
+
     /// Opens a file and returns every layout problem found instead of stopping at the first
     /// (what `seeker inspect` shows). Fails only when the file is not readable HDF5 or has
     /// no `data` group at all.
     pub fn open_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
+        if crate::lerobot::is_lerobot(path.as_ref()) {
+            return Ok((Self::open_lerobot(path.as_ref())?, Vec::new()));
+        }
         Self::open_inner(path.as_ref(), false)
+    }
+
+    fn open_lerobot(path: &Path) -> Result<Dataset> {
+        let lr = crate::lerobot::LeRobot::open(path)?;
+        let filter_keys = lr.filter_keys()?;
+        Ok(Dataset {
+            inner: Arc::new(DatasetInner {
+                path: path.to_path_buf(),
+                demos: lr.demos(),
+                env_args: Some(lr.env_args()),
+                total_attr: None,
+                filter_keys,
+                store: Store::LeRobot(lr),
+            }),
+            keys: None,
+        })
+    }
+
+    /// Whether this dataset is a LeRobot v3 folder.
+    pub fn is_lerobot(&self) -> bool {
+        matches!(self.inner.store, Store::LeRobot(_))
+    }
+
+    /// A LeRobot dataset's features (name, dtype, shape and the key each is read as).
+    pub fn lerobot_features(&self) -> Option<&[crate::lerobot::Feature]> {
+        match &self.inner.store {
+            Store::LeRobot(lr) => Some(lr.features()),
+            Store::Hdf5 { .. } => None,
+        }
+    }
+
+    /// For a LeRobot folder: writes a copy of it at `out` with one more per-frame feature,
+    /// `name` (`float32 [names.len()]`), whose rows for demo `d` are `rows(d)`, row-major.
+    pub fn write_lerobot_copy(
+        &self,
+        out: &Path,
+        name: &str,
+        names: &[String],
+        rows: &dyn Fn(usize) -> Result<Vec<f32>>,
+        overwrite: bool,
+    ) -> Result<()> {
+        match &self.inner.store {
+            Store::LeRobot(lr) => lr.copy_with_feature(out, name, names, rows, overwrite),
+            Store::Hdf5 { .. } => Err(DataError::Invalid(format!(
+                "{}: not a LeRobot folder; a copy with a new feature is only written for LeRobot datasets",
+                self.path().display()
+            ))),
+        }
+    }
+
+    /// A LeRobot episode's task strings.
+    pub fn tasks_of(&self, demo: usize) -> Option<&[String]> {
+        match &self.inner.store {
+            Store::LeRobot(lr) => lr.tasks_of(demo),
+            Store::Hdf5 { .. } => None,
+        }
     }
 
     /// Opens a sidecar file (what `KeyWriter` makes with `KeyTarget::Sidecar`): the same
@@ -117,6 +197,13 @@ impl Dataset {
     }
 
     fn open_inner(path: &Path, sidecar: bool) -> Result<(Dataset, Vec<DataError>)> {
+        if path.is_dir() {
+            return Err(DataError::layout(
+                path,
+                "meta/info.json",
+                "a folder is read as a LeRobot v3 dataset, and this one has no meta/info.json",
+            ));
+        }
         let (raw, base) = check_signature(path)?;
         let file = crate::h5::open(path, hdf5::OpenMode::Read).map_err(|e| {
             let reason = e.to_string();
@@ -223,9 +310,7 @@ impl Dataset {
             Dataset {
                 inner: Arc::new(DatasetInner {
                     path: path.to_path_buf(),
-                    file,
-                    raw,
-                    base,
+                    store: Store::Hdf5 { file, raw, base },
                     demos,
                     env_args,
                     total_attr,
@@ -262,7 +347,7 @@ impl Dataset {
 
     /// A numeric attribute of the `data` group, as f64 values.
     pub fn data_attr_f64(&self, name: &str) -> Option<Vec<f64>> {
-        let group = self.inner.file.group("data").ok()?;
+        let group = self.hdf5_file()?.group("data").ok()?;
         group.attr(name).ok()?.read_raw::<f64>().ok()
     }
 
@@ -334,26 +419,83 @@ impl Dataset {
             ))
         })?;
         let key = self.resolve(key);
-        let full = format!("data/{}/{key}", info.name);
-        let ds = self
-            .inner
-            .file
-            .dataset(&full)
-            .map_err(|_| DataError::layout(self.path(), &full, "no such dataset"))?;
-        StoredArray::open(
-            self.path(),
-            &full,
-            ds,
-            self.inner.raw.clone(),
-            self.inner.base,
-        )
+        if let Some((base, cols)) = column_slice(&key) {
+            return self.sliced(demo, base, cols);
+        }
+        match &self.inner.store {
+            Store::LeRobot(lr) => lr.array(demo, &key),
+            Store::Hdf5 { file, raw, base } => {
+                let full = format!("data/{}/{key}", info.name);
+                let ds = file
+                    .dataset(&full)
+                    .map_err(|_| DataError::layout(self.path(), &full, "no such dataset"))?;
+                StoredArray::open(self.path(), &full, ds, raw.clone(), *base)
+            }
+        }
+    }
+
+    /// Columns `cols` of the `[T, D]` array at the file's key `base` (a key map's
+    /// `"obs/state[0:3]"`), as `float32 [T, cols.len()]`.
+    fn sliced(&self, demo: usize, base: &str, cols: Range<usize>) -> Result<StoredArray> {
+        let whole = match &self.inner.store {
+            Store::LeRobot(lr) => lr.array(demo, base)?,
+            Store::Hdf5 { file, raw, base: b } => {
+                let full = format!("data/{}/{base}", self.inner.demos[demo].name);
+                let ds = file
+                    .dataset(&full)
+                    .map_err(|_| DataError::layout(self.path(), &full, "no such dataset"))?;
+                StoredArray::open(self.path(), &full, ds, raw.clone(), *b)?
+            }
+        };
+        let d = whole.row_len();
+        if whole.shape().len() != 2 || cols.end > d || cols.is_empty() {
+            return Err(DataError::layout(
+                whole.path(),
+                whole.key(),
+                format!(
+                    "the key map takes columns {}:{} of it, but its shape is {:?} (expected [T, D] with D >= {})",
+                    cols.start,
+                    cols.end,
+                    whole.shape(),
+                    cols.end
+                ),
+            ));
+        }
+        let t = whole.len();
+        let key = format!("{}[{}:{}]", whole.key(), cols.start, cols.end);
+        let width = cols.len();
+        let path = whole.path().to_path_buf();
+        Ok(StoredArray::from_rows(
+            &path,
+            &key,
+            crate::array::Dtype::F32,
+            vec![t, width],
+            "columns of another key",
+            Box::new(move |t0, t1| {
+                let rows = whole.read_rows_f32(t0, t1)?;
+                let mut out = Vec::with_capacity((t1 - t0) * width * 4);
+                for r in rows.chunks(d) {
+                    for v in &r[cols.clone()] {
+                        out.extend_from_slice(&v.to_le_bytes());
+                    }
+                }
+                Ok(out)
+            }),
+        ))
     }
 
     /// Whether demo `demo` has an array at `key` (a path inside the demo group).
     pub fn has(&self, demo: usize, key: &str) -> bool {
         self.inner.demos.get(demo).is_some_and(|info| {
-            let full = format!("data/{}/{}", info.name, self.resolve(key));
-            self.inner.file.link_exists(&full) && self.inner.file.dataset(&full).is_ok()
+            let key = self.resolve(key);
+            let key = column_slice(&key).map_or(key.as_ref(), |(base, _)| base);
+            match &self.inner.store {
+                Store::LeRobot(lr) => lr.has(demo, key),
+                Store::Hdf5 { file, .. } => {
+                    let full = format!("data/{}/{key}", info.name);
+                    file.link_exists(&full) && file.dataset(&full).is_ok()
+                }
+            }
         })
     }
 
@@ -364,22 +506,53 @@ impl Dataset {
             .demos
             .get(demo)
             .ok_or_else(|| DataError::Invalid(format!("demo index {demo} is out of range")))?;
-        let group_key = format!("data/{}", info.name);
-        let group = self
-            .inner
-            .file
-            .group(&group_key)
-            .map_err(|e| DataError::hdf5(self.path(), &group_key, e))?;
-        let mut keys = Vec::new();
-        collect_dataset_keys(&group, "", &mut keys);
-        keys.sort();
-        keys.iter().map(|k| self.array(demo, k)).collect()
+        let keys = match &self.inner.store {
+            Store::LeRobot(lr) => lr.keys(),
+            Store::Hdf5 { file, .. } => {
+                let group_key = format!("data/{}", info.name);
+                let group = file
+                    .group(&group_key)
+                    .map_err(|e| DataError::hdf5(self.path(), &group_key, e))?;
+                let mut keys = Vec::new();
+                collect_dataset_keys(&group, "", &mut keys);
+                keys.sort();
+                keys
+            }
+        };
+        // The store's own names, not read through a key map.
+        keys.iter()
+            .map(|k| match &self.inner.store {
+                Store::LeRobot(lr) => lr.array(demo, k),
+                Store::Hdf5 { .. } => self.array_unmapped(demo, k),
+            })
+            .collect()
+    }
+
+    fn array_unmapped(&self, demo: usize, key: &str) -> Result<StoredArray> {
+        match &self.keys {
+            None => self.array(demo, key),
+            Some(_) => Dataset {
+                inner: self.inner.clone(),
+                keys: None,
+            }
+            .array(demo, key),
+        }
     }
 
     /// An integer attribute of a demo group (`num_samples`, `seed`).
     pub fn demo_int_attr(&self, demo: usize, name: &str) -> Option<i64> {
         let info = self.inner.demos.get(demo)?;
-        let group = self.inner.file.group(&format!("data/{}", info.name)).ok()?;
+        if self.is_lerobot() {
+            return match name {
+                "num_samples" => Some(info.len as i64),
+                "episode_index" => Some(info.number as i64),
+                _ => None,
+            };
+        }
+        let group = self
+            .hdf5_file()?
+            .group(&format!("data/{}", info.name))
+            .ok()?;
         group.attr(name).ok()?.read_scalar::<i64>().ok()
     }
 
@@ -387,18 +560,40 @@ impl Dataset {
     /// With a key map that names the objects, `objects` falls back to them.
     pub fn demo_string_attr(&self, demo: usize, name: &str) -> Option<String> {
         let info = self.inner.demos.get(demo)?;
-        let group = self.inner.file.group(&format!("data/{}", info.name)).ok()?;
-        let stored = group.attr(name).ok().and_then(|a| read_string_attr(&a));
+        let stored = match self.hdf5_file() {
+            Some(file) => {
+                let group = file.group(&format!("data/{}", info.name)).ok()?;
+                group.attr(name).ok().and_then(|a| read_string_attr(&a))
+            }
+            None if name == "task" => self.tasks_of(demo).and_then(|t| t.first().cloned()),
+            None => None,
+        };
         match (stored, self.key_map().and_then(|m| m.objects.as_ref())) {
             (None, Some(objects)) if name == "objects" => Some(objects.join(",")),
             (s, _) => s,
         }
     }
 
-    /// The underlying HDF5 file (for writers that add keys next to it).
-    pub(crate) fn h5(&self) -> &hdf5::File {
-        &self.inner.file
+    /// The underlying HDF5 file (for writers that add keys next to it); `None` for a
+    /// LeRobot folder.
+    pub(crate) fn hdf5_file(&self) -> Option<&hdf5::File> {
+        match &self.inner.store {
+            Store::Hdf5 { file, .. } => Some(file),
+            Store::LeRobot(_) => None,
+        }
     }
+}
+
+/// `"obs/state[0:3]"` → `("obs/state", 0..3)`: a key map's column slice of a `[T, D]` array.
+fn column_slice(key: &str) -> Option<(&str, Range<usize>)> {
+    let body = key.strip_suffix(']')?;
+    let (base, range) = body.rsplit_once('[')?;
+    let (a, b) = range.split_once(':')?;
+    let (a, b) = (
+        a.trim().parse::<usize>().ok()?,
+        b.trim().parse::<usize>().ok()?,
+    );
+    (a < b && !base.is_empty()).then_some((base, a..b))
 }
 
 /// Checks the HDF5 signature before handing the file to libhdf5, so that "not HDF5" and

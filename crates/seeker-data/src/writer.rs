@@ -436,11 +436,16 @@ impl KeyWriter {
                 (temp, file)
             }
             KeyTarget::InPlace => {
+                let Some(h5) = source.hdf5_file() else {
+                    return Err(DataError::layout(
+                        source.path(),
+                        "/",
+                        "a LeRobot folder is not written into: give a sidecar file (--out R.hdf5)",
+                    ));
+                };
                 let temp = TempPath::new(source.path())?;
                 // Make sure what we copy is on disk as libhdf5 sees it.
-                source
-                    .h5()
-                    .flush()
+                h5.flush()
                     .map_err(|e| DataError::hdf5(source.path(), "/", e))?;
                 std::fs::copy(source.path(), temp.path())
                     .map_err(|e| DataError::io(temp.path(), e))?;

@@ -27,6 +27,10 @@ pub struct DatasetSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub features: Option<PathBuf>,
     pub task: String,
+    /// How the dataset names our keys (a `seeker_data::key_map` TOML), e.g. a LeRobot
+    /// folder's `"obs/robot0_eef_pos" = "obs/state[0:3]"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keys: Option<PathBuf>,
     /// With `[first_view]`: the feature cache of the first view's camera for this dataset,
     /// from which the frozen first-view Seeker's contexts are computed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -581,6 +585,7 @@ mod tests {
                 path: "a".into(),
                 features: Some("b".into()),
                 task: "t".into(),
+                keys: None,
                 first_view_features: None,
             }],
             ..TrainConfig::default()

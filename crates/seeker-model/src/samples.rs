@@ -486,7 +486,7 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
 
 /// A dataset and its feature cache (if it has one), checked against each other.
 pub fn open_pair(spec: &DatasetSpec) -> Result<(Dataset, Option<FeatureCache>)> {
-    let ds = Dataset::open(&spec.path)?;
+    let ds = Dataset::open_with_keys(&spec.path, spec.keys.as_deref())?;
     if ds.demos().is_empty() {
         return Err(SeekerError::file(
             &spec.path,

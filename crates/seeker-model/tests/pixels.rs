@@ -64,6 +64,7 @@ fn config(data: &Path, features: Option<PathBuf>) -> TrainConfig {
             path: data.to_path_buf(),
             features,
             task: "stack".into(),
+            keys: None,
             first_view_features: None,
         }],
         ..TrainConfig::default()
