@@ -1,5 +1,6 @@
 //! `seeker check FILE [--as KIND]`: reads a whole file with the reader the other verbs use,
-//! every value of it, and says whether it is sound: a dataset, an ROI file, safetensors
+//! every value of it, and says whether it is sound: a dataset (robomimic HDF5, or a LeRobot v3
+//! folder with every video frame decoded), an ROI file, safetensors
 //! weights, a PyTorch `.pth` (never unpickled by execution), an `.npz`, or an experiment TOML.
 //!
 //! It is what a user runs on a file of unknown origin before a long job, and the entry point
@@ -14,7 +15,7 @@ use clap::{Args, ValueEnum};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Kind {
-    /// A robomimic HDF5 dataset.
+    /// A robomimic HDF5 dataset, or a LeRobot v3 folder.
     Dataset,
     /// An ROI file (`seeker extract`, `seeker roi`).
     Rois,
@@ -49,6 +50,10 @@ pub fn run(args: CheckArgs) -> Result<ExitCode> {
 
 /// The kind a file's name suggests.
 fn guess(path: &Path) -> Result<Kind> {
+    if path.is_dir() {
+        // A folder is a LeRobot v3 dataset (the reader says so if it is not one).
+        return Ok(Kind::Dataset);
+    }
     let ext = path
         .extension()
         .and_then(|e| e.to_str())

@@ -1,7 +1,8 @@
 //! Hostile input, proven: seeded mutations of real files of every format the project reads
-//! (an HDF5 dataset chunked with gzip, with LZF and contiguous, an ROI file, safetensors, a PyTorch `.pth`, an
-//! `.npz`, experiment TOMLs) are fed to `seeker check`, which reads every value with the
-//! readers the other verbs use.
+//! (an HDF5 dataset chunked with gzip, with LZF and contiguous, an ROI file, safetensors, a
+//! PyTorch `.pth`, an `.npz`, experiment TOMLs, and each file of a LeRobot v3 folder: info.json,
+//! the tasks, episodes and data parquet, the AV1 video) are fed to `seeker check`, which reads
+//! every value with the readers the other verbs use.
 //!
 //! Every case must end in `ok` or in a one-line `error: …` with exit status 1: never a
 //! signal (a panic aborts nothing here, but a crash in C code or an allocation failure
@@ -27,6 +28,11 @@ fn s(p: &Path) -> &str {
 
 /// A small dataset: images, actions, proprioception and oracle boxes.
 fn make_dataset(path: &Path, compression: Compression) {
+    make_dataset_of(path, compression, 16);
+}
+
+/// [`make_dataset`] with `side`-pixel frames.
+fn make_dataset_of(path: &Path, compression: Compression, side: usize) {
     let mut w = DatasetWriter::create(
         path,
         &serde_json::json!({"env_name": "Lift"}),
@@ -38,13 +44,15 @@ fn make_dataset(path: &Path, compression: Compression) {
     .unwrap();
     for n in [5usize, 4] {
         let mut d = w.demo().unwrap();
-        let px: Vec<u8> = (0..n * 16 * 16 * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let px: Vec<u8> = (0..n * side * side * 3)
+            .map(|i| (i * 7 % 251) as u8)
+            .collect();
         let actions: Vec<f64> = (0..n * 7).map(|i| i as f64 / 10.0).collect();
         let boxes: Vec<f32> = (0..n)
             .flat_map(|t| [t as f32, 1.0, 8.0 + t as f32, 9.0])
             .collect();
         d.write("actions", &[n, 7], &actions).unwrap();
-        d.write("obs/agentview_image", &[n, 16, 16, 3], &px)
+        d.write("obs/agentview_image", &[n, side, side, 3], &px)
             .unwrap();
         d.write("obs/robot0_eef_pos", &[n, 3], &actions[..n * 3])
             .unwrap();
@@ -141,6 +149,48 @@ fn mutate(bytes: &[u8], rng: &mut ChaCha8Rng) -> (String, Vec<u8>) {
     }
 }
 
+/// A LeRobot v3 folder (`scripts/fixtures/make_lerobot.py`, 64-pixel AV1 frames: SVT-AV1's
+/// smallest) and the files of it that are mutated, relative to it.
+fn lerobot_seed(dir: &Path) -> (PathBuf, Vec<&'static str>) {
+    let src = dir.join("for_lerobot.hdf5");
+    make_dataset_of(&src, Compression::Gzip(4), 64);
+    let folder = dir.join("lerobot_seed");
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/fixtures/make_lerobot.py");
+    let done = Command::new(support::python())
+        .arg(script)
+        .arg(&src)
+        .arg(&folder)
+        .args(["--episodes-per-file", "1"])
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let files = vec![
+        "meta/info.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+        "videos/observation.images.agentview/chunk-000/file-000.mp4",
+    ];
+    (folder, files)
+}
+
+/// A copy of the folder `src` at `dst` (replacing it).
+fn copy_folder(src: &Path, dst: &Path) {
+    let _ = std::fs::remove_dir_all(dst);
+    let status = Command::new("cp")
+        .arg("-r")
+        .arg(src)
+        .arg(dst)
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
 #[derive(Default, Debug)]
 struct Outcomes {
     ok: usize,
@@ -205,6 +255,35 @@ fn every_mutated_file_ends_in_ok_or_one_line_error() {
     let mut rng = ChaCha8Rng::seed_from_u64(env("SEEKER_HOSTILE_SEED", 22));
     let mut tally: BTreeMap<&str, Outcomes> = BTreeMap::new();
     let mut failures = Vec::new();
+    // A LeRobot folder: one of its files mutated per case.
+    let (folder, files) = lerobot_seed(dir.path());
+    let (code, err, _) = check("dataset", &folder);
+    assert_eq!(code, Some(0), "{}: {err}", folder.display());
+    let case_dir = dir.path().join("lerobot_case");
+    for rel in &files {
+        let bytes = std::fs::read(folder.join(rel)).unwrap();
+        for case in 0..cases_per_seed {
+            let (what, mutated) = mutate(&bytes, &mut rng);
+            copy_folder(&folder, &case_dir);
+            std::fs::write(case_dir.join(rel), &mutated).unwrap();
+            let (code, err, took) = check("dataset", &case_dir);
+            let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+            let t = tally.entry("lerobot").or_default();
+            match code {
+                Some(0) => t.ok += 1,
+                Some(1) if lines.len() == 1 && lines[0].starts_with("error: ") => t.refused += 1,
+                _ => {
+                    let keep = dir.path().join(format!("failure-lerobot-{case}"));
+                    copy_folder(&case_dir, &keep);
+                    failures.push(format!(
+                        "lerobot {rel} ({what}): exit {code:?} after {:.1} s: {}",
+                        took.as_secs_f64(),
+                        err.trim()
+                    ));
+                }
+            }
+        }
+    }
     for (kind, path) in &seeds {
         let bytes = std::fs::read(path).unwrap();
         let ext = path.extension().unwrap().to_string_lossy().into_owned();

@@ -193,7 +193,7 @@ const SLACK_BYTES: u64 = 64 << 20;
 /// a size that overflows, more than [`MAX_EXPANSION`] times its stored bytes, or contiguous
 /// data that runs past the end of the file. Damaged and hostile files declare such shapes
 /// (a flipped bit in a dimension), and reading them would ask for exabytes.
-fn check_declared_size(
+pub(crate) fn check_declared_size(
     path: &Path,
     key: &str,
     ds: &hdf5::Dataset,

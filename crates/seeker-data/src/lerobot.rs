@@ -66,6 +66,9 @@ pub const TOLERANCE_S: f64 = 1e-4;
 const READ_AHEAD_FRAMES: usize = 32;
 /// …but never more than this many bytes of decoded frames at once.
 const READ_AHEAD_BYTES: usize = 64 << 20;
+/// The most values one frame of a feature may declare (an 8K RGB frame is 10⁸): a damaged
+/// `info.json` must not make a read allocate terabytes.
+const MAX_FRAME_ELEMENTS: usize = 1 << 27;
 /// The columns every v3 data file has, after the features (`DEFAULT_FEATURES`).
 const DEFAULT_FEATURES: [&str; 5] = [
     "timestamp",
@@ -184,6 +187,9 @@ impl Column {
 struct DataFile {
     path: PathBuf,
     columns: BTreeMap<String, Column>,
+    /// Each episode's runs of rows (one, in a sound file), from one pass over
+    /// `episode_index`.
+    runs: BTreeMap<i64, Vec<Range<usize>>>,
     images: Mutex<BTreeMap<String, Arc<Vec<Vec<u8>>>>>,
 }
 
@@ -279,7 +285,6 @@ impl LeRobot {
             .iter()
             .filter(|f| f.key.is_some() && !f.visual())
             .collect();
-        let images: Vec<&Feature> = features.iter().filter(|f| f.dtype == "image").collect();
         let mut files: BTreeMap<(i64, i64), Arc<DataFile>> = BTreeMap::new();
         let mut episodes = Vec::with_capacity(rows.len());
         for row in rows {
@@ -288,7 +293,7 @@ impl LeRobot {
                 None => {
                     let rel = fill(&data_path, row.data.0, row.data.1, None);
                     let path = root.join(&rel);
-                    let file = Arc::new(read_data_file(&path, &numeric, &images)?);
+                    let file = Arc::new(read_data_file(&path, &numeric)?);
                     files.insert(row.data, file.clone());
                     file
                 }
@@ -1184,6 +1189,14 @@ fn parse_features(info_path: &Path, info: &serde_json::Value) -> Result<Vec<Feat
                 "missing: expected a list of positive integers",
             ));
         };
+        let elements = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+        if elements.is_none_or(|n| n > MAX_FRAME_ELEMENTS) {
+            return Err(bad(
+                info_path,
+                format!("{key}.shape"),
+                format!("{shape:?} is more than {MAX_FRAME_ELEMENTS} values per frame"),
+            ));
+        }
         if (dtype == "video" || dtype == "image") && (shape.len() != 3 || shape[2] > 4) {
             return Err(bad(
                 info_path,
@@ -1369,8 +1382,7 @@ fn strings(arr: &dyn Array) -> Option<Vec<String>> {
                 .collect(),
         ),
         DataType::Dictionary(_, _) => {
-            let cast =
-                arrow_array::cast::downcast_array::<arrow_array::DictionaryArray<Int32Type>>(arr);
+            let cast = arr.as_dictionary_opt::<Int32Type>()?;
             let values = strings(cast.values().as_ref())?;
             Some(
                 cast.keys()
@@ -1587,7 +1599,7 @@ fn read_episode_rows(root: &Path, videos: &[&Feature]) -> Result<Vec<EpisodeRow>
 }
 
 /// A data file's numeric columns (and the bookkeeping ones) read whole.
-fn read_data_file(path: &Path, numeric: &[&Feature], images: &[&Feature]) -> Result<DataFile> {
+fn read_data_file(path: &Path, numeric: &[&Feature]) -> Result<DataFile> {
     if !path.is_file() {
         return Err(bad(path, "/", "missing: meta/episodes puts episodes there"));
     }
@@ -1631,10 +1643,22 @@ fn read_data_file(path: &Path, numeric: &[&Feature], images: &[&Feature]) -> Res
         });
         columns.insert(f.name.clone(), col);
     }
-    let _ = images;
+    let mut runs: BTreeMap<i64, Vec<Range<usize>>> = BTreeMap::new();
+    if let Some(ep) = columns.get("episode_index") {
+        let mut start = 0;
+        for r in 1..=ep.rows() {
+            if r == ep.rows() || ep.f64_at(r, 0) != ep.f64_at(start, 0) {
+                runs.entry(ep.f64_at(start, 0) as i64)
+                    .or_default()
+                    .push(start..r);
+                start = r;
+            }
+        }
+    }
     Ok(DataFile {
         path: path.to_path_buf(),
         columns,
+        runs,
         images: Mutex::new(BTreeMap::new()),
     })
 }
@@ -1647,12 +1671,10 @@ fn locate(file: &DataFile, row: &EpisodeRow) -> Result<Range<usize>> {
             .get(n)
             .ok_or_else(|| bad(&file.path, n, "missing: every v3 data file has it"))
     };
-    let ep = col("episode_index")?;
+    col("episode_index")?;
     let frame = col("frame_index")?;
     let index = col("index")?;
-    let n = ep.rows();
-    let target = row.episode as f64;
-    let start = (0..n).find(|&r| ep.f64_at(r, 0) == target).ok_or_else(|| {
+    let runs = file.runs.get(&row.episode).ok_or_else(|| {
         bad(
             &file.path,
             "episode_index",
@@ -1662,18 +1684,20 @@ fn locate(file: &DataFile, row: &EpisodeRow) -> Result<Range<usize>> {
             ),
         )
     })?;
-    let end = start + row.length;
-    let count = (0..n).filter(|&r| ep.f64_at(r, 0) == target).count();
-    if end > n || count != row.length || (start..end).any(|r| ep.f64_at(r, 0) != target) {
+    let count: usize = runs.iter().map(|r| r.len()).sum();
+    if runs.len() != 1 || count != row.length {
         return Err(bad(
             &file.path,
             "episode_index",
             format!(
-                "episode {} has {count} rows here, not {} contiguous ones as meta/episodes says",
-                row.episode, row.length
+                "episode {} has {count} rows here in {} runs, not {} contiguous ones as meta/episodes says",
+                row.episode,
+                runs.len(),
+                row.length
             ),
         ));
     }
+    let (start, end) = (runs[0].start, runs[0].end);
     for (k, r) in (start..end).enumerate() {
         if frame.f64_at(r, 0) != k as f64 {
             return Err(bad(

@@ -259,7 +259,7 @@ impl Dataset {
                         "missing or not a positive integer: a sidecar demo needs its length",
                     )),
                 },
-                Ok(group) => match check_demo(path, &key, &group) {
+                Ok(group) => match check_demo(path, &key, &group, &raw) {
                     Ok(len) => demos.push(DemoInfo { name, number, len }),
                     Err(mut errs) => problems.append(&mut errs),
                 },
@@ -348,7 +348,12 @@ impl Dataset {
     /// A numeric attribute of the `data` group, as f64 values.
     pub fn data_attr_f64(&self, name: &str) -> Option<Vec<f64>> {
         let group = self.hdf5_file()?.group("data").ok()?;
-        group.attr(name).ok()?.read_raw::<f64>().ok()
+        let attr = group.attr(name).ok()?;
+        // An attribute lives in its object header (64 KiB); a damaged one may declare more.
+        if attr.space().ok()?.size() > 1 << 16 {
+            return None;
+        }
+        attr.read_raw::<f64>().ok()
     }
 
     /// Demonstrations in numeric order (`demo_2` before `demo_10`).
@@ -637,6 +642,7 @@ fn check_demo(
     path: &Path,
     key: &str,
     group: &hdf5::Group,
+    raw: &File,
 ) -> std::result::Result<usize, Vec<DataError>> {
     let mut problems = Vec::new();
     let actions_key = format!("{key}/actions");
@@ -660,6 +666,13 @@ fn check_demo(
     }
     let t = shape[0];
     let dim = shape[1];
+    // Read whole below, so a damaged shape must not get that far.
+    let esize = actions.dtype().map(|d| d.size()).unwrap_or(8);
+    if let Err(e) =
+        crate::array::check_declared_size(path, &actions_key, &actions, &shape, raw, esize)
+    {
+        return Err(vec![e]);
+    }
     match actions.read_raw::<f64>() {
         Ok(values) => {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
@@ -786,6 +799,12 @@ fn collect_dataset_keys(group: &hdf5::Group, prefix: &str, out: &mut Vec<String>
     }
 }
 
+/// Text as stored, invalid UTF-8 replaced: a damaged file's bytes must not reach a message (or a
+/// `&str`) unchecked.
+fn lossy(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
 /// Reads a string attribute however h5py stored it (variable-length UTF-8 or ASCII, or
 /// fixed-length bytes).
 /// Variable-length reads are [`crate::h5::watched`]: libhdf5 1.10 can loop on a damaged heap.
@@ -793,14 +812,14 @@ pub(crate) fn read_string_attr(attr: &hdf5::Attribute) -> Option<String> {
     let path = PathBuf::from(attr.filename());
     crate::h5::watched(&path, || {
         if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
-            return Some(s.as_str().to_string());
+            return Some(lossy(s.as_bytes()));
         }
         if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
-            return Some(s.as_str().to_string());
+            return Some(lossy(s.as_bytes()));
         }
         attr.read_scalar::<FixedAscii<65536>>()
             .ok()
-            .map(|s| s.as_str().trim_end_matches('\0').to_string())
+            .map(|s| lossy(s.as_bytes()).trim_end_matches('\0').to_string())
     })
 }
 
@@ -823,17 +842,26 @@ fn read_filter_keys(
         let Ok(ds) = mask.dataset(&name) else {
             continue;
         };
+        // A list of demo names: far fewer than a million, whatever a damaged shape says.
+        if ds.size() > 1 << 20 {
+            problems.push(DataError::layout(
+                path,
+                &key,
+                format!("declares {} names; the file is damaged", ds.size()),
+            ));
+            continue;
+        }
         let list: Option<Vec<String>> = crate::h5::watched(path, || {
             ds.read_raw::<VarLenUnicode>()
-                .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+                .map(|v| v.iter().map(|s| lossy(s.as_bytes())).collect())
                 .or_else(|_| {
                     ds.read_raw::<VarLenAscii>()
-                        .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+                        .map(|v| v.iter().map(|s| lossy(s.as_bytes())).collect())
                 })
                 .or_else(|_| {
                     ds.read_raw::<FixedAscii<256>>().map(|v| {
                         v.iter()
-                            .map(|s| s.as_str().trim_end_matches('\0').to_string())
+                            .map(|s| lossy(s.as_bytes()).trim_end_matches('\0').to_string())
                             .collect()
                     })
                 })
