@@ -1,3 +1,4 @@
+#![allow(dead_code)] // each target uses some of these
 //! What every target shares: the readers take paths, so each input is written to a file of
 //! this process's own scratch folder first.
 

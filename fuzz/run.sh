@@ -66,10 +66,53 @@ PY
 fi
 export SEEKER_FUZZ_LEROBOT=$PWD/$T/lerobot
 
+# -fork with -ignore_*: a fault inside libhdf5 1.10 (which the fuzzer finds within seconds,
+# see docs/decisions.md) ends that child, not the run; every input that faulted is triaged
+# below the way a user meets it.
 cd fuzz
+mkdir -p logs
 for t in "${TARGETS[@]}"; do
   echo "fuzz: $t for $SECS s"
   cargo +nightly fuzz run "$t" "corpus/$t" -- -max_total_time="$SECS" -rss_limit_mb=2048 \
-    -malloc_limit_mb=2048 -timeout=30 -print_final_stats=1 2>&1 | tee "corpus/$t.log" | \
-    grep -E "^(#[0-9]+ +DONE|==[0-9]+==|SUMMARY|stat::number_of_executed_units|artifact_prefix|Test unit written)" || true
+    -malloc_limit_mb=2048 -timeout=30 -fork=1 -ignore_crashes=1 -ignore_ooms=1 \
+    -ignore_timeouts=1 > "logs/$t.log" 2>&1 || true
+  grep -E "^#[0-9]+: cov" "logs/$t.log" | tail -1 || true
+  echo "  inputs that faulted in-process: $(ls "artifacts/$t" 2>/dev/null | wc -l)"
 done
+cd ..
+
+# Triage: each input that faulted in-process, read by `seeker check` in its own process under
+# the 2 GiB limit, as hostile_input.rs runs its cases. `ok` or `error: …` (one line) is how a
+# user meets it; anything else is a defect of ours to fix.
+rels=(meta/info.json meta/tasks.parquet meta/episodes/chunk-000/file-000.parquet
+      data/chunk-000/file-000.parquet videos/observation.images.agentview/chunk-000/file-000.mp4)
+bad=0
+for f in fuzz/artifacts/*/*; do
+  [ -f "$f" ] || continue
+  t=$(basename "$(dirname "$f")")
+  case $t in
+    hdf5_dataset|lerobot) kind=dataset ;;
+    roi_file) kind=rois ;;
+    config) kind=config ;;
+    *) kind=$t ;;
+  esac
+  input=$f
+  if [ "$t" = lerobot ]; then
+    input=fuzz/seeds/case
+    rm -rf "$input"; cp -r "$T/lerobot" "$input"
+    i=$(head -c1 "$f" | od -An -tu1 | tr -d ' ')
+    tail -c +2 "$f" > "$input/${rels[$(( ${i:-0} % 5 ))]}"
+  elif [ "$t" = config ]; then
+    input=fuzz/seeds/case.toml; cp "$f" "$input"
+  fi
+  out=$(timeout 60 prlimit --as=$((2 << 30)) "$S" check --as "$kind" "$input" 2>&1 >/dev/null) && rc=0 || rc=$?
+  lines=$(printf '%s' "$out" | grep -c . || true)
+  if [ "$rc" = 0 ] || { [ "$rc" = 1 ] && [ "$lines" = 1 ]; }; then
+    verdict=${out:-ok}
+  else
+    verdict="DEFECT (exit $rc): $out"; bad=$((bad + 1))
+  fi
+  echo "triage: $f -> ${verdict:0:200}"
+done
+echo "fuzz: $bad inputs did not end in ok or a one-line error"
+[ "$bad" = 0 ]

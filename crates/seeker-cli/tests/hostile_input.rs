@@ -8,8 +8,8 @@
 //! signal (a panic aborts nothing here, but a crash in C code or an allocation failure
 //! would), never a hang (60 s), never more than 2 GiB of address space (`prlimit --as`).
 //! This is the bounded run CI makes; `SEEKER_HOSTILE_CASES` and `SEEKER_HOSTILE_SEED` make
-//! longer ones. (Coverage-guided `cargo fuzz` targets over the same readers are not written
-//! yet.)
+//! longer ones. Coverage-guided `cargo fuzz` targets over the same readers are in `fuzz/`
+//! (`fuzz/run.sh`), outside CI.
 
 mod support;
 
@@ -155,20 +155,7 @@ fn lerobot_seed(dir: &Path) -> (PathBuf, Vec<&'static str>) {
     let src = dir.join("for_lerobot.hdf5");
     make_dataset_of(&src, Compression::Gzip(4), 64);
     let folder = dir.join("lerobot_seed");
-    let script =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/fixtures/make_lerobot.py");
-    let done = Command::new(support::python())
-        .arg(script)
-        .arg(&src)
-        .arg(&folder)
-        .args(["--episodes-per-file", "1"])
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    support::make_lerobot(&src, &folder, &["--episodes-per-file", "1"]);
     let files = vec![
         "meta/info.json",
         "meta/tasks.parquet",

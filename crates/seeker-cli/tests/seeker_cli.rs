@@ -6,7 +6,7 @@ mod support;
 use std::path::{Path, PathBuf};
 
 use seeker_data::{DatasetWriter, WriteOptions};
-use support::{python, same_scores, seeker, weights};
+use support::{make_lerobot, run_python, same_scores, seeker, weights};
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -534,18 +534,12 @@ with h5py.File(src, 'r') as a, h5py.File(dst, 'w') as b:
         o['agentview_extrinsics'] = s['obs/agentview_world_from_camera'][()].reshape(n, 4, 4)
     d.attrs['total'] = total
 "#;
-    let out = std::process::Command::new(python())
-        .arg("-c")
-        .arg(script)
-        .arg(&ours)
-        .arg(&foreign)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_python(&[
+        "-c".as_ref(),
+        script.as_ref(),
+        ours.as_os_str(),
+        foreign.as_os_str(),
+    ]);
     let keys = dir.path().join("keys.toml");
     std::fs::write(
         &keys,
@@ -608,24 +602,6 @@ intrinsics_attr = "{camera}_K"
             same_scores(&x[fig], &y[fig]);
         }
     }
-}
-
-/// `scripts/fixtures/make_lerobot.py SRC OUT [extra]`: `SRC`'s demos as a LeRobot v3 folder.
-fn make_lerobot(src: &Path, out: &Path, extra: &[&str]) {
-    let script =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/fixtures/make_lerobot.py");
-    let done = std::process::Command::new(python())
-        .arg(script)
-        .arg(src)
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
 }
 
 /// Mean absolute difference of two frames.
@@ -803,17 +779,7 @@ for p in sorted(glob.glob(os.path.join(root, 'data/*/*.parquet'))):
     n += t.num_rows
 assert n == 42
 "#;
-    let done = std::process::Command::new(python())
-        .arg("-c")
-        .arg(check)
-        .arg(&copy)
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    run_python(&["-c".as_ref(), check.as_ref(), copy.as_os_str()]);
 }
 
 /// LeRobot 0.4's `tasks.parquet` (pandas' unnamed index, `__index_level_0__`) reads too; a
@@ -840,17 +806,7 @@ v = t.column(k).to_pylist(); v[1] += 0.003
 t = t.set_column(t.column_names.index(k), k, pa.array(v, pa.float64()))
 pq.write_table(t, p)
 "#;
-    let done = std::process::Command::new(python())
-        .arg("-c")
-        .arg(shift)
-        .arg(&lr)
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    run_python(&["-c".as_ref(), shift.as_ref(), lr.as_os_str()]);
     let (code, _, err) = seeker(&["check", s(&lr), "--as", "dataset"]);
     assert_ne!(code, 0);
     assert_eq!(err.trim().lines().count(), 1, "{err}");

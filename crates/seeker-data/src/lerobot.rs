@@ -292,7 +292,7 @@ impl LeRobot {
                 Some(f) => f.clone(),
                 None => {
                     let rel = fill(&data_path, row.data.0, row.data.1, None);
-                    let path = root.join(&rel);
+                    let path = inside(root, &info_path, "data_path", &rel)?;
                     let file = Arc::new(read_data_file(&path, &numeric)?);
                     files.insert(row.data, file.clone());
                     file
@@ -307,7 +307,7 @@ impl LeRobot {
                     *file,
                     Some(&feature.name),
                 );
-                let path = root.join(rel);
+                let path = inside(root, &info_path, "video_path", &rel)?;
                 if !path.is_file() {
                     return Err(bad(
                         &path,
@@ -532,7 +532,10 @@ impl LeRobot {
                         let pngs = file.images(&feature)?;
                         let mut out = Vec::with_capacity((t1 - t0) * h * w * c);
                         for r in rows.start + t0..rows.start + t1 {
-                            out.extend(decode_picture(&file.path, &feature, &pngs[r], h, w, c)?);
+                            let png = pngs.get(r).ok_or_else(|| {
+                                bad(&file.path, &feature, format!("has no image in row {r}"))
+                            })?;
+                            out.extend(decode_picture(&file.path, &feature, png, h, w, c)?);
                         }
                         Ok(out)
                     }),
@@ -1122,6 +1125,25 @@ fn frame_times(log: &str) -> Vec<f64> {
     out
 }
 
+/// `root/rel`, refused when `rel` (a filled-in template of `info.json`) would leave the folder.
+fn inside(root: &Path, info_path: &Path, key: &str, rel: &str) -> Result<PathBuf> {
+    let p = Path::new(rel);
+    let ok = p.components().all(|c| {
+        matches!(
+            c,
+            std::path::Component::Normal(_) | std::path::Component::CurDir
+        )
+    });
+    if !ok {
+        return Err(bad(
+            info_path,
+            key,
+            format!("gives {rel:?}, which is not a path inside the dataset folder"),
+        ));
+    }
+    Ok(root.join(p))
+}
+
 /// `data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet` with the indices filled in.
 fn fill(template: &str, chunk: i64, file: i64, video_key: Option<&str>) -> String {
     let mut s = template.to_string();
@@ -1297,36 +1319,23 @@ fn ints(path: &Path, name: &str, arr: &dyn Array) -> Result<Vec<i64>> {
             "holds nulls; expected an integer in every row",
         ));
     }
+    fn widen<T: arrow_array::ArrowPrimitiveType>(
+        arr: &dyn Array,
+        f: impl Fn(T::Native) -> i64,
+    ) -> Vec<i64> {
+        arr.as_primitive::<T>()
+            .values()
+            .iter()
+            .map(|&v| f(v))
+            .collect()
+    }
     let v: Option<Vec<i64>> = match arr.data_type() {
-        DataType::Int64 => Some(arr.as_primitive::<Int64Type>().values().to_vec()),
-        DataType::Int32 => Some(
-            arr.as_primitive::<Int32Type>()
-                .values()
-                .iter()
-                .map(|&v| v as i64)
-                .collect(),
-        ),
-        DataType::Int16 => Some(
-            arr.as_primitive::<Int16Type>()
-                .values()
-                .iter()
-                .map(|&v| v as i64)
-                .collect(),
-        ),
-        DataType::UInt32 => Some(
-            arr.as_primitive::<UInt32Type>()
-                .values()
-                .iter()
-                .map(|&v| v as i64)
-                .collect(),
-        ),
-        DataType::UInt64 => Some(
-            arr.as_primitive::<UInt64Type>()
-                .values()
-                .iter()
-                .map(|&v| v as i64)
-                .collect(),
-        ),
+        DataType::Int64 => Some(widen::<Int64Type>(arr, |v| v)),
+        DataType::Int32 => Some(widen::<Int32Type>(arr, i64::from)),
+        DataType::Int16 => Some(widen::<Int16Type>(arr, i64::from)),
+        DataType::UInt32 => Some(widen::<UInt32Type>(arr, i64::from)),
+        // Beyond i64::MAX saturates: no index or count is that large.
+        DataType::UInt64 => Some(widen::<UInt64Type>(arr, |v| v.min(i64::MAX as u64) as i64)),
         _ => None,
     };
     v.ok_or_else(|| {

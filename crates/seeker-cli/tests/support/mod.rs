@@ -32,6 +32,28 @@ pub fn python() -> PathBuf {
     venv
 }
 
+/// Runs the tests' Python with `args` (a script path or `-c CODE`, then its arguments) and
+/// fails the test with its stderr unless it succeeds.
+#[allow(dead_code)] // not every test file runs Python
+pub fn run_python<S: AsRef<std::ffi::OsStr>>(args: &[S]) {
+    let done = Command::new(python()).args(args).output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+}
+
+/// `scripts/fixtures/make_lerobot.py SRC OUT [extra]`: `SRC`'s demos as a LeRobot v3 folder.
+#[allow(dead_code)] // only the LeRobot tests make one
+pub fn make_lerobot(src: &Path, out: &Path, extra: &[&str]) {
+    let script =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/fixtures/make_lerobot.py");
+    let mut args: Vec<std::ffi::OsString> = vec![script.into(), src.into(), out.into()];
+    args.extend(extra.iter().map(|e| e.into()));
+    run_python(&args);
+}
+
 /// Two eval-roi score records agree (to float rounding).
 #[allow(dead_code)] // only the eval-roi tests compare scores
 pub fn same_scores(a: &serde_json::Value, b: &serde_json::Value) {
