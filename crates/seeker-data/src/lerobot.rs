@@ -1014,10 +1014,30 @@ impl Video {
             }
             s
         });
+        // The window holds the wanted frames and at most one more either side; a video whose
+        // frames are larger than info.json says must not fill memory before that shows.
+        let limit = (want.len() + 4) * self.frame_bytes();
         let mut raw = Vec::new();
         if let Some(out) = child.stdout.as_mut() {
-            out.read_to_end(&mut raw)
+            out.take(limit as u64 + 1)
+                .read_to_end(&mut raw)
                 .map_err(|e| DataError::io(&self.file, e))?;
+        }
+        if raw.len() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            return Err(bad(
+                &self.file,
+                &key,
+                format!(
+                    "decodes to more than {} frames of {}x{}x{} (info.json's shape); the video's \
+                     size differs",
+                    want.len() + 4,
+                    self.height,
+                    self.width,
+                    self.channels
+                ),
+            ));
         }
         let status = child.wait().map_err(|e| DataError::io(&self.file, e))?;
         let log = err_thread.join().unwrap_or_default();
