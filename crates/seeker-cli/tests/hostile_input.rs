@@ -184,6 +184,20 @@ struct Outcomes {
     refused: usize,
 }
 
+impl Outcomes {
+    /// Counts a case that ended in `ok` or in a one-line `error: …` with status 1; false for
+    /// anything else (a failure).
+    fn count(&mut self, code: Option<i32>, err: &str) -> bool {
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        match code {
+            Some(0) => self.ok += 1,
+            Some(1) if lines.len() == 1 && lines[0].starts_with("error: ") => self.refused += 1,
+            _ => return false,
+        }
+        true
+    }
+}
+
 /// Runs `seeker check --as kind file` under a 2 GiB address-space limit and a 60 s clock.
 fn check(kind: &str, file: &Path) -> (Option<i32>, String, Duration) {
     let mut child = Command::new("prlimit")
@@ -254,20 +268,14 @@ fn every_mutated_file_ends_in_ok_or_one_line_error() {
             copy_folder(&folder, &case_dir);
             std::fs::write(case_dir.join(rel), &mutated).unwrap();
             let (code, err, took) = check("dataset", &case_dir);
-            let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-            let t = tally.entry("lerobot").or_default();
-            match code {
-                Some(0) => t.ok += 1,
-                Some(1) if lines.len() == 1 && lines[0].starts_with("error: ") => t.refused += 1,
-                _ => {
-                    let keep = dir.path().join(format!("failure-lerobot-{case}"));
-                    copy_folder(&case_dir, &keep);
-                    failures.push(format!(
-                        "lerobot {rel} ({what}): exit {code:?} after {:.1} s: {}",
-                        took.as_secs_f64(),
-                        err.trim()
-                    ));
-                }
+            if !tally.entry("lerobot").or_default().count(code, &err) {
+                let keep = dir.path().join(format!("failure-lerobot-{case}"));
+                copy_folder(&case_dir, &keep);
+                failures.push(format!(
+                    "lerobot {rel} ({what}): exit {code:?} after {:.1} s: {}",
+                    took.as_secs_f64(),
+                    err.trim()
+                ));
             }
         }
     }
@@ -279,21 +287,15 @@ fn every_mutated_file_ends_in_ok_or_one_line_error() {
             let file = dir.path().join(format!("case.{ext}"));
             std::fs::write(&file, &mutated).unwrap();
             let (code, err, took) = check(kind, &file);
-            let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-            let t = tally.entry(kind).or_default();
-            match code {
-                Some(0) => t.ok += 1,
-                Some(1) if lines.len() == 1 && lines[0].starts_with("error: ") => t.refused += 1,
-                _ => {
-                    let keep = dir.path().join(format!("failure-{kind}-{case}.{ext}"));
-                    std::fs::copy(&file, &keep).unwrap();
-                    failures.push(format!(
-                        "{kind} from {} ({what}): exit {code:?} after {:.1} s: {}",
-                        path.display(),
-                        took.as_secs_f64(),
-                        err.trim()
-                    ));
-                }
+            if !tally.entry(kind).or_default().count(code, &err) {
+                let keep = dir.path().join(format!("failure-{kind}-{case}.{ext}"));
+                std::fs::copy(&file, &keep).unwrap();
+                failures.push(format!(
+                    "{kind} from {} ({what}): exit {code:?} after {:.1} s: {}",
+                    path.display(),
+                    took.as_secs_f64(),
+                    err.trim()
+                ));
             }
         }
     }

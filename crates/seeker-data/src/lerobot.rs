@@ -1437,20 +1437,8 @@ fn read_tasks(root: &Path) -> Result<Vec<String>> {
             "missing: a v3 dataset lists its tasks there",
         ));
     }
-    let file = File::open(&path).map_err(|e| DataError::io(&path, e))?;
-    let schema = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| {
-            bad(
-                &path,
-                "/",
-                format!(
-                    "not a readable parquet file ({})",
-                    first_line(&e.to_string())
-                ),
-            )
-        })?
-        .schema()
-        .clone();
+    // A few rows: read whole, with the schema whose pandas metadata names the index column.
+    let (schema, batches) = read_parquet_with(&path, None)?;
     // pandas stores the index as `task` (lerobot ≥ 0.5) or `__index_level_0__`; its metadata
     // names the index column either way.
     let from_pandas = schema.metadata().get("pandas").and_then(|m| {
@@ -1472,7 +1460,6 @@ fn read_tasks(root: &Path) -> Result<Vec<String>> {
                 "no task string column (expected `task` or pandas' `__index_level_0__`)",
             )
         })?;
-    let batches = read_parquet(&path, &["task_index", &task_col])?;
     let mut pairs = Vec::new();
     for b in &batches {
         let idx = ints(&path, "task_index", column(&path, b, "task_index")?)?;

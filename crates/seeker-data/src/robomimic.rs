@@ -424,11 +424,16 @@ impl Dataset {
             ))
         })?;
         let key = self.resolve(key);
-        if let Some((base, cols)) = column_slice(&key) {
-            return self.sliced(demo, base, cols);
+        match column_slice(&key) {
+            Some((base, cols)) => self.sliced(demo, base, cols),
+            None => self.stored(demo, info, &key),
         }
+    }
+
+    /// The store's array at its own `key` (no key map, no column slice).
+    fn stored(&self, demo: usize, info: &DemoInfo, key: &str) -> Result<StoredArray> {
         match &self.inner.store {
-            Store::LeRobot(lr) => lr.array(demo, &key),
+            Store::LeRobot(lr) => lr.array(demo, key),
             Store::Hdf5 { file, raw, base } => {
                 let full = format!("data/{}/{key}", info.name);
                 let ds = file
@@ -442,16 +447,7 @@ impl Dataset {
     /// Columns `cols` of the `[T, D]` array at the file's key `base` (a key map's
     /// `"obs/state[0:3]"`), as `float32 [T, cols.len()]`.
     fn sliced(&self, demo: usize, base: &str, cols: Range<usize>) -> Result<StoredArray> {
-        let whole = match &self.inner.store {
-            Store::LeRobot(lr) => lr.array(demo, base)?,
-            Store::Hdf5 { file, raw, base: b } => {
-                let full = format!("data/{}/{base}", self.inner.demos[demo].name);
-                let ds = file
-                    .dataset(&full)
-                    .map_err(|_| DataError::layout(self.path(), &full, "no such dataset"))?;
-                StoredArray::open(self.path(), &full, ds, raw.clone(), *b)?
-            }
-        };
+        let whole = self.stored(demo, &self.inner.demos[demo], base)?;
         let d = whole.row_len();
         if whole.shape().len() != 2 || cols.end > d || cols.is_empty() {
             return Err(DataError::layout(
@@ -525,23 +521,7 @@ impl Dataset {
             }
         };
         // The store's own names, not read through a key map.
-        keys.iter()
-            .map(|k| match &self.inner.store {
-                Store::LeRobot(lr) => lr.array(demo, k),
-                Store::Hdf5 { .. } => self.array_unmapped(demo, k),
-            })
-            .collect()
-    }
-
-    fn array_unmapped(&self, demo: usize, key: &str) -> Result<StoredArray> {
-        match &self.keys {
-            None => self.array(demo, key),
-            Some(_) => Dataset {
-                inner: self.inner.clone(),
-                keys: None,
-            }
-            .array(demo, key),
-        }
+        keys.iter().map(|k| self.stored(demo, info, k)).collect()
     }
 
     /// An integer attribute of a demo group (`num_samples`, `seed`).
