@@ -27,6 +27,9 @@ pub enum BenchCommand {
     Pointcloud(crate::pointcloud::BenchArgs),
     /// The guided overlay against Random Overlay on a batch of 224² images.
     Overlay(OverlayArgs),
+    /// `seeker serve` under load (loopback): p50 / p99 latency and throughput at 1, 4 and 16
+    /// concurrent clients.
+    Serve(crate::serve_load::LoadArgs),
 }
 
 #[derive(Args, Debug)]
@@ -88,6 +91,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Policy(args) => crate::policy::bench(args),
         BenchCommand::Pointcloud(args) => crate::pointcloud::bench(args),
         BenchCommand::Overlay(args) => bench_overlay(args),
+        BenchCommand::Serve(args) => crate::serve_load::bench(args),
     }
 }
 

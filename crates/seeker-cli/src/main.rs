@@ -16,6 +16,9 @@ mod policy_dp3;
 mod recording;
 mod roi;
 mod rvt2;
+mod serve;
+mod serve_load;
+mod serve_wire;
 mod sim;
 mod train;
 mod viz;
@@ -72,6 +75,9 @@ enum Command {
     Pointcloud(pointcloud::PointcloudArgs),
     /// Pictures of a demo's ROIs: PNG strip, GIF, head-weight chart, HTML page.
     Viz(viz::VizArgs),
+    /// A long-running process holding the backbone, a Seeker and optionally a policy: the ROI
+    /// (and the next action chunk) per request over HTTP.
+    Serve(serve::ServeArgs),
     /// Benchmarks, each next to its reference implementation in the same run.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
@@ -122,6 +128,7 @@ fn main() -> ExitCode {
         Command::Rvt2(cmd) => rvt2::run(cmd),
         Command::Pointcloud(args) => pointcloud::run(args),
         Command::Viz(args) => viz::run(args),
+        Command::Serve(args) => serve::run(args),
         Command::Bench(cmd) => bench::run(cmd),
         Command::Sim(cmd) => sim::run(cmd),
     };

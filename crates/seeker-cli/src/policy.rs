@@ -23,7 +23,7 @@ use seeker_data::stage::oracle_box;
 use seeker_data::stage_rule::{StageTracker, StateFrame};
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::tensor_vec;
-use seeker_model::extract::Extractor;
+use seeker_model::extract::{DemoRois, Extractor};
 use seeker_model::proprio::{ActionKind, ProprioKind, RawProprio, EEF_POS, EEF_QUAT, GRIPPER};
 use seeker_model::roi::ViewCrop;
 use seeker_model::run::RunDir;
@@ -219,7 +219,29 @@ struct LiveSpec {
 
 /// The refusals: another task, another ROI source, another camera set.
 fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
-    let ckpt = PolicyCheckpoint::open(&args.run)?;
+    row_spec(
+        &RowSources {
+            run: &args.run,
+            weights: &args.weights,
+            seeker_weights: args.seeker_weights.as_deref(),
+            seeker: args.seeker.as_deref(),
+            rvt2: args.rvt2.as_deref(),
+        },
+        task,
+    )
+}
+
+/// What a row's live policy is built from.
+struct RowSources<'a> {
+    run: &'a Path,
+    weights: &'a Path,
+    seeker_weights: Option<&'a Path>,
+    seeker: Option<&'a Path>,
+    rvt2: Option<&'a Path>,
+}
+
+fn row_spec(args: &RowSources, task: Task) -> Result<LiveSpec> {
+    let ckpt = PolicyCheckpoint::open(args.run)?;
     let meta = &ckpt.meta;
     if !meta
         .env_names
@@ -246,11 +268,8 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
         }
     }
     let source = meta.agentview.roi_source.as_deref();
-    let weights = args
-        .seeker_weights
-        .clone()
-        .unwrap_or_else(|| args.weights.clone());
-    match (source, &args.rvt2) {
+    let weights = args.seeker_weights.unwrap_or(args.weights).to_path_buf();
+    match (source, args.rvt2) {
         (Some("heatmap"), Some(r)) if args.seeker.is_none() => {
             let c = Rvt2Checkpoint::open(r)?;
             if c.meta.tokens.camera != "agentview" {
@@ -262,7 +281,7 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
             }
             return Ok(LiveSpec {
                 checkpoint: ckpt.dir.clone(),
-                weights: args.weights.clone(),
+                weights: args.weights.to_path_buf(),
                 boxes: BoxSource::Rvt2 {
                     run: c.dir.clone(),
                     weights,
@@ -284,7 +303,7 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
         ),
         _ => {}
     }
-    let boxes = match (source, &args.seeker) {
+    let boxes = match (source, args.seeker) {
         (None, None) => BoxSource::None,
         (Some("seeker"), Some(p)) => {
             let s = Checkpoint::open(p)?;
@@ -319,7 +338,7 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
     };
     Ok(LiveSpec {
         checkpoint: ckpt.dir.clone(),
-        weights: args.weights.clone(),
+        weights: args.weights.to_path_buf(),
         boxes,
         task,
         actions: ckpt.config.model.actions,
@@ -328,7 +347,12 @@ fn live_spec(args: &EvalArgs, task: Task) -> Result<LiveSpec> {
 
 /// The backbone `backbone` names with `weights`, refused unless they are the weights the
 /// model at `model` saw (`sha256`).
-fn frozen_backbone(backbone: &str, weights: &Path, sha256: &str, model: &Path) -> Result<Backbone> {
+pub(crate) fn frozen_backbone(
+    backbone: &str,
+    weights: &Path,
+    sha256: &str,
+    model: &Path,
+) -> Result<Backbone> {
     let kind: BackboneKind = backbone.parse()?;
     let b = Backbone::load(kind, weights)?;
     if b.weights_sha256() != sha256 {
@@ -342,9 +366,9 @@ fn frozen_backbone(backbone: &str, weights: &Path, sha256: &str, model: &Path) -
     Ok(b)
 }
 
-/// The tokens of a live frame's centre view (the feature cache's view 0: a 14/15 crop resized
-/// to 224) and that view.
-fn centre_tokens(backbone: &Backbone, frame: &Image<u8>) -> Result<(Vec<f32>, ViewCrop)> {
+/// A live frame's centre view (the feature cache's view 0: a 14/15 crop resized to 224) and
+/// where it sits in the frame.
+pub(crate) fn centre_view(frame: &Image<u8>) -> Result<(Image<u8>, ViewCrop)> {
     let side = crop_side(frame.height().min(frame.width()));
     let (top, left) = ((frame.height() - side) / 2, (frame.width() - side) / 2);
     let mut crop = seeker_data::image::crop(frame, top, left, side, side)?;
@@ -356,7 +380,63 @@ fn centre_tokens(backbone: &Backbone, frame: &Image<u8>) -> Result<(Vec<f32>, Vi
         left: left as f32,
         side: side as f32,
     };
+    Ok((crop, view))
+}
+
+/// The tokens of a live frame's centre view, and that view.
+fn centre_tokens(backbone: &Backbone, frame: &Image<u8>) -> Result<(Vec<f32>, ViewCrop)> {
+    let (crop, view) = centre_view(frame)?;
     Ok((backbone.embed(&[crop])?.patches, view))
+}
+
+/// A frozen Seeker over live frames: the backbone on each frame's centre view, then the
+/// readout of one task, as `seeker extract` runs it on a dataset's cache.
+pub(crate) struct FrozenSeeker<'a> {
+    pub backbone: &'a Backbone,
+    pub extractor: &'a Extractor,
+    pub normalizers: &'a seeker_data::Normalizers,
+    pub proprio: ProprioKind,
+    pub rotation: bool,
+}
+
+impl FrozenSeeker<'_> {
+    /// The ROIs of `frames` (any sizes) with their raw proprioception `raw` (`T` rows): one
+    /// backbone batch and one readout batch.
+    pub(crate) fn rois(&self, frames: &[&Image<u8>], raw: &RawProprio) -> Result<DemoRois> {
+        if raw.len() != frames.len() {
+            bail!(
+                "{} frames but proprioception of {} frames",
+                frames.len(),
+                raw.len()
+            );
+        }
+        let mut crops = Vec::with_capacity(frames.len());
+        let mut views = Vec::with_capacity(frames.len());
+        for f in frames {
+            let (c, v) = centre_view(f)?;
+            crops.push(c);
+            views.push(v);
+        }
+        let tokens = self.backbone.embed(&crops)?.patches;
+        let per = tokens.len() / frames.len().max(1);
+        let (state, _) = raw.states(self.normalizers, self.proprio, self.rotation)?;
+        Ok(self.extractor.demo(
+            frames.len(),
+            &mut |t| Ok(tokens[t * per..(t + 1) * per].to_vec()),
+            &state,
+            &views,
+        )?)
+    }
+}
+
+/// The raw proprioception of one live observation (the simulator server runs a Panda).
+fn live_proprio(obs: &Observation) -> Result<RawProprio> {
+    Ok(RawProprio {
+        eef_pos: raw_state(obs, EEF_POS)?,
+        eef_quat: raw_state(obs, EEF_QUAT)?,
+        fingers: raw_state(obs, GRIPPER)?,
+        one_hot: [1.0, 0.0],
+    })
 }
 
 /// A frozen Seeker running on the live agentview.
@@ -385,19 +465,14 @@ impl LiveSeeker {
 
     /// The Seeker box of a live frame, in its pixels: the readout on the centre crop's tokens.
     pub(crate) fn roi(&self, frame: &Image<u8>, obs: &Observation) -> Result<BoxPx> {
-        let (tokens, view) = centre_tokens(&self.backbone, frame)?;
-        let raw = RawProprio {
-            eef_pos: raw_state(obs, EEF_POS)?,
-            eef_quat: raw_state(obs, EEF_QUAT)?,
-            fingers: raw_state(obs, GRIPPER)?,
-            // The simulator server runs a Panda.
-            one_hot: [1.0, 0.0],
+        let frozen = FrozenSeeker {
+            backbone: &self.backbone,
+            extractor: &self.extractor,
+            normalizers: &self.normalizers,
+            proprio: self.proprio,
+            rotation: self.rotation,
         };
-        let (state, _) = raw.states(&self.normalizers, self.proprio, self.rotation)?;
-        let rois = self
-            .extractor
-            .demo(1, &mut |_| Ok(tokens.clone()), &state, &[view])?;
-        Ok(rois.box_at(0))
+        Ok(frozen.rois(&[frame], &live_proprio(obs)?)?.box_at(0))
     }
 }
 
@@ -823,6 +898,107 @@ fn image_row(args: &EvalArgs, task: Task) -> Result<LiveRow> {
     })
 }
 
+/// An image row's policy for `seeker serve`: loaded once, then one action chunk per request
+/// from that request's own observations (so requests share no episode state).
+pub(crate) struct ServedPolicy {
+    inner: LivePolicy,
+    /// The two cameras' names (agentview, eye-in-hand), as the request's image keys.
+    pub cameras: [String; 2],
+    /// The task the row was trained on.
+    pub task: Task,
+    /// The policy's observation history (Diffusion Policy's 2).
+    pub history: usize,
+    /// Absolute goals instead of deltas.
+    pub absolute: bool,
+}
+
+impl ServedPolicy {
+    /// The row at `run`, with its boxes from the Seeker at `seeker` when it was trained on
+    /// Seeker boxes; refused for rows whose boxes cannot come from a request (oracle,
+    /// RVT2) and for DP3 rows (point clouds).
+    pub(crate) fn load(
+        run: &Path,
+        seeker: Option<&Path>,
+        weights: &Path,
+        seeker_weights: Option<&Path>,
+    ) -> Result<Self> {
+        if seeker_policy::dp3_run::is_dp3_checkpoint(run) {
+            bail!(
+                "{}: a DP3 row reads point clouds; seeker serve takes image rows",
+                run.display()
+            );
+        }
+        let ckpt = PolicyCheckpoint::open(run)?;
+        let task = ckpt
+            .meta
+            .env_names
+            .iter()
+            .flatten()
+            .find_map(|e| Task::parse(e).ok())
+            .with_context(|| {
+                format!(
+                    "{}: trained on {:?}, none of them a task this build knows",
+                    ckpt.dir.display(),
+                    ckpt.meta.env_names.iter().flatten().collect::<Vec<_>>()
+                )
+            })?;
+        if ckpt.meta.agentview.roi_source.as_deref() == Some("oracle") {
+            bail!(
+                "{}: trained on oracle boxes, which need the simulator's state; a request has none",
+                ckpt.dir.display()
+            );
+        }
+        let sources = RowSources {
+            run,
+            weights,
+            seeker_weights,
+            seeker,
+            rvt2: None,
+        };
+        let spec = Arc::new(row_spec(&sources, task)?);
+        let mut inner = LivePolicy {
+            spec,
+            loaded: None,
+            previous: None,
+            previous_inputs: None,
+            stages: StageTracker::new(),
+        };
+        inner.loaded()?;
+        let cameras = [
+            ckpt.meta.agentview.camera.clone(),
+            ckpt.meta.eye_in_hand.camera.clone(),
+        ];
+        let absolute = inner.absolute();
+        Ok(ServedPolicy {
+            history: inner.history(),
+            inner,
+            cameras,
+            task,
+            absolute,
+        })
+    }
+
+    /// The next action chunk from `frames` (oldest first, at most [`ServedPolicy::history`];
+    /// a single frame is its own history, as Diffusion Policy pads the first decision).
+    pub(crate) fn act(&mut self, frames: &[Observation]) -> Result<PolicyOutput> {
+        let Some((last, before)) = frames.split_last() else {
+            bail!("no observation to act on");
+        };
+        if frames.len() > self.history {
+            bail!(
+                "{} observations; the policy reads at most {}",
+                frames.len(),
+                self.history
+            );
+        }
+        self.inner.reset(0);
+        for f in before {
+            self.inner.observe(f)?;
+        }
+        self.inner.decide(last)
+    }
+}
+
 fn eval(args: EvalArgs) -> Result<ExitCode> {
     let task = Task::parse(&args.task)?;
     let live = if seeker_policy::dp3_run::is_dp3_checkpoint(&args.run) {
@@ -1130,7 +1306,7 @@ fn stored_observation(ds: &seeker_data::Dataset, demo: usize, t: usize) -> Resul
     })
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }

@@ -15,6 +15,11 @@ fn s(p: &Path) -> &str {
 /// Demos of `lens` frames with everything `eval-roi` reads: a red square that moves (the
 /// picked object), a green one (the target), boxes, stages and a camera looking down.
 fn make_dataset(path: &Path, lens: &[usize]) {
+    make_dataset_with(path, lens, false)
+}
+
+/// [`make_dataset`], with `obs/robot0_eef_quat` when `quat` (a policy reads it).
+fn make_dataset_with(path: &Path, lens: &[usize], quat: bool) {
     let mut w = DatasetWriter::create(
         path,
         &serde_json::json!({"env_name": "Stack"}),
@@ -81,6 +86,16 @@ fn make_dataset(path: &Path, lens: &[usize]) {
             .unwrap();
         d.write("obs/robot0_eef_pos", &[n, 3], &eef).unwrap();
         d.write("obs/robot0_gripper_qpos", &[n, 2], &grip).unwrap();
+        if quat {
+            // A slow turn about z: (x, y, z, w).
+            let q: Vec<f64> = (0..n)
+                .flat_map(|t| {
+                    let a = 0.01 * t as f64;
+                    [0.0, 0.0, a.sin(), a.cos()]
+                })
+                .collect();
+            d.write("obs/robot0_eef_quat", &[n, 4], &q).unwrap();
+        }
         d.write("obs/agentview_bbox_cubeA", &[n, 4], &a_box)
             .unwrap();
         d.write("obs/agentview_bbox_cubeB", &[n, 4], &b_box)
@@ -839,4 +854,393 @@ pq.write_table(t, p)
     ]);
     assert_ne!(code, 0);
     assert!(err.contains("info.json") && err.contains("v2.1"), "{err}");
+}
+
+/// One HTTP/1.1 exchange on a fresh connection: (status, JSON body). With `declared`, the
+/// request claims that many body bytes and sends none (an oversized upload).
+fn http(
+    addr: &str,
+    method: &str,
+    path: &str,
+    body: &[u8],
+    declared: Option<usize>,
+) -> (u16, serde_json::Value) {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr).unwrap();
+    let len = declared.unwrap_or(body.len());
+    write!(
+        c,
+        "{method} {path} HTTP/1.1\r\nhost: localhost\r\ncontent-length: {len}\r\nconnection: close\r\n\r\n"
+    )
+    .unwrap();
+    if declared.is_none() {
+        c.write_all(body).unwrap();
+    }
+    let mut out = Vec::new();
+    c.read_to_end(&mut out).unwrap();
+    let text = String::from_utf8_lossy(&out);
+    let status: u16 = text.split(' ').nth(1).unwrap().parse().unwrap();
+    let json = text.split_once("\r\n\r\n").unwrap().1;
+    (
+        status,
+        serde_json::from_str(json).unwrap_or(serde_json::Value::Null),
+    )
+}
+
+/// A `seeker serve` request of frames `ts` of demo 0 (`cameras`' images and the proprio),
+/// built with the safetensors crate as a Rust client would.
+fn serve_body(ds: &seeker_data::Dataset, ts: &[usize], cameras: &[&str], task: &str) -> Vec<u8> {
+    use safetensors::{tensor::TensorView, Dtype};
+    let lead = |shape: &[usize]| -> Vec<usize> {
+        if ts.len() == 1 {
+            shape.to_vec()
+        } else {
+            [&[ts.len()][..], shape].concat()
+        }
+    };
+    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for cam in cameras {
+        let a = ds.array(0, &format!("obs/{cam}_image")).unwrap();
+        let shape = a.shape().to_vec();
+        let px: Vec<u8> = ts
+            .iter()
+            .flat_map(|&t| a.read_rows::<u8>(t, t + 1).unwrap())
+            .collect();
+        tensors.push((format!("{cam}_image"), Dtype::U8, lead(&shape[1..]), px));
+    }
+    for (k, n) in [
+        ("robot0_eef_pos", 3),
+        ("robot0_eef_quat", 4),
+        ("robot0_gripper_qpos", 2),
+    ] {
+        let a = ds.array(0, &format!("obs/{k}")).unwrap();
+        let v: Vec<u8> = ts
+            .iter()
+            .flat_map(|&t| a.read_rows_f32(t, t + 1).unwrap())
+            .flat_map(|x| (x as f64).to_le_bytes())
+            .collect();
+        tensors.push((k.to_string(), Dtype::F64, lead(&[n]), v));
+    }
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+        .collect();
+    let meta = std::collections::HashMap::from([("task".to_string(), task.to_string())]);
+    safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+/// A `seeker serve` child, killed if the test fails before stopping it.
+struct Served(Option<std::process::Child>);
+
+impl Served {
+    fn pid(&self) -> i32 {
+        self.0.as_ref().unwrap().id() as i32
+    }
+
+    /// Waits for the exit after a signal: (success, stderr).
+    fn exited(mut self) -> (bool, String) {
+        let out = self.0.take().unwrap().wait_with_output().unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// `seeker serve ARGS` until it has written its address.
+fn start_server(dir: &Path, name: &str, args: &[&str]) -> (Served, String) {
+    let ready = dir.join(format!("{name}.addr"));
+    let mut all = vec![
+        "serve",
+        "--listen",
+        "127.0.0.1:0",
+        "--ready-file",
+        s(&ready),
+    ];
+    all.extend_from_slice(args);
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_seeker"))
+        .args(&all)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let served = Served(Some(child));
+    let t0 = std::time::Instant::now();
+    while !ready.exists() {
+        assert!(t0.elapsed().as_secs() < 300, "seeker serve did not start");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    (served, std::fs::read_to_string(&ready).unwrap())
+}
+
+/// `seeker serve` with a Seeker and a Seeker-row policy: its boxes are `seeker extract`'s
+/// (alone and batched); `/act` gives an action chunk; bad, oversized and unknown requests get
+/// a 4xx reply naming the problem while the server stays up; a full queue answers 503 busy;
+/// Ctrl-C answers the request in flight, then exits 0.
+#[test]
+fn serve_answers_rois_and_actions_batches_and_refuses_bad_requests() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, feats, run) = (
+        dir.path().join("stack.hdf5"),
+        dir.path().join("stack.features"),
+        dir.path().join("run"),
+    );
+    make_dataset_with(&data, &[16], true);
+    features(&data, &feats);
+    let cfg = config(dir.path(), &data, &feats, &run);
+    let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+    let sidecar = dir.path().join("stack.rois.hdf5");
+    let (code, err) = extract(&run, &data, "--features", &feats, &sidecar);
+    assert_eq!(code, 0, "{err}");
+    let stored = seeker_data::RoiFile::open(&sidecar)
+        .unwrap()
+        .demo(0)
+        .unwrap();
+    let (expected, masks) = (stored.boxes, stored.mask.unwrap());
+
+    // A Seeker row on those boxes (two training steps: only its wiring is under test).
+    let w = weights("efficientnet-lite0.safetensors");
+    let cache = |out: &Path, camera: &str, view: &str, rois: Option<&Path>| {
+        let mut a = vec![
+            "features",
+            "--dataset",
+            s(&data),
+            "--camera",
+            camera,
+            "--view",
+            view,
+        ];
+        if let Some(r) = rois {
+            a.extend(["--rois", s(r)]);
+        }
+        a.extend(["--augment", "1", "--weights", s(&w), "--out", s(out)]);
+        let (code, _, err) = seeker(&a);
+        assert_eq!(code, 0, "{err}");
+    };
+    let (eih, av) = (dir.path().join("eih"), dir.path().join("av"));
+    cache(&eih, "robot0_eye_in_hand", "whole", None);
+    cache(&av, "agentview", "crop", Some(&sidecar));
+    let prun = dir.path().join("policy");
+    let pcfg = dir.path().join("policy.toml");
+    std::fs::write(
+        &pcfg,
+        format!(
+            "run_dir = \"{}\"\nrow = \"Seeker\"\n[[datasets]]\npath = \"{}\"\nagentview = \"{}\"\n\
+             eye_in_hand = \"{}\"\n[model]\nfilm = true\ndown_dims = [16, 32]\n[optim]\n\
+             batch_size = 4\n[schedule]\nsteps = 2\ncheckpoint_every = 2\n[inference]\n\
+             kind = \"ddim\"\ninference_steps = 2\n",
+            s(&prun),
+            s(&data),
+            s(&av),
+            s(&eih)
+        ),
+    )
+    .unwrap();
+    let (code, _, err) = seeker(&["policy", "train", "--config", s(&pcfg), "--quiet"]);
+    assert_eq!(code, 0, "{err}");
+
+    let (server, addr) = start_server(
+        dir.path(),
+        "main",
+        &[
+            "--checkpoint",
+            s(&run),
+            "--policy",
+            s(&prun),
+            "--weights",
+            s(&w),
+            "--max-batch",
+            "3",
+            "--batch-wait-ms",
+            "1500",
+            "--max-body-mib",
+            "1",
+        ],
+    );
+    let ds = seeker_data::Dataset::open(&data).unwrap();
+    let (code, health) = http(&addr, "GET", "/health", b"", None);
+    assert_eq!(code, 200, "{health}");
+    assert_eq!(health["camera"], "agentview");
+    assert_eq!(health["policy"]["history"], 2);
+    let task = "stack the red cube on the green cube";
+    let close = |got: &serde_json::Value, t: usize| {
+        let b = &expected[t];
+        let want = [b.x_min, b.y_min, b.x_max, b.y_max];
+        for (g, w) in got["box"].as_array().unwrap().iter().zip(want) {
+            assert!(
+                (g.as_f64().unwrap() - w as f64).abs() < 1e-2,
+                "frame {t}: {got} vs {want:?}"
+            );
+        }
+    };
+    // Alone: the box of `seeker extract` on the cached centre view.
+    for t in [0, 9] {
+        let (code, r) = http(
+            &addr,
+            "POST",
+            "/roi",
+            &serve_body(&ds, &[t], &["agentview"], task),
+            None,
+        );
+        assert_eq!(code, 200, "{r}");
+        close(&r, t);
+        let cells: Vec<u8> = serde_json::from_value(r["mask"]["cells"].clone()).unwrap();
+        assert_eq!(cells, masks.frame(t), "frame {t}: {r}");
+    }
+    // Three at once are one batch, with the same boxes.
+    let batched: Vec<(u16, serde_json::Value)> = std::thread::scope(|sc| {
+        let hs: Vec<_> = [3, 7, 15]
+            .map(|t| {
+                let (addr, body) = (&addr, serve_body(&ds, &[t], &["agentview"], task));
+                sc.spawn(move || http(addr, "POST", "/roi", &body, None))
+            })
+            .into_iter()
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for ((code, r), t) in batched.iter().zip([3, 7, 15]) {
+        assert_eq!(*code, 200, "{r}");
+        assert_eq!(r["batch"], 3, "{r}");
+        close(r, t);
+    }
+    // The policy: an action chunk from two observations.
+    let cams = ["agentview", "robot0_eye_in_hand"];
+    let (code, r) = http(
+        &addr,
+        "POST",
+        "/act",
+        &serve_body(&ds, &[4, 5], &cams, task),
+        None,
+    );
+    assert_eq!(code, 200, "{r}");
+    let actions = r["actions"].as_array().unwrap();
+    assert_eq!(actions.len(), 8, "{r}");
+    assert!(actions.iter().all(|a| a.as_array().unwrap().len() == 7
+        && a.as_array()
+            .unwrap()
+            .iter()
+            .all(|x| x.as_f64().unwrap().is_finite())));
+    assert_eq!(r["crop_box"].as_array().unwrap().len(), 4, "{r}");
+    // Refusals, each one line, the server up after every one.
+    let refused = |code: u16, want: &str, got: (u16, serde_json::Value)| {
+        assert_eq!(got.0, code, "{}", got.1);
+        let e = got.1["error"].as_str().unwrap().to_string();
+        assert!(e.contains(want) && !e.contains('\n'), "{e}");
+    };
+    refused(
+        400,
+        "not a safetensors file",
+        http(&addr, "POST", "/roi", b"garbage", None),
+    );
+    refused(
+        400,
+        "3 observations",
+        http(
+            &addr,
+            "POST",
+            "/act",
+            &serve_body(&ds, &[1, 2, 3], &cams, task),
+            None,
+        ),
+    );
+    refused(
+        400,
+        "robot0_eye_in_hand_image: missing",
+        http(
+            &addr,
+            "POST",
+            "/act",
+            &serve_body(&ds, &[1], &["agentview"], task),
+            None,
+        ),
+    );
+    refused(
+        400,
+        "metadata task: `open the drawer`",
+        http(
+            &addr,
+            "POST",
+            "/roi",
+            &serve_body(&ds, &[1], &["agentview"], "open the drawer"),
+            None,
+        ),
+    );
+    refused(
+        413,
+        "larger than",
+        http(&addr, "POST", "/roi", b"", Some(2 << 20)),
+    );
+    refused(
+        404,
+        "/nowhere: no such endpoint",
+        http(&addr, "POST", "/nowhere", b"", None),
+    );
+    refused(405, "method", http(&addr, "GET", "/roi", b"", None));
+    let (code, r) = http(
+        &addr,
+        "POST",
+        "/roi",
+        &serve_body(&ds, &[9], &["agentview"], task),
+        None,
+    );
+    assert_eq!(code, 200, "{r}");
+    close(&r, 9);
+
+    // Back-pressure: a queue of one, a batch of one, twelve clients at once.
+    let (busy_server, busy_addr) = start_server(
+        dir.path(),
+        "busy",
+        &[
+            "--checkpoint",
+            s(&run),
+            "--weights",
+            s(&w),
+            "--queue",
+            "1",
+            "--max-batch",
+            "1",
+        ],
+    );
+    let body = serve_body(&ds, &[2], &["agentview"], task);
+    let codes: Vec<(u16, serde_json::Value)> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..12)
+            .map(|_| sc.spawn(|| http(&busy_addr, "POST", "/roi", &body, None)))
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let busy = codes
+        .iter()
+        .filter(|(c, r)| *c == 503 && r["error"].as_str().unwrap().contains("busy"))
+        .count();
+    let ok = codes.iter().filter(|(c, _)| *c == 200).count();
+    assert!(busy >= 1 && ok >= 1 && busy + ok == 12, "{codes:?}");
+    // SAFETY: signals our own child.
+    unsafe { libc::kill(busy_server.pid(), libc::SIGTERM) };
+    let (ok, err) = busy_server.exited();
+    assert!(ok, "{err}");
+
+    // Ctrl-C while a request waits for its batch: it is answered, then the server exits 0.
+    let body = serve_body(&ds, &[6], &["agentview"], task);
+    let inflight = std::thread::scope(|sc| {
+        let h = sc.spawn(|| http(&addr, "POST", "/roi", &body, None));
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        // SAFETY: signals our own child.
+        unsafe { libc::kill(server.pid(), libc::SIGINT) };
+        h.join().unwrap()
+    });
+    assert_eq!(inflight.0, 200, "{}", inflight.1);
+    close(&inflight.1, 6);
+    let (ok, err) = server.exited();
+    assert!(ok, "{err}");
+    assert!(err.contains("shut down after"), "{err}");
 }

@@ -17,5 +17,5 @@ mod workers;
 pub use client::{ServerConfig, SimClient};
 pub use error::{Result, SimError};
 pub use expert::{Expert, Policy, PolicyOutput};
-pub use protocol::{EnvInfo, Observation, Request};
+pub use protocol::{CameraFrame, EnvInfo, Observation, Request};
 pub use task::{Stage, Task};
