@@ -63,8 +63,8 @@ pub struct LoadArgs {
     pub json: bool,
 }
 
-/// One request's outcome: latency in ms and the HTTP status.
-type Outcome = (f64, u16);
+/// One request's outcome: latency in ms, the HTTP status, and the batch it ran in.
+type Outcome = (f64, u16, usize);
 
 pub fn bench(args: LoadArgs) -> Result<ExitCode> {
     if args.frames == 0 || args.requests == 0 || args.clients.contains(&0) {
@@ -118,17 +118,18 @@ pub fn bench(args: LoadArgs) -> Result<ExitCode> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("| clients | answered | busy | p50 ms | p99 ms | requests/s |");
-        println!("| --- | --- | --- | --- | --- | --- |");
+        println!("| clients | answered | busy | p50 ms | p99 ms | requests/s | mean batch |");
+        println!("| --- | --- | --- | --- | --- | --- | --- |");
         for l in report["levels"].as_array().into_iter().flatten() {
             println!(
-                "| {} | {} | {} | {:.1} | {:.1} | {:.1} |",
+                "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
                 l["clients"],
                 l["answered"],
                 l["busy"],
                 l["p50_ms"].as_f64().unwrap_or(f64::NAN),
                 l["p99_ms"].as_f64().unwrap_or(f64::NAN),
-                l["per_second"].as_f64().unwrap_or(0.0)
+                l["per_second"].as_f64().unwrap_or(0.0),
+                l["mean_batch"].as_f64().unwrap_or(0.0)
             );
         }
     }
@@ -205,6 +206,7 @@ async fn levels(args: &LoadArgs, addr: SocketAddr, path: &'static str) -> Result
         let mut ok: Vec<f64> = all.iter().filter(|o| o.1 == 200).map(|o| o.0).collect();
         ok.sort_by(f64::total_cmp);
         let busy = all.iter().filter(|o| o.1 == 503).count();
+        let batches: usize = all.iter().filter(|o| o.1 == 200).map(|o| o.2).sum();
         let failed = all.len() - ok.len() - busy;
         if failed > 0 {
             bail!(
@@ -220,6 +222,7 @@ async fn levels(args: &LoadArgs, addr: SocketAddr, path: &'static str) -> Result
             "p50_ms": crate::policy::percentile(&ok, 0.5),
             "p99_ms": crate::policy::percentile(&ok, 0.99),
             "per_second": ok.len() as f64 / wall,
+            "mean_batch": batches as f64 / ok.len().max(1) as f64,
             "wall_s": wall,
         }));
     }
@@ -260,8 +263,13 @@ async fn one_client(
         let t0 = Instant::now();
         let resp = sender.send_request(req).await?;
         let status = resp.status().as_u16();
-        resp.into_body().collect().await?;
-        out.push((t0.elapsed().as_secs_f64() * 1e3, status));
+        let body = resp.into_body().collect().await?.to_bytes();
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let batch = serde_json::from_slice::<Value>(&body)
+            .ok()
+            .and_then(|v| v["batch"].as_u64())
+            .unwrap_or(0) as usize;
+        out.push((ms, status, batch));
         if status == 503 {
             // A busy server closes nothing; back off a little as a client should.
             tokio::time::sleep(Duration::from_millis(5)).await;

@@ -1,0 +1,200 @@
+//! A GPU backend against `flex` on the same model and inputs: the readout forward (maps,
+//! head weights, context), the backward to the tokens, the U-Net's loss, one AdamW step, and
+//! the ROI extracted from each backend's maps. The model is initialised on `flex` and forked
+//! to the other device, so both hold the same weights; the regression objective draws no
+//! noise, so both see the same loss. Tolerance 1e-4 (absolute, or relative to the larger
+//! value where it exceeds 1).
+//!
+//! Built only with a GPU feature: `cargo test --release -p seeker-model --features wgpu --test
+//! backend_parity` (Vulkan: Mesa's lavapipe runs it on the CPU), or `--features cuda`.
+#![cfg(any(feature = "wgpu", feature = "cuda"))]
+
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use seeker_model::diffusion_head::Objective;
+use seeker_model::readout::ReadoutConfig;
+use seeker_model::roi::{self, CellGeometry, RoiConfig, ViewCrop};
+use seeker_model::scheduler::{DdpmScheduler, NoiseSchedule};
+use seeker_model::seeker::{Batch, Seeker, SeekerConfig};
+
+const TOL: f32 = 1e-4;
+
+fn gpu() -> Device {
+    #[cfg(feature = "cuda")]
+    return Device::cuda(0).autodiff();
+    #[cfg(not(feature = "cuda"))]
+    Device::wgpu(Default::default()).autodiff()
+}
+
+fn close(what: &str, a: &[f32], b: &[f32]) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    let (i, err) = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() / x.abs().max(y.abs()).max(1.0))
+        .enumerate()
+        .fold((0, 0.0f32), |m, (i, e)| if e > m.1 { (i, e) } else { m });
+    assert!(
+        err <= TOL,
+        "{what}: largest difference {err:e} at {i} ({} vs {})",
+        a[i],
+        b[i]
+    );
+}
+
+fn host(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+/// The inputs as host vectors: tokens `[4, 2, 16, 8]`, task `[4, 6]`, state `[4, 2, 3]`,
+/// actions `[4, 4, 2]`.
+struct Inputs {
+    tokens: Vec<f32>,
+    task: Vec<f32>,
+    state: Vec<f32>,
+    actions: Vec<f32>,
+}
+
+impl Inputs {
+    fn new(seed: u64) -> Inputs {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut v =
+            |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-s..s)).collect() };
+        Inputs {
+            tokens: v(4 * 2 * 16 * 8, 2.0),
+            task: v(4 * 6, 1.0),
+            state: v(4 * 2 * 3, 1.0),
+            actions: v(4 * 4 * 2, 1.0),
+        }
+    }
+
+    fn batch(&self, device: &Device) -> Batch {
+        Batch {
+            tokens: Tensor::<1>::from_floats(self.tokens.as_slice(), device)
+                .reshape([4, 2, 16, 8])
+                .require_grad(),
+            task: Tensor::<1>::from_floats(self.task.as_slice(), device).reshape([4, 6]),
+            state: Tensor::<1>::from_floats(self.state.as_slice(), device).reshape([4, 2, 3]),
+            head_state: None,
+            actions: Tensor::<1>::from_floats(self.actions.as_slice(), device).reshape([4, 4, 2]),
+            first_view: None,
+        }
+    }
+}
+
+/// Forward, loss, the tokens' gradient, the ROI of every frame, and the loss after one
+/// AdamW step, all on the host.
+struct Figures {
+    fused: Vec<f32>,
+    maps: Vec<f32>,
+    weights: Vec<f32>,
+    context: Vec<f32>,
+    loss: f32,
+    grad: Vec<f32>,
+    masks: Vec<Vec<bool>>,
+    loss_after_step: f32,
+}
+
+fn figures(model: Seeker, inputs: &Inputs, device: &Device) -> Figures {
+    let scheduler = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let batch = inputs.batch(device);
+    let (loss, out) = model
+        .loss(Objective::Regression, &batch, None, &scheduler, 1, &mut rng)
+        .unwrap();
+    let loss_value = loss.clone().into_scalar::<f32>();
+    let grads = loss.backward();
+    let grad = batch
+        .tokens
+        .grad(&grads)
+        .expect("a gradient to the tokens")
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    let [b, h, np] = out.head_maps.dims();
+    let maps: Vec<f32> = out
+        .head_maps
+        .clone()
+        .reshape([b, h * np])
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
+    let weights = host(out.head_weights.clone());
+    let geometry = CellGeometry::vit((4, 4), 56);
+    let view = ViewCrop {
+        top: 0.0,
+        left: 0.0,
+        side: 224.0,
+    };
+    let masks = (0..b)
+        .map(|i| {
+            roi::extract(
+                &maps[i * h * np..(i + 1) * h * np],
+                &weights[i * h..(i + 1) * h],
+                &geometry,
+                &view,
+                &RoiConfig::default(),
+            )
+            .unwrap()
+            .mask
+        })
+        .collect();
+    let params = GradientsParams::from_grads(grads, &model);
+    let mut optim = AdamWConfig::new().with_weight_decay(1e-6).init();
+    let stepped = optim.step(1e-3, model, params);
+    let (after, _) = stepped
+        .loss(
+            Objective::Regression,
+            &inputs.batch(device),
+            None,
+            &scheduler,
+            1,
+            &mut rng,
+        )
+        .unwrap();
+    Figures {
+        fused: host(out.fused),
+        maps,
+        weights,
+        context: host(out.context),
+        loss: loss_value,
+        grad,
+        masks,
+        loss_after_step: after.into_scalar::<f32>(),
+    }
+}
+
+#[test]
+fn the_gpu_backend_trains_and_extracts_as_flex_does() {
+    let cpu = Device::flex().autodiff();
+    cpu.seed(3);
+    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
+        .with_film_hidden(16)
+        .with_dim(32)
+        .with_heads(4);
+    let model = SeekerConfig::new(readout, 2)
+        .with_horizon(4)
+        .with_down_dims(vec![32, 64])
+        .with_task_proj_dim(8)
+        .init(&cpu);
+    let device = gpu();
+    let other = model.clone().fork(&device);
+    let inputs = Inputs::new(11);
+    let a = figures(model, &inputs, &cpu);
+    let b = figures(other, &inputs, &device);
+    close("fused map", &a.fused, &b.fused);
+    close("head maps", &a.maps, &b.maps);
+    close("head weights", &a.weights, &b.weights);
+    close("context", &a.context, &b.context);
+    close("loss", &[a.loss], &[b.loss]);
+    close("d loss / d tokens", &a.grad, &b.grad);
+    assert_eq!(a.masks, b.masks, "top-p masks");
+    close(
+        "loss after one AdamW step",
+        &[a.loss_after_step],
+        &[b.loss_after_step],
+    );
+    assert!(a.loss_after_step != a.loss, "the step changed nothing");
+}
