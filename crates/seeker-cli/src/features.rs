@@ -84,6 +84,11 @@ pub struct FeaturesArgs {
     pub guided_min: f32,
     #[arg(long, default_value_t = 0.8)]
     pub guided_max: f32,
+    /// Only the demos whose index is K modulo N (`K/N`, 0 <= K < N): run one shard per machine
+    /// into a shared folder (or copy the folders together); the result is the bytes of one
+    /// build, and a last run without `--shard` checks it and fills any gap.
+    #[arg(long, value_parser = cache::Shard::parse)]
+    pub shard: Option<cache::Shard>,
 }
 
 /// Every demo's boxes, by demo name.
@@ -266,7 +271,11 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
         boxes: boxes.as_ref(),
         masks: guides.as_ref(),
     };
-    let total = dataset.total_frames() as u64;
+    let shard = args.shard.unwrap_or(cache::Shard::WHOLE);
+    let mine: Vec<usize> = (0..dataset.demos().len())
+        .filter(|&i| shard.holds(i))
+        .collect();
+    let total = mine.iter().map(|&i| dataset.demos()[i].len).sum::<usize>() as u64;
     let bar = ProgressBar::new(total);
     bar.set_style(
         ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
@@ -275,11 +284,12 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
     );
     let start = Instant::now();
     let mut first_done: Option<usize> = None;
-    let report = cache::build(
+    let report = cache::build_shard(
         &dataset,
         &backbone,
         &cfg,
         &args.out,
+        shard,
         &mut |p| {
             first_done.get_or_insert(p.frames_done);
             bar.set_message(p.demo.clone());
@@ -289,13 +299,23 @@ pub fn run(args: FeaturesArgs) -> Result<ExitCode> {
     )?;
     bar.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
-    let skipped = dataset.demos().len() - report.demos_computed;
+    let skipped = mine.len() - report.demos_computed;
     let views = 1 + args.augment;
     let new_frames = report.frames_computed;
+    let of = if shard == cache::Shard::WHOLE {
+        String::new()
+    } else {
+        format!(
+            " of shard {}/{} ({} demos in all)",
+            shard.index,
+            shard.count,
+            dataset.demos().len()
+        )
+    };
     eprintln!(
-        "{}: {} demos ({} already cached), {} frames x {views} views with {kind}; {:.1} s, {:.1} frames/s ({:.1} images/s)",
+        "{}: {} demos{of} ({} already cached), {} frames x {views} views with {kind}; {:.1} s, {:.1} frames/s ({:.1} images/s)",
         args.out.display(),
-        dataset.demos().len(),
+        mine.len(),
         skipped,
         total,
         secs,

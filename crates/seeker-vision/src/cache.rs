@@ -472,6 +472,56 @@ pub fn build(
     progress: &mut dyn FnMut(&Progress),
     interrupted: &dyn Fn() -> bool,
 ) -> Result<BuildReport> {
+    build_shard(
+        dataset,
+        backbone,
+        cfg,
+        dir,
+        Shard::WHOLE,
+        progress,
+        interrupted,
+    )
+}
+
+/// One shard of a dataset's demos: those whose index is `index` modulo `count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    /// Every demo.
+    pub const WHOLE: Shard = Shard { index: 0, count: 1 };
+
+    /// `K/N` (0 <= K < N).
+    pub fn parse(s: &str) -> std::result::Result<Shard, String> {
+        let parsed = s
+            .split_once('/')
+            .and_then(|(k, n)| Some((k.trim().parse().ok()?, n.trim().parse().ok()?)));
+        match parsed {
+            Some((index, count)) if count > 0 && index < count => Ok(Shard { index, count }),
+            _ => Err(format!("`{s}`: expected K/N with 0 <= K < N, e.g. 0/4")),
+        }
+    }
+
+    pub fn holds(&self, demo_index: usize) -> bool {
+        demo_index % self.count == self.index
+    }
+}
+
+/// [`build`] for the demos of one shard. Views are seeded by (seed, demo, frame) and every demo
+/// is its own pair of files, so shards built on several machines into one shared folder (or
+/// merged by copying) give the bytes of a single build; `meta.json` is the same for all.
+pub fn build_shard(
+    dataset: &Dataset,
+    backbone: &Backbone,
+    cfg: &BuildConfig<'_>,
+    dir: &Path,
+    shard: Shard,
+    progress: &mut dyn FnMut(&Progress),
+    interrupted: &dyn Fn() -> bool,
+) -> Result<BuildReport> {
     check_augment(cfg, dir)?;
     check_policy(dataset, backbone, cfg, dir)?;
     let key = image_key(&cfg.camera);
@@ -481,7 +531,13 @@ pub fn build(
 
     let mut tracker = ProgressTracker {
         done: 0,
-        total: dataset.total_frames(),
+        total: dataset
+            .demos()
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| shard.holds(*i))
+            .map(|(_, d)| d.len)
+            .sum(),
         report: progress,
     };
     let mut report = BuildReport {
@@ -489,6 +545,9 @@ pub fn build(
         frames_computed: 0,
     };
     for (di, demo) in dataset.demos().iter().enumerate() {
+        if !shard.holds(di) {
+            continue;
+        }
         if is_cached(dir, demo, &meta) {
             tracker.advance(demo.len, &demo.name);
             continue;
@@ -934,7 +993,8 @@ impl FeatureCache {
         &self.dir
     }
 
-    /// Fail unless every demo of `dataset` is in the cache with the same frame count.
+    /// Fail unless every demo of `dataset` is in the cache with the same frame count and its
+    /// files are whole.
     pub fn check_dataset(&self, dataset: &Dataset) -> Result<()> {
         for d in dataset.demos() {
             match self.meta.demos.iter().find(|c| c.name == d.name) {
@@ -950,6 +1010,15 @@ impl FeatureCache {
                         format!(
                             "{} has {} frames, the dataset {} (features from another dataset?)",
                             d.name, c.frames, d.len
+                        ),
+                    ))
+                }
+                Some(_) if !is_cached(&self.dir, d, &self.meta) => {
+                    return Err(cache_err(
+                        &self.dir,
+                        format!(
+                            "{} is not computed yet (an interrupted build, or another --shard's): run seeker features again with the same settings",
+                            d.name
                         ),
                     ))
                 }

@@ -288,3 +288,56 @@ fn the_guided_overlay_keeps_what_the_map_sees() {
         "0.6 × 250 everywhere"
     );
 }
+
+/// Shards built one after another into one folder (as several machines would into a shared
+/// one) give the files of a single build, byte for byte; `K/N` is checked.
+#[test]
+fn shards_together_are_the_bytes_of_one_build() {
+    use seeker_vision::cache::Shard;
+    let dir = tempfile::tempdir().unwrap();
+    let data = Dataset::open(dataset(dir.path(), "d.hdf5", &[2, 1, 2])).unwrap();
+    let net = backbone(dir.path());
+    let textures = TextureBank::procedural(4, 64, 7).unwrap();
+    let cfg = BuildConfig {
+        camera: "agentview".into(),
+        augment: spec(0),
+        textures: &textures,
+        batch_frames: 2,
+        boxes: None,
+        masks: None,
+    };
+    let (whole, sharded) = (dir.path().join("whole"), dir.path().join("sharded"));
+    cache::build(&data, &net, &cfg, &whole, &mut |_| {}, &|| false).unwrap();
+    let first = Shard::parse("0/2").unwrap();
+    let r = cache::build_shard(&data, &net, &cfg, &sharded, first, &mut |_| {}, &|| false).unwrap();
+    assert_eq!((r.demos_computed, r.frames_computed), (2, 4));
+    // One shard alone is not a cache to train on.
+    assert!(FeatureCache::open(&sharded)
+        .unwrap()
+        .check_dataset(&data)
+        .is_err());
+    let second = Shard::parse("1/2").unwrap();
+    let r =
+        cache::build_shard(&data, &net, &cfg, &sharded, second, &mut |_| {}, &|| false).unwrap();
+    assert_eq!((r.demos_computed, r.frames_computed), (1, 1));
+    FeatureCache::open(&sharded)
+        .unwrap()
+        .check_dataset(&data)
+        .unwrap();
+    let mut names: Vec<_> = std::fs::read_dir(&whole)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    names.sort();
+    assert_eq!(names.len(), 7, "{names:?}");
+    for n in names {
+        assert_eq!(
+            std::fs::read(whole.join(&n)).unwrap(),
+            std::fs::read(sharded.join(&n)).unwrap(),
+            "{n:?}"
+        );
+    }
+    for bad in ["2/2", "1", "a/b", "0/0"] {
+        assert!(Shard::parse(bad).unwrap_err().contains("K/N"), "{bad}");
+    }
+}
