@@ -707,46 +707,66 @@ impl LivePolicy {
                 [f.clone(), f]
             }
         };
+        let mut out = self.chunks(&[frames])?;
+        out.pop().context("no action chunk")
+    }
+
+    /// The action chunks of `B` decisions at once, each its two frames' inputs (oldest
+    /// first): one diffusion sampling over `[B, …]`.
+    fn chunks(&mut self, decisions: &[[FrameInputs; 2]]) -> Result<Vec<PolicyOutput>> {
         let kind = self.spec.actions;
         let l = self.loaded()?;
-        let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
-        let to = frames.len();
-        let cat = |f: &dyn Fn(&FrameInputs) -> Vec<f32>| -> Vec<f32> {
-            frames.iter().flat_map(f).collect()
+        let (b, to) = (decisions.len(), 2);
+        let Some(first) = decisions.first() else {
+            return Ok(Vec::new());
         };
-        let s = frames[1].state.len();
-        let film = match (l.film, frames[0].film, frames[1].film) {
-            (true, Some(p), Some(c)) => Some(
-                Tensor::<1>::from_floats([p, c].concat().as_slice(), &l.device).reshape([1, to, 3]),
-            ),
-            (true, _, _) => bail!("the policy has box FiLM but the frame has no box"),
-            _ => None,
+        let (a, d) = (l.agentview.grid[0] * l.agentview.grid[1], l.agentview.dim);
+        let cat = |f: &dyn Fn(&FrameInputs) -> Vec<f32>| -> Vec<f32> {
+            decisions.iter().flatten().flat_map(f).collect()
+        };
+        let s = first[1].state.len();
+        let film = if l.film {
+            let mut v = Vec::with_capacity(b * to * 3);
+            for f in decisions.iter().flatten() {
+                match f.film {
+                    Some(x) => v.extend(x),
+                    None => bail!("the policy has box FiLM but the frame has no box"),
+                }
+            }
+            Some(Tensor::<1>::from_floats(v.as_slice(), &l.device).reshape([b, to, 3]))
+        } else {
+            None
         };
         let obs_t = PolicyObs {
             agentview: Tensor::<1>::from_floats(
                 cat(&|f| f.agentview.clone()).as_slice(),
                 &l.device,
             )
-            .reshape([1, to, a, d]),
+            .reshape([b, to, a, d]),
             eye_in_hand: Tensor::<1>::from_floats(
                 cat(&|f| f.eye_in_hand.clone()).as_slice(),
                 &l.device,
             )
-            .reshape([1, to, a, d]),
+            .reshape([b, to, a, d]),
             film_box: film,
             state: Tensor::<1>::from_floats(cat(&|f| f.state.clone()).as_slice(), &l.device)
-                .reshape([1, to, s]),
+                .reshape([b, to, s]),
         };
         let chunk = l.policy.predict_action(obs_t, l.scheduler.as_ref())?;
         let v = tensor_vec(chunk)?;
-        let actions = env_actions(&v, l.normalizers.get(kind.key())?, kind)?;
-        Ok(PolicyOutput {
-            actions,
-            roi_box: frames[1]
-                .shown
-                .map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
-            stage: None,
-        })
+        let norm = l.normalizers.get(kind.key())?;
+        v.chunks_exact(v.len() / b)
+            .zip(decisions)
+            .map(|(c, frames)| {
+                Ok(PolicyOutput {
+                    actions: env_actions(c, norm, kind)?,
+                    roi_box: frames[1]
+                        .shown
+                        .map(|b| [b.x_min, b.y_min, b.x_max, b.y_max]),
+                    stage: None,
+                })
+            })
+            .collect()
     }
 }
 
@@ -978,24 +998,28 @@ impl ServedPolicy {
         })
     }
 
-    /// The next action chunk from `frames` (oldest first, at most [`ServedPolicy::history`];
-    /// a single frame is its own history, as Diffusion Policy pads the first decision).
-    pub(crate) fn act(&mut self, frames: &[Observation]) -> Result<PolicyOutput> {
-        let Some((last, before)) = frames.split_last() else {
-            bail!("no observation to act on");
-        };
-        if frames.len() > self.history {
-            bail!(
-                "{} observations; the policy reads at most {}",
-                frames.len(),
-                self.history
-            );
+    /// The next action chunk of each request, from its `frames` (oldest first, at most
+    /// [`ServedPolicy::history`]; a single frame is its own history, as Diffusion Policy pads
+    /// the first decision): one diffusion sampling for all of them.
+    pub(crate) fn act_many(&mut self, requests: &[Vec<Observation>]) -> Result<Vec<PolicyOutput>> {
+        let mut decisions = Vec::with_capacity(requests.len());
+        for frames in requests {
+            if frames.is_empty() || frames.len() > self.history {
+                bail!(
+                    "{} observations; the policy reads 1 to {}",
+                    frames.len(),
+                    self.history
+                );
+            }
+            let mut ins = frames
+                .iter()
+                .map(|f| self.inner.inputs(f, false))
+                .collect::<Result<Vec<_>>>()?;
+            let last = ins.pop().context("no observation to act on")?;
+            let before = ins.pop().unwrap_or_else(|| last.clone());
+            decisions.push([before, last]);
         }
-        self.inner.reset(0);
-        for f in before {
-            self.inner.observe(f)?;
-        }
-        self.inner.decide(last)
+        self.inner.chunks(&decisions)
     }
 }
 

@@ -11,7 +11,7 @@
 //! bounded queue; a full queue is answered `503 busy` at once (back-pressure, never unbounded
 //! memory), and so is a connection beyond `--max-connections`. The model thread takes every
 //! request queued (up to `--max-batch`) and runs the ROI requests of a task as one backbone
-//! batch and one readout batch; `/act` requests run one after another through the policy.
+//! batch and one readout batch, and the `/act` requests as one diffusion sampling.
 //! A bad request gets a 4xx reply naming the key and the server stays up. Ctrl-C (or
 //! SIGTERM) stops accepting, finishes the requests already taken, and exits 0.
 
@@ -304,10 +304,13 @@ impl Engine {
                     finish(j, r, n, started, compute, served);
                 }
             }
-            for j in acts {
+            if !acts.is_empty() {
                 let t0 = Instant::now();
-                let r = self.act(&j.request);
-                finish(j, r, 1, t0, t0.elapsed(), served);
+                let replies = self.acts(&acts);
+                let (m, compute) = (acts.len(), t0.elapsed());
+                for (j, r) in acts.into_iter().zip(replies) {
+                    finish(j, r, m, t0, compute, served);
+                }
             }
         }
     }
@@ -381,18 +384,41 @@ impl Engine {
         }
     }
 
-    fn act(&mut self, r: &Request) -> Reply {
+    /// The policy's chunks of `/act` requests: one diffusion sampling for all of them.
+    fn acts(&mut self, jobs: &[Job]) -> Vec<Reply> {
         let Some(p) = self.policy.as_mut() else {
-            return Err((StatusCode::NOT_FOUND, "the server holds no policy".into()));
+            let none = || {
+                Err((
+                    StatusCode::NOT_FOUND,
+                    "the server holds no policy".to_string(),
+                ))
+            };
+            return jobs.iter().map(|_| none()).collect();
         };
-        match p.act(&r.observations()) {
-            Ok(out) => Ok(json!({
-                "task": p.task.name(),
-                "absolute": p.absolute,
-                "actions": out.actions,
-                "crop_box": out.roi_box,
-            })),
-            Err(e) => Err((StatusCode::UNPROCESSABLE_ENTITY, format!("{e:#}"))),
+        let (task, absolute) = (p.task.name(), p.absolute);
+        let observations: Vec<_> = jobs.iter().map(|j| j.request.observations()).collect();
+        match p.act_many(&observations) {
+            Ok(outs) => outs
+                .into_iter()
+                .map(|out| {
+                    Ok(json!({
+                        "task": task,
+                        "absolute": absolute,
+                        "actions": out.actions,
+                        "crop_box": out.roi_box,
+                    }))
+                })
+                .collect(),
+            // One request may have failed the batch: answer each on its own.
+            Err(_) if jobs.len() > 1 => jobs
+                .iter()
+                .map(|j| {
+                    self.acts(std::slice::from_ref(j)).pop().unwrap_or_else(|| {
+                        Err((StatusCode::INTERNAL_SERVER_ERROR, "no reply".into()))
+                    })
+                })
+                .collect(),
+            Err(e) => vec![Err((StatusCode::UNPROCESSABLE_ENTITY, format!("{e:#}")))],
         }
     }
 }

@@ -1131,6 +1131,22 @@ fn serve_answers_rois_and_actions_batches_and_refuses_bad_requests() {
             .iter()
             .all(|x| x.as_f64().unwrap().is_finite())));
     assert_eq!(r["crop_box"].as_array().unwrap().len(), 4, "{r}");
+    // Two policy requests at once share one sampling.
+    let pair: Vec<(u16, serde_json::Value)> = std::thread::scope(|sc| {
+        let hs: Vec<_> = [[2, 3], [8, 9]]
+            .map(|ts| {
+                let (addr, body) = (&addr, serve_body(&ds, &ts, &cams, task));
+                sc.spawn(move || http(addr, "POST", "/act", &body, None))
+            })
+            .into_iter()
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (code, r) in &pair {
+        assert_eq!(*code, 200, "{r}");
+        assert_eq!(r["batch"], 2, "{r}");
+        assert_eq!(r["actions"].as_array().unwrap().len(), 8, "{r}");
+    }
     // Refusals, each one line, the server up after every one.
     let refused = |code: u16, want: &str, got: (u16, serde_json::Value)| {
         assert_eq!(got.0, code, "{}", got.1);
