@@ -13,7 +13,9 @@
 use std::collections::{BTreeMap, HashMap};
 
 use seeker_data::image::Image;
-use seeker_model::proprio::{RawProprio, EEF_POS, EEF_QUAT, EMBODIMENTS, GRIPPER};
+use seeker_model::proprio::{
+    embodiment_one_hot, RawProprio, EEF_POS, EEF_QUAT, EMBODIMENTS, GRIPPER,
+};
 use seeker_sim::{CameraFrame, Observation};
 
 /// The largest image side a request may carry.
@@ -151,20 +153,12 @@ pub fn decode(body: &[u8], endpoint: Endpoint, schema: &Schema) -> Result<Reques
     let task = resolve_task(meta.get("task").map(String::as_str), endpoint, schema)?;
     let one_hot = match meta.get("embodiment") {
         None => [1.0, 0.0],
-        Some(e) => {
-            let i = EMBODIMENTS
-                .iter()
-                .position(|x| x.eq_ignore_ascii_case(e))
-                .ok_or_else(|| {
-                    format!(
-                        "metadata embodiment: `{e}`, expected one of {}",
-                        EMBODIMENTS.join(", ")
-                    )
-                })?;
-            let mut h = [0.0; 2];
-            h[i] = 1.0;
-            h
-        }
+        Some(e) => embodiment_one_hot(e).ok_or_else(|| {
+            format!(
+                "metadata embodiment: `{e}`, expected one of {}",
+                EMBODIMENTS.join(", ")
+            )
+        })?,
     };
     // The time axis: from the first camera, checked against every other tensor.
     let first = format!("{}_image", cameras[0]);

@@ -1099,23 +1099,19 @@ fn serve_answers_rois_and_actions_batches_and_refuses_bad_requests() {
     }
     // The Python client (numpy, h5py, safetensors) gets the same box.
     let client = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/serve_client.py");
-    let out = std::process::Command::new(support::python())
-        .args([
-            s(&client),
-            "--url",
-            &format!("http://{addr}"),
-            "--dataset",
-            s(&data),
-        ])
-        .args(["--frame", "11", "--task", task])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    close(&serde_json::from_slice(&out.stdout).unwrap(), 11);
+    let url = format!("http://{addr}");
+    let printed = support::python_stdout(&[
+        s(&client),
+        "--url",
+        &url,
+        "--dataset",
+        s(&data),
+        "--frame",
+        "11",
+        "--task",
+        task,
+    ]);
+    close(&serde_json::from_str(&printed).unwrap(), 11);
     // Three at once are one batch, with the same boxes.
     let batched: Vec<(u16, serde_json::Value)> = std::thread::scope(|sc| {
         let hs: Vec<_> = [3, 7, 15]

@@ -113,21 +113,25 @@ pub fn embodiment(dataset: &Dataset) -> Result<[f32; 2]> {
                 "data/env_args: no env_kwargs.robots; the authors' proprioception needs the robot's name",
             )
         })?;
+    embodiment_one_hot(robot).ok_or_else(|| {
+        SeekerError::file(
+            dataset.path(),
+            format!(
+                "data/env_args: robot {robot:?}; the authors' embodiment one-hot knows {}",
+                EMBODIMENTS.join(", ")
+            ),
+        )
+    })
+}
+
+/// The one-hot of a robot named in [`EMBODIMENTS`] (any case).
+pub fn embodiment_one_hot(robot: &str) -> Option<[f32; 2]> {
     let i = EMBODIMENTS
         .iter()
-        .position(|e| *e == robot)
-        .ok_or_else(|| {
-            SeekerError::file(
-                dataset.path(),
-                format!(
-                    "data/env_args: robot {robot:?}; the authors' embodiment one-hot knows {}",
-                    EMBODIMENTS.join(", ")
-                ),
-            )
-        })?;
+        .position(|e| e.eq_ignore_ascii_case(robot))?;
     let mut one_hot = [0.0; 2];
     one_hot[i] = 1.0;
-    Ok(one_hot)
+    Some(one_hot)
 }
 
 /// One key of one demo as `[T, dim]` f32, its length checked.

@@ -44,6 +44,18 @@ pub fn run_python<S: AsRef<std::ffi::OsStr>>(args: &[S]) {
     );
 }
 
+/// Runs the tests' Python like [`run_python`] and returns what it printed.
+#[allow(dead_code)] // not every test file reads Python's output
+pub fn python_stdout<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> String {
+    let done = Command::new(python()).args(args).output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    String::from_utf8_lossy(&done.stdout).into_owned()
+}
+
 /// `scripts/fixtures/make_lerobot.py SRC OUT [extra]`: `SRC`'s demos as a LeRobot v3 folder.
 #[allow(dead_code)] // only the LeRobot tests make one
 pub fn make_lerobot(src: &Path, out: &Path, extra: &[&str]) {
