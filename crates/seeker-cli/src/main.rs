@@ -104,6 +104,10 @@ fn main() -> ExitCode {
     tune_allocator();
     seeker_data::report_hdf5_crashes();
     let cli = Cli::parse();
+    if let Err(e) = seeker_model::device::check_requested() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     // Ctrl-C asks running jobs to stop at their next check; they remove partial outputs.
     // A second Ctrl-C exits at once.
     let _ = ctrlc::set_handler(|| {

@@ -76,6 +76,32 @@ fn every_verb_has_help_with_defaults() {
     );
 }
 
+/// A backend this build lacks is refused in one line naming the cargo feature, before any
+/// verb runs.
+#[test]
+fn a_backend_not_compiled_in_is_refused_naming_its_feature() {
+    let f = common::fixture("valid_gzip_auto.hdf5");
+    for (value, want) in [
+        ("cuda", "--features cuda"),
+        ("vulkan", "expected one of flex"),
+    ] {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_seeker"))
+            .args(["inspect", f.to_str().unwrap()])
+            .env("SEEKER_DEVICE", value)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if value == "cuda" && cfg!(feature = "cuda") {
+            continue;
+        }
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(
+            err.contains(want) && err.trim().lines().count() == 1,
+            "{err}"
+        );
+    }
+}
+
 #[test]
 fn bench_data_agrees_with_h5py_on_what_it_read() {
     let f = common::fixture("valid_gzip_split.hdf5");

@@ -9,14 +9,51 @@
 //! | `--features wgpu` | the wgpu adapter wgpu prefers |
 //!
 //! With both GPU features, CUDA wins. `SEEKER_DEVICE=flex` forces the CPU backend in a GPU
-//! build (to compare the two on one machine).
+//! build (to compare the two on one machine), `SEEKER_DEVICE=wgpu` the wgpu one in a build with
+//! both; naming a backend the build lacks is a one-line error.
 
 use burn::prelude::*;
 
+/// The backends this build has, by name.
+pub fn compiled_backends() -> Vec<&'static str> {
+    let mut v = vec!["flex"];
+    if cfg!(feature = "cuda") {
+        v.push("cuda");
+    }
+    if cfg!(feature = "wgpu") {
+        v.push("wgpu");
+    }
+    v
+}
+
+/// A `SEEKER_DEVICE` value checked against this build: `Ok(None)` when unset, the backend's
+/// name when this build has it, else a one-line error naming the cargo feature.
+pub fn requested(value: Option<&str>) -> Result<Option<&'static str>, String> {
+    let Some(v) = value else {
+        return Ok(None);
+    };
+    match compiled_backends().into_iter().find(|b| *b == v) {
+        Some(b) => Ok(Some(b)),
+        None if v == "cuda" || v == "wgpu" => Err(format!(
+            "SEEKER_DEVICE={v}: this build has no {v} backend (build with `cargo build --release --features {v}`; it has {})",
+            compiled_backends().join(", ")
+        )),
+        None => Err(format!(
+            "SEEKER_DEVICE={v}: expected one of {}",
+            compiled_backends().join(", ")
+        )),
+    }
+}
+
+/// [`requested`] on this process's `SEEKER_DEVICE` (the CLI checks it before any verb runs).
+pub fn check_requested() -> Result<(), String> {
+    requested(std::env::var("SEEKER_DEVICE").ok().as_deref()).map(|_| ())
+}
+
 /// The backend this build runs on, by name (`flex`, `cuda`, `wgpu`).
 pub fn backend_name() -> &'static str {
-    if std::env::var("SEEKER_DEVICE").is_ok_and(|v| v == "flex") {
-        return "flex";
+    if let Ok(Some(b)) = requested(std::env::var("SEEKER_DEVICE").ok().as_deref()) {
+        return b;
     }
     if cfg!(feature = "cuda") {
         "cuda"
@@ -46,6 +83,18 @@ pub fn training() -> Device {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_requested_backend_must_be_compiled_in() {
+        assert_eq!(requested(None), Ok(None));
+        assert_eq!(requested(Some("flex")), Ok(Some("flex")));
+        if !cfg!(feature = "wgpu") {
+            let e = requested(Some("wgpu")).unwrap_err();
+            assert!(e.contains("--features wgpu"), "{e}");
+        }
+        let e = requested(Some("tpu")).unwrap_err();
+        assert!(e.contains("expected one of flex"), "{e}");
+    }
 
     #[test]
     fn the_default_build_trains_on_flex_with_autodiff() {
