@@ -962,17 +962,28 @@ impl ServedPolicy {
                     ckpt.meta.env_names.iter().flatten().collect::<Vec<_>>()
                 )
             })?;
-        if ckpt.meta.agentview.roi_source.as_deref() == Some("oracle") {
-            bail!(
+        let source = ckpt.meta.agentview.roi_source.as_deref();
+        match source {
+            Some("oracle") => bail!(
                 "{}: trained on oracle boxes, which need the simulator's state; a request has none",
                 ckpt.dir.display()
-            );
+            ),
+            Some("heatmap") => bail!(
+                "{}: trained on RVT2-Crop boxes; seeker serve makes boxes with the Seeker only",
+                ckpt.dir.display()
+            ),
+            _ => {}
         }
+        // A row without boxes (DiffPo, MirrorAug) ignores the served Seeker.
         let sources = RowSources {
             run,
             weights,
             seeker_weights,
-            seeker,
+            seeker: if source == Some("seeker") {
+                seeker
+            } else {
+                None
+            },
             rvt2: None,
         };
         let spec = Arc::new(row_spec(&sources, task)?);

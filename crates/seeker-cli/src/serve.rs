@@ -151,7 +151,7 @@ impl Server {
         let state = Arc::new(State {
             queue: tx,
             schema: schema.clone(),
-            max_body: args.max_body_mib << 20,
+            max_body: args.max_body_mib.saturating_mul(1 << 20),
             connections: Arc::new(tokio::sync::Semaphore::new(args.max_connections)),
         });
         let http = {
