@@ -1,14 +1,19 @@
 //! `seeker bench backbone`: ms/image and peak memory of a frozen backbone, next to the
-//! upstream PyTorch model with the same weights, input and thread count, in one run.
+//! upstream PyTorch model with the same weights, input and thread count, in one run. With
+//! `--on-device`, also the ViT through burn's tensor ops on the build's device (the
+//! training-from-pixels path of a GPU build), with its largest difference from the kernels.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use burn::prelude::*;
+use burn::tensor::s;
 use clap::Args;
 use seeker_data::image::Image;
-use seeker_vision::preprocess::fit_224;
+use seeker_model::backbone_device::DeviceVit;
+use seeker_vision::preprocess::{self, fit_224, INPUT_SIZE};
 use seeker_vision::testing::Manifest;
 use seeker_vision::{Backbone, BackboneKind};
 
@@ -43,6 +48,10 @@ pub struct BackboneArgs {
     /// Skip the PyTorch reference.
     #[arg(long)]
     pub no_reference: bool,
+    /// Also time the ViT through burn's tensor ops on this build's device (`flex` in the
+    /// default build, the GPU with `--features cuda` or `wgpu`), pixels up and tokens left there.
+    #[arg(long)]
+    pub on_device: bool,
     /// Print the figures as JSON.
     #[arg(long)]
     pub json: bool,
@@ -57,6 +66,9 @@ struct BatchRun {
     ratio_vs_torch: Option<f64>,
     checksum: f64,
     torch_checksum: Option<f64>,
+    /// `--on-device`: ms/image, and the largest difference of its tokens from the kernels'.
+    device_ms_per_image: Option<f64>,
+    device_max_abs_diff: Option<f64>,
 }
 
 #[derive(Debug, serde::Serialize)]
@@ -64,6 +76,8 @@ struct Report {
     backbone: String,
     weights: String,
     threads: usize,
+    /// `--on-device`: the burn backend it ran on.
+    device: Option<String>,
     batches: Vec<BatchRun>,
     peak_rss_mb: f64,
     torch_peak_rss_mb: Option<f64>,
@@ -115,6 +129,14 @@ pub fn bench_backbone(args: BackboneArgs) -> Result<ExitCode> {
         "seeker bench backbone: {} on {threads} thread(s)",
         kind.name()
     );
+    let on_device = match (args.on_device, backbone.vit()) {
+        (false, _) => None,
+        (true, Some(vit)) => Some(DeviceVit::new(vit, &seeker_model::device::inference())),
+        (true, None) => bail!(
+            "--on-device: {} has no device path (the ViTs have one)",
+            kind.name()
+        ),
+    };
 
     let mut runs = Vec::new();
     for &b in &args.batch {
@@ -143,6 +165,46 @@ pub fn bench_backbone(args: BackboneArgs) -> Result<ExitCode> {
             1e3 * median / b as f64,
             times.len()
         );
+        let (mut device_ms, mut device_diff) = (None, None);
+        if let Some(vit) = &on_device {
+            let norm = kind.normalization();
+            let embed = || -> Result<Tensor<3>> {
+                let px = preprocess::to_nchw(&batch, &norm)?;
+                let x = Tensor::<1>::from_floats(px.as_slice(), vit.device())
+                    .reshape([b, 3, INPUT_SIZE, INPUT_SIZE]);
+                Ok(vit.forward(x).patches)
+            };
+            // Warm-up, and the tokens against the kernels'.
+            let tokens = embed()?
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| anyhow::anyhow!("device tokens: {e:?}"))?;
+            device_diff = Some(
+                tokens
+                    .iter()
+                    .zip(&out.patches)
+                    .map(|(a, b)| (a - b).abs() as f64)
+                    .fold(0.0, f64::max),
+            );
+            let mut times = Vec::new();
+            let start = Instant::now();
+            while times.len() < args.iters || start.elapsed().as_secs_f64() < args.min_seconds {
+                seeker_data::atomic::check_interrupt()?;
+                let t = Instant::now();
+                // One value read back waits for the device to finish the batch.
+                let _ = embed()?.slice(s![0..1, 0..1, 0..1]).into_data();
+                times.push(t.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            let ms = 1e3 * times[times.len() / 2] / b as f64;
+            eprintln!(
+                "  {:<5} batch {b:>3}: {ms:8.2} ms/image ({} iters, tokens within {:.1e} of the kernels')",
+                seeker_model::device::backend_name(),
+                times.len(),
+                device_diff.unwrap_or(0.0)
+            );
+            device_ms = Some(ms);
+        }
         runs.push(BatchRun {
             batch: b,
             iters: times.len(),
@@ -151,6 +213,8 @@ pub fn bench_backbone(args: BackboneArgs) -> Result<ExitCode> {
             ratio_vs_torch: None,
             checksum,
             torch_checksum: None,
+            device_ms_per_image: device_ms,
+            device_max_abs_diff: device_diff,
         });
     }
     let peak = peak_rss_mb();
@@ -195,6 +259,9 @@ pub fn bench_backbone(args: BackboneArgs) -> Result<ExitCode> {
         backbone: kind.name().to_string(),
         weights: weights.display().to_string(),
         threads,
+        device: on_device
+            .is_some()
+            .then(|| seeker_model::device::backend_name().to_string()),
         batches: runs,
         peak_rss_mb: peak,
         torch_peak_rss_mb: torch_peak,

@@ -57,7 +57,7 @@ pub struct ExtractArgs {
 }
 
 enum Source {
-    Cache(FeatureCache),
+    Cache(Box<FeatureCache>),
     Pixels(Backbone),
 }
 
@@ -72,7 +72,7 @@ pub fn run(args: ExtractArgs) -> Result<ExitCode> {
         (Some(dir), _) => {
             let cache = FeatureCache::open(dir)?;
             ckpt.check_features(&cache, &ds)?;
-            Source::Cache(cache)
+            Source::Cache(Box::new(cache))
         }
         (None, Some(w)) => {
             let kind: BackboneKind = t.backbone.parse()?;

@@ -7,6 +7,7 @@
 //! | layer | file | paper |
 //! | --- | --- | --- |
 //! | 0 building blocks | [`nn`] | Mish, α-entmax with its exact backward, the U-Net's channels-last GEMM convolutions and group norm |
+//! | | [`backbone_device`] | the frozen ViT through burn's tensor ops, for training from pixels on a GPU backend |
 //! | | [`device`] | the one place that picks burn's device (CPU `flex`; `cuda`/`wgpu` features) |
 //! | | [`optim`] | DP's AdamW, cosine schedule with warm-up, EMA — for any model |
 //! | | [`scheduler`] | DDPM and DDIM over device tensors (the `Scheduler` trait) |
@@ -32,6 +33,7 @@
 
 pub mod nn;
 
+pub mod backbone_device;
 pub mod device;
 pub mod error;
 pub mod keyframes;

@@ -16,8 +16,9 @@ use seeker_data::{Dataset, Normalizers, WindowConfig, WindowSampler};
 use seeker_vision::cache::{
     centre_view, crop_side, random_view, render_view, DemoTokens, FeatureCache, ViewSpec,
 };
-use seeker_vision::{Backbone, BackboneKind};
+use seeker_vision::{preprocess, Backbone, BackboneKind};
 
+use crate::backbone_device::DeviceVit;
 use crate::checkpoint::{FirstViewInfo, TokenInfo};
 use crate::config::{DatasetSpec, PixelSection, TrainConfig};
 use crate::error::{Result, SeekerError};
@@ -56,6 +57,10 @@ struct TaskData {
 /// The pixel path: the frozen backbone and the augmentations it applies every step.
 struct Pixels {
     backbone: Backbone,
+    /// The ViT on burn's device in a GPU build (`device::backend_name()` is not `flex`), so that
+    /// a batch's tokens are computed where the model trains: the frames go up, no token comes
+    /// back. `None` on `flex` (the CPU kernels are faster there) and for EfficientNet.
+    on_device: Option<DeviceVit>,
     textures: TextureBank,
     overlay: RandomOverlay,
     /// `obs/<camera>_image`.
@@ -72,6 +77,12 @@ impl Pixels {
             .parse()
             .map_err(|e| SeekerError::Invalid(format!("pixels.backbone {:?}: {e}", p.backbone)))?;
         let backbone = Backbone::load(kind, &p.weights)?;
+        let on_device = match backbone.vit() {
+            Some(vit) if crate::device::backend_name() != "flex" => {
+                Some(DeviceVit::new(vit, &crate::device::inference()))
+            }
+            _ => None,
+        };
         let textures = if p.textures.as_os_str().is_empty() {
             TextureBank::procedural(64, 256, seed)?
         } else {
@@ -88,12 +99,40 @@ impl Pixels {
         };
         Ok(Pixels {
             backbone,
+            on_device,
             textures,
             overlay,
             key,
             frame_px: [h, w],
             crop_px: crop_side(h.min(w)),
         })
+    }
+
+    /// images `N × [224, 224, 3]` → patch tokens `[N, Np, D]` on `device`.
+    fn tokens(&self, images: &[Image<u8>], device: &Device) -> Result<Tensor<3>> {
+        let n = images.len();
+        match &self.on_device {
+            Some(vit) => {
+                let px = preprocess::to_nchw(images, &self.backbone.kind().normalization())?;
+                let x = Tensor::<1>::from_floats(px.as_slice(), vit.device()).reshape([
+                    n,
+                    3,
+                    preprocess::INPUT_SIZE,
+                    preprocess::INPUT_SIZE,
+                ]);
+                Ok(vit.forward(x).patches.to_device(device))
+            }
+            None => {
+                let t = self.backbone.embed(images)?;
+                Ok(
+                    Tensor::<1>::from_floats(t.patches.as_slice(), device).reshape([
+                        n,
+                        t.patches_per_image(),
+                        t.dim,
+                    ]),
+                )
+            }
+        }
     }
 
     fn info(&self, camera: &str) -> TokenInfo {
@@ -440,12 +479,14 @@ impl TrainingSet {
                 actions.extend_from_slice(&demo.actions[f * a..(f + 1) * a]);
             }
         }
-        if let Some(p) = &self.pixels {
-            tok = p.backbone.embed(&images)?.patches;
-        }
+        let tokens = match &self.pixels {
+            Some(p) => p.tokens(&images, device)?.reshape([batch_size, to, np, d]),
+            None => {
+                Tensor::<1>::from_floats(tok.as_slice(), device).reshape([batch_size, to, np, d])
+            }
+        };
         Ok(Batch {
-            tokens: Tensor::<1>::from_floats(tok.as_slice(), device)
-                .reshape([batch_size, to, np, d]),
+            tokens,
             task: Tensor::<1>::from_floats(task.as_slice(), device)
                 .reshape([batch_size, self.task_dim]),
             state: Tensor::<1>::from_floats(state.as_slice(), device).reshape([

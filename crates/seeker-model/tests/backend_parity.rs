@@ -198,3 +198,42 @@ fn the_gpu_backend_trains_and_extracts_as_flex_does() {
     );
     assert!(a.loss_after_step != a.loss, "the step changed nothing");
 }
+
+/// The device ViT on the GPU gives the CPU kernels' tokens within 1e-4, on the vision parity
+/// fixtures' seeded random weights (DINOv3 ViT-S+/16: RoPE, registers, the gated MLP; and
+/// DINOv2 with registers: learned positions).
+#[test]
+fn the_vit_on_the_gpu_matches_the_cpu_kernels() {
+    use seeker_model::backbone_device::DeviceVit;
+    use seeker_vision::testing::Manifest;
+    use seeker_vision::weights::write_f32;
+    use seeker_vision::{Backbone, BackboneKind};
+    let tmp = tempfile::tempdir().unwrap();
+    let device = gpu();
+    for kind in [
+        BackboneKind::Dinov3Vits16Plus,
+        BackboneKind::Dinov2Vits14Reg,
+    ] {
+        let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../seeker-vision/tests/fixtures")
+            .join(kind.name())
+            .join("manifest.json");
+        let path = tmp.path().join(format!("{}.safetensors", kind.name()));
+        write_f32(&path, &Manifest::read(&fixture).unwrap().tensors()).unwrap();
+        let vit = Backbone::load(kind, &path).unwrap().vit().unwrap();
+        let pixels: Vec<f32> = seeker_vision::testing::uniform(11, 2 * 3 * 224 * 224)
+            .into_iter()
+            .map(|u| 2.0 * u)
+            .collect();
+        let cpu = vit.forward(&pixels, 2, 224, 224).unwrap();
+        let out = DeviceVit::new(vit, &device).forward(
+            Tensor::<1>::from_floats(pixels.as_slice(), &device).reshape([2, 3, 224, 224]),
+        );
+        close(
+            &format!("{kind} patches"),
+            &out.patches.into_data().try_to_vec::<f32>().unwrap(),
+            &cpu.patches,
+        );
+        close(&format!("{kind} cls"), &host(out.cls), &cpu.cls);
+    }
+}

@@ -11,6 +11,7 @@ const LAYERS: &[(usize, &[&str])] = &[
         0,
         &[
             "nn",
+            "backbone_device",
             "device",
             "error",
             "keyframes",

@@ -150,3 +150,64 @@ fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
     let other = values(pixels.batch(step + 1, b, true, &device).unwrap().tokens);
     assert_ne!(aug1, other, "another step draws other samples");
 }
+
+/// Seeded random pixels `[B, 3, H, W]` in about ±2 (normalised range).
+fn random_pixels(n: usize, seed: u64) -> Vec<f32> {
+    seeker_vision::testing::uniform(seed, n)
+        .into_iter()
+        .map(|u| 2.0 * u)
+        .collect()
+}
+
+/// The device ViT (burn's tensor ops) gives the CPU kernels' tokens within 1e-4 (absolute, or
+/// relative above 1) on the vision parity fixtures' seeded random weights: learned positions
+/// with registers (DINOv2-reg, bicubic antialiased off the 224 grid), RoPE (DINOv3 ViT-S/16)
+/// and the gated MLP (ViT-S+/16); at 224 and on a 10 × 12 grid, which recomputes the encoding.
+#[test]
+fn device_vit_matches_the_cpu_kernels() {
+    use seeker_model::backbone_device::DeviceVit;
+    use seeker_vision::testing::Manifest;
+    use seeker_vision::weights::write_f32;
+    let tmp = tempfile::tempdir().unwrap();
+    let device = Device::flex();
+    for kind in [
+        BackboneKind::Dinov2Vits14Reg,
+        BackboneKind::Dinov3Vits16,
+        BackboneKind::Dinov3Vits16Plus,
+    ] {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../seeker-vision/tests/fixtures")
+            .join(kind.name())
+            .join("manifest.json");
+        let manifest = Manifest::read(&fixture).unwrap();
+        let path = tmp.path().join(format!("{}.safetensors", kind.name()));
+        write_f32(&path, &manifest.tensors()).unwrap();
+        let vit = Backbone::load(kind, &path).unwrap().vit().unwrap();
+        let on_device = DeviceVit::new(vit.clone(), &device);
+        let p = vit.config.patch;
+        for (batch, h, w) in [(2, 224, 224), (1, 10 * p, 12 * p + 3)] {
+            let pixels = random_pixels(batch * 3 * h * w, 7 + h as u64);
+            let cpu = vit.forward(&pixels, batch, h, w).unwrap();
+            let out = on_device.forward(
+                Tensor::<1>::from_floats(pixels.as_slice(), &device).reshape([batch, 3, h, w]),
+            );
+            assert_eq!(out.grid, cpu.grid, "{kind}: grid");
+            for (what, a, b) in [
+                ("patches", values(out.patches), &cpu.patches),
+                ("cls", values(out.cls), &cpu.cls),
+            ] {
+                assert_eq!(a.len(), b.len(), "{kind} {what}: sizes");
+                let err = a
+                    .iter()
+                    .zip(b)
+                    .map(|(x, y)| (x - y).abs() / x.abs().max(y.abs()).max(1.0))
+                    .fold(0.0f32, f32::max);
+                assert!(
+                    err <= 1e-4,
+                    "{kind} {what} at [{batch}, 3, {h}, {w}]: largest difference {err:e}"
+                );
+                eprintln!("{kind} {what} at [{batch}, 3, {h}, {w}]: largest difference {err:.1e}");
+            }
+        }
+    }
+}

@@ -7,6 +7,7 @@
 
 use std::path::Path;
 use std::str::FromStr;
+use std::sync::Arc;
 
 use seeker_data::image::Image;
 
@@ -160,8 +161,8 @@ impl Tokens {
 }
 
 enum Model {
-    Vit(Vit),
-    Cnn(EfficientNetLite0),
+    Vit(Arc<Vit>),
+    Cnn(Box<EfficientNetLite0>),
 }
 
 /// A loaded, frozen backbone.
@@ -176,8 +177,8 @@ impl Backbone {
     pub fn load(kind: BackboneKind, weights_path: impl AsRef<Path>) -> Result<Self> {
         let weights = Weights::open(weights_path)?;
         let model = match kind.vit_config() {
-            Some(config) => Model::Vit(Vit::load(&weights, config)?),
-            None => Model::Cnn(EfficientNetLite0::load(&weights)?),
+            Some(config) => Model::Vit(Arc::new(Vit::load(&weights, config)?)),
+            None => Model::Cnn(Box::new(EfficientNetLite0::load(&weights)?)),
         };
         Ok(Backbone {
             kind,
@@ -188,6 +189,14 @@ impl Backbone {
 
     pub fn kind(&self) -> BackboneKind {
         self.kind
+    }
+
+    /// The ViT, shared (to copy onto a burn device); `None` for the CNN.
+    pub fn vit(&self) -> Option<Arc<Vit>> {
+        match &self.model {
+            Model::Vit(v) => Some(Arc::clone(v)),
+            Model::Cnn(_) => None,
+        }
     }
 
     /// SHA-256 of the weights file this backbone was loaded from.

@@ -162,6 +162,16 @@ impl Linear {
         }
     }
 
+    /// The weight transposed, `[in, out]` row-major: `y = x · W + b`.
+    pub fn weight_t(&self) -> &[f32] {
+        &self.w_t
+    }
+
+    /// `[out]` (zeros for a layer without bias).
+    pub fn bias(&self) -> &[f32] {
+        &self.bias
+    }
+
     /// Stack several layers that read the same input into one (`[q; k; v]`).
     pub fn concat(parts: &[Linear]) -> Self {
         let din = parts[0].din;

@@ -182,6 +182,28 @@ impl GridEncoding {
     }
 }
 
+/// One block's weights, borrowed, for running the model on another runtime
+/// (`seeker_model::backbone_device`): q, k, v stacked in `qkv`; `gate` for the gated MLP.
+pub struct BlockWeights<'a> {
+    pub norm1: &'a LayerNorm,
+    pub qkv: &'a Linear,
+    pub proj: &'a Linear,
+    pub ls1: &'a [f32],
+    pub norm2: &'a LayerNorm,
+    pub gate: Option<&'a Linear>,
+    pub fc1: &'a Linear,
+    pub fc2: &'a Linear,
+    pub ls2: &'a [f32],
+}
+
+/// The position encoding of one patch grid, as the forward pass applies it.
+pub enum GridPositions {
+    /// Added to the tokens before the blocks: cls `[D]`, patches `[h·w, D]`.
+    Learned { cls: Vec<f32>, patches: Vec<f32> },
+    /// Rotary tables `[h·w, head_dim]` for the patch tokens' q and k in every block.
+    Rope { cos: Vec<f32>, sin: Vec<f32> },
+}
+
 /// Output of [`Vit::forward`].
 pub struct VitOutput {
     /// `[B, D]`
@@ -348,6 +370,70 @@ impl Vit {
             blocks,
             norm,
         })
+    }
+
+    /// The patch embedding as a linear layer over `[3 · p · p]` patches in (c, ky, kx) order.
+    pub fn patch_embed(&self) -> &Linear {
+        &self.patch_embed
+    }
+
+    /// `[D]`
+    pub fn cls_token(&self) -> &[f32] {
+        &self.cls
+    }
+
+    /// `[registers · D]` (empty without registers).
+    pub fn register_tokens(&self) -> &[f32] {
+        &self.registers
+    }
+
+    /// The LayerNorm after the last block.
+    pub fn final_norm(&self) -> &LayerNorm {
+        &self.norm
+    }
+
+    /// The blocks' weights, first to last.
+    pub fn blocks(&self) -> impl Iterator<Item = BlockWeights<'_>> {
+        self.blocks.iter().map(|b| BlockWeights {
+            norm1: &b.norm1,
+            qkv: &b.qkv,
+            proj: &b.proj,
+            ls1: &b.ls1,
+            norm2: &b.norm2,
+            gate: b.gate.as_ref(),
+            fc1: &b.fc1,
+            fc2: &b.fc2,
+            ls2: &b.ls2,
+        })
+    }
+
+    /// The position encoding of a `(h, w)` patch grid.
+    pub fn grid_positions(&self, grid: (usize, usize)) -> GridPositions {
+        let enc = if self.grid_224.grid == grid {
+            None
+        } else {
+            Some(GridEncoding::new(
+                &self.config,
+                self.pos_table.as_ref(),
+                grid,
+            ))
+        };
+        let enc = enc.as_ref().unwrap_or(&self.grid_224);
+        match (&enc.learned, &enc.rope) {
+            (_, Some((cos, sin))) => GridPositions::Rope {
+                cos: cos.clone(),
+                sin: sin.clone(),
+            },
+            (Some((cls, patches)), None) => GridPositions::Learned {
+                cls: cls.clone(),
+                patches: patches.clone(),
+            },
+            // A learned position without its table cannot load (`Vit::load`).
+            (None, None) => GridPositions::Learned {
+                cls: vec![0.0; self.config.dim],
+                patches: vec![0.0; grid.0 * grid.1 * self.config.dim],
+            },
+        }
     }
 
     /// pixels: `[B, 3, H, W]` normalised → cls `[B, D]`, patches `[B, (H/p)(W/p), D]`.
