@@ -188,6 +188,25 @@ fn train_resume_extract_evaluate_and_draw() {
     let run = dir.path().join("run");
     let cfg = config(dir.path(), &data, &feats, &run);
 
+    // Data-parallel training needs a GPU build: on flex it is one line, before any work.
+    if seeker_model::device::backend_name() == "flex" {
+        let two = dir.path().join("two_devices.toml");
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        std::fs::write(
+            &two,
+            text.replace("[schedule]\n", "[schedule]\ndevices = 2\n"),
+        )
+        .unwrap();
+        let (code, _, err) = seeker(&["train", "--config", s(&two), "--quiet"]);
+        assert_eq!(code, 1, "{err}");
+        assert!(
+            err.contains("schedule.devices = 2: the flex backend has one device")
+                && err.trim().lines().count() == 1,
+            "{err}"
+        );
+        assert!(!run.exists(), "a refused run must leave no folder");
+    }
+
     // Straight run: every stage (coarse, + fine from τ = 2, trimming from 2τ = 4).
     let (code, _, err) = seeker(&["train", "--config", s(&cfg), "--quiet"]);
     assert_eq!(code, 0, "{err}");

@@ -173,6 +173,9 @@ pub struct ScheduleSection {
     pub task_balanced: bool,
     pub log_every: usize,
     pub checkpoint_every: usize,
+    /// Data-parallel devices: each step's batch is split over this many (a GPU build's CUDA
+    /// devices 0..N or wgpu GPUs), and burn's optimizer sums their gradients. 1: one device.
+    pub devices: usize,
 }
 
 impl Default for ScheduleSection {
@@ -184,6 +187,7 @@ impl Default for ScheduleSection {
             task_balanced: false,
             log_every: 50,
             checkpoint_every: 1_000,
+            devices: 1,
         }
     }
 }

@@ -75,6 +75,24 @@ pub fn inference() -> Device {
     }
 }
 
+/// The `n` devices of data-parallel training, each with autodiff: CUDA devices 0..n, or the
+/// first n discrete wgpu GPUs. `flex` has one device, so `n > 1` there is a one-line error.
+pub fn training_devices(n: usize) -> Result<Vec<Device>, String> {
+    match (backend_name(), n) {
+        (_, 0) => Err("schedule.devices: expected at least 1".into()),
+        (_, 1) => Ok(vec![training()]),
+        #[cfg(feature = "cuda")]
+        ("cuda", n) => Ok((0..n).map(|i| Device::cuda(i).autodiff()).collect()),
+        #[cfg(feature = "wgpu")]
+        ("wgpu", n) => Ok((0..n)
+            .map(|i| Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)).autodiff())
+            .collect()),
+        (b, n) => Err(format!(
+            "schedule.devices = {n}: the {b} backend has one device (data-parallel training needs a build with --features cuda or wgpu)"
+        )),
+    }
+}
+
 /// The device for training: [`inference`]'s with autodiff.
 pub fn training() -> Device {
     inference().autodiff()

@@ -95,6 +95,27 @@ pub struct Batch {
     pub first_view: Option<Tensor<3>>,
 }
 
+impl Batch {
+    /// Rows `range` of every part, moved to `device` (one shard of data-parallel training).
+    pub fn shard(&self, range: std::ops::Range<usize>, device: &Device) -> Batch {
+        let r = range;
+        Batch {
+            tokens: self.tokens.clone().slice(r.clone()).to_device(device),
+            task: self.task.clone().slice(r.clone()).to_device(device),
+            state: self.state.clone().slice(r.clone()).to_device(device),
+            head_state: self
+                .head_state
+                .as_ref()
+                .map(|t| t.clone().slice(r.clone()).to_device(device)),
+            actions: self.actions.clone().slice(r.clone()).to_device(device),
+            first_view: self
+                .first_view
+                .as_ref()
+                .map(|t| t.clone().slice(r.clone()).to_device(device)),
+        }
+    }
+}
+
 impl SeekerConfig {
     /// Width of the parts of the head's condition: per observation frame the context, the
     /// state and the first view's context, plus the projected task.

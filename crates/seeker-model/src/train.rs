@@ -5,8 +5,13 @@
 //! One step is four named parts, so a policy trainer reuses the same shape: the loss of the
 //! batch ([`Trainer::coarse_loss`]), trimming ([`Trainer::trimming`]), diagnostics
 //! ([`Trainer::diagnostics`]) and the update ([`Trainer::update`]).
+//!
+//! With `schedule.devices = N` (a GPU build) a step is data-parallel: the batch is split into N
+//! shards, each device runs the four parts on its shard with a replica of the models, and
+//! burn's `ModuleOptimizer::step_multi` sums the gradients (each shard's loss weighted by its
+//! share of the batch, so the sum is the whole batch's gradient).
 
-use burn::optim::ModuleOptimizer;
+use burn::optim::{GradientsParams, ModuleOptimizer, MultiGradientsParams};
 use burn::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -44,6 +49,32 @@ pub struct StepLog {
     /// Mean mass of the strongest patch of the coarse fused map.
     pub peak_mass: f32,
     pub stage: String,
+}
+
+impl StepLog {
+    /// One step's log from its shards' logs: every figure weighted by the shard's rows.
+    fn merge(parts: Vec<(usize, StepLog)>) -> StepLog {
+        let rows: usize = parts.iter().map(|p| p.0).sum();
+        let mean = |f: &dyn Fn(&StepLog) -> Option<f32>| -> Option<f32> {
+            let mut total = 0.0;
+            for (n, log) in &parts {
+                total += f(log)? * *n as f32;
+            }
+            Some(total / rows.max(1) as f32)
+        };
+        let Some((_, first)) = parts.first() else {
+            return StepLog::default();
+        };
+        StepLog {
+            loss: mean(&|l| Some(l.loss)).unwrap_or(f32::NAN),
+            fine_loss: mean(&|l| l.fine_loss),
+            trim_loss: mean(&|l| l.trim_loss),
+            trim_rows: mean(&|l| l.trim_rows),
+            box_cells: mean(&|l| Some(l.box_cells)).unwrap_or(f32::NAN),
+            peak_mass: mean(&|l| Some(l.peak_mass)).unwrap_or(f32::NAN),
+            ..first.clone()
+        }
+    }
 }
 
 /// The top-p box (in cells) of each row's fused map, grown to at least `min_cells` cells;
@@ -84,6 +115,8 @@ pub struct Trainer {
     optim: ModuleOptimizer,
     scheduler: DdpmScheduler,
     device: Device,
+    /// The data-parallel devices, `device` first; one: no data parallelism.
+    devices: Vec<Device>,
     pub step: usize,
 }
 
@@ -114,14 +147,18 @@ impl Trainer {
         resume: bool,
         embed: &mut dyn FnMut(&str) -> Result<Vec<f32>>,
     ) -> Result<Self> {
-        let device = crate::device::training();
+        let devices =
+            crate::device::training_devices(cfg.schedule.devices).map_err(SeekerError::Invalid)?;
+        let device = devices[0].clone();
         let ckpt = match RunDir::new(&cfg.run_dir).start(resume)? {
             Some(dir) => Some(Checkpoint::open(&dir.dir)?),
             None => None,
         };
         if let Some(c) = &ckpt {
+            // The length and the device count may change on resume.
             crate::run::check_resume(&c.config, &cfg, &c.dir, |s, g| {
-                s.schedule.steps = g.schedule.steps
+                s.schedule.steps = g.schedule.steps;
+                s.schedule.devices = g.schedule.devices;
             })?;
         }
         let mut first = match &cfg.first_view.checkpoint {
@@ -215,8 +252,22 @@ impl Trainer {
             optim,
             scheduler: DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100),
             device,
+            devices,
             step,
         })
+    }
+
+    /// Train data-parallel over `devices` (the first must be this trainer's device). A test on
+    /// one machine can pass the same device several times: the shards then run in turn, and
+    /// the step must equal the single-device one.
+    pub fn set_devices(&mut self, devices: Vec<Device>) -> Result<()> {
+        if devices.first() != Some(&self.device) {
+            return Err(SeekerError::Invalid(
+                "data-parallel devices: the first must be the trainer's own".into(),
+            ));
+        }
+        self.devices = devices;
+        Ok(())
     }
 
     /// Parameters of the coarse Seeker (readout + head).
@@ -230,19 +281,150 @@ impl Trainer {
 
     /// One optimizer step; returns the losses and the ROI diagnostics of the batch.
     pub fn step(&mut self) -> Result<StepLog> {
-        let step = self.step;
-        let lr = self.cfg.optim.lr_at(step, self.cfg.schedule.steps);
-        let (batch, mut rng) = self.batch(step)?;
-        let (loss, out) = self.coarse_loss(&batch, &mut rng)?;
+        let lr = self.cfg.optim.lr_at(self.step, self.cfg.schedule.steps);
+        let (batch, mut rng) = self.batch(self.step)?;
+        if self.devices.len() > 1 {
+            return self.step_parallel(&batch, &mut rng, lr);
+        }
+        let (total, log) =
+            self.total_loss(&self.coarse, self.fine.as_ref(), &batch, &mut rng, lr)?;
+        self.check_finite(&log)?;
+        self.update(total, lr);
+        Ok(log)
+    }
+
+    /// [`Trainer::step`] over the data-parallel devices: shard `i` of `k` is rows
+    /// `i·B/k .. (i+1)·B/k`, run on device `i` by replicas of the models; burn sums the
+    /// weighted gradients, and the updated models come back to the first device.
+    fn step_parallel(&mut self, batch: &Batch, rng: &mut ChaCha8Rng, lr: f64) -> Result<StepLog> {
+        let (coarse_grads, fine_grads, log) = self.shard_gradients(batch, rng, lr)?;
+        self.check_finite(&log)?;
+        // step_multi leaves each parameter on the device its gradients were summed on.
+        let coarse = self.coarse.clone();
+        self.coarse = self
+            .optim
+            .step_multi(lr, coarse, coarse_grads)
+            .fork(&self.device);
+        if let Some(fine) = self.fine.take() {
+            let trained = fine_grads.grads.iter().any(|(g, _)| !g.is_empty());
+            self.fine = Some(if trained {
+                self.optim
+                    .step_multi(lr, fine, fine_grads)
+                    .fork(&self.device)
+            } else {
+                fine
+            });
+        }
+        self.advance();
+        Ok(log)
+    }
+
+    /// Each shard's weighted gradients (coarse, fine) with its device, and the merged log.
+    fn shard_gradients(
+        &self,
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+        lr: f64,
+    ) -> Result<(MultiGradientsParams, MultiGradientsParams, StepLog)> {
+        let b = batch.tokens.dims()[0];
+        let k = self.devices.len().min(b);
+        let (mut coarse_grads, mut fine_grads) = (
+            MultiGradientsParams::default(),
+            MultiGradientsParams::default(),
+        );
+        let mut logs = Vec::with_capacity(k);
+        for (i, device) in self.devices.iter().take(k).enumerate() {
+            let rows = i * b / k..(i + 1) * b / k;
+            let n = rows.len();
+            let shard = batch.shard(rows, device);
+            let coarse = self.coarse.clone().fork(device);
+            let fine = self.fine.clone().map(|f| f.fork(device));
+            let (total, log) = self.total_loss(&coarse, fine.as_ref(), &shard, rng, lr)?;
+            let mut grads = (total * (n as f32 / b as f32)).backward();
+            let g = GradientsParams::from_module(&mut grads, &coarse);
+            coarse_grads.grads.push((g, device.clone()));
+            if let Some(f) = &fine {
+                let g = GradientsParams::from_module(&mut grads, f);
+                fine_grads.grads.push((g, device.clone()));
+            }
+            logs.push((n, log));
+        }
+        Ok((coarse_grads, fine_grads, StepLog::merge(logs)))
+    }
+
+    /// The coarse Seeker's gradient on this step's batch, flattened in parameter order: what
+    /// the next update applies, summed over the data-parallel shards. For checks (Adam's step
+    /// hides a gradient's scale); it changes nothing.
+    pub fn coarse_gradient(&self) -> Result<Vec<f32>> {
+        let lr = self.cfg.optim.lr_at(self.step, self.cfg.schedule.steps);
+        let (batch, mut rng) = self.batch(self.step)?;
+        let mut grads = if self.devices.len() > 1 {
+            self.shard_gradients(&batch, &mut rng, lr)?.0
+        } else {
+            let (total, _) =
+                self.total_loss(&self.coarse, self.fine.as_ref(), &batch, &mut rng, lr)?;
+            let mut g = total.backward();
+            MultiGradientsParams {
+                grads: vec![(
+                    GradientsParams::from_module(&mut g, &self.coarse),
+                    self.device.clone(),
+                )],
+            }
+        };
+        struct Take<'a> {
+            grads: &'a mut MultiGradientsParams,
+            out: Vec<Tensor<1>>,
+        }
+        impl burn::module::ModuleVisitor for Take<'_> {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                if let Some((g, _)) = self.grads.remove::<D>(p.id) {
+                    let n = g.shape().num_elements();
+                    self.out.push(g.reshape([n]));
+                }
+            }
+        }
+        let mut take = Take {
+            grads: &mut grads,
+            out: Vec::new(),
+        };
+        self.coarse.visit(&mut take);
+        let mut flat = Vec::new();
+        for g in take.out {
+            flat.extend(tensor_vec(g)?);
+        }
+        Ok(flat)
+    }
+
+    fn check_finite(&self, log: &StepLog) -> Result<()> {
+        if !log.loss.is_finite() {
+            return Err(SeekerError::Invalid(format!(
+                "loss is {} at step {}; lower optim.lr",
+                log.loss, self.step
+            )));
+        }
+        Ok(())
+    }
+
+    /// The step's total loss on `batch` with these models (the trainer's own, or their
+    /// replicas on a data-parallel device), and its log.
+    fn total_loss(
+        &self,
+        coarse: &Seeker,
+        fine: Option<&Seeker>,
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+        lr: f64,
+    ) -> Result<(Tensor<1>, StepLog)> {
+        let (loss, out) = self.coarse_loss(coarse, batch, rng)?;
         let (_, coarse_cells) = box_masks(&out, self.grid(), &self.cfg.roi.config(), 0)?;
         let mut log = StepLog {
-            step,
+            step: self.step,
             lr,
             loss: loss.clone().into_scalar::<f32>(),
             stage: "coarse".into(),
             ..StepLog::default()
         };
-        let total = match self.trimming(&batch, &out, &coarse_cells, &mut rng, &mut log)? {
+        let total = match self.trimming(fine, batch, &out, &coarse_cells, rng, &mut log)? {
             Some((fine, trim)) => {
                 // trim.average_branches: the two action losses averaged (the authors'
                 // `loss /= 2`), L_trim added after.
@@ -259,14 +441,7 @@ impl Trainer {
             None => loss,
         };
         self.diagnostics(&out, &coarse_cells, &mut log)?;
-        if !log.loss.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {} at step {step}; lower optim.lr",
-                log.loss
-            )));
-        }
-        self.update(total, lr);
-        Ok(log)
+        Ok((total, log))
     }
 
     /// Batch `step` and the generator of its timesteps. Noise and timesteps depend on
@@ -289,11 +464,12 @@ impl Trainer {
     /// The coarse Seeker's action loss on the batch → (loss `[1]`, its readout outputs).
     pub fn coarse_loss(
         &self,
+        coarse: &Seeker,
         batch: &Batch,
         rng: &mut ChaCha8Rng,
     ) -> Result<(Tensor<1>, ReadoutOutput)> {
         let m = &self.cfg.model;
-        self.coarse.loss(
+        coarse.loss(
             m.objective,
             batch,
             None,
@@ -309,6 +485,7 @@ impl Trainer {
     /// off; no `L_trim` before 2τ) and logs them.
     pub fn trimming(
         &self,
+        fine: Option<&Seeker>,
         batch: &Batch,
         coarse_out: &ReadoutOutput,
         coarse_cells: &[bool],
@@ -322,10 +499,12 @@ impl Trainer {
         } else {
             trim::stage(self.step, tau)
         };
-        let (Some(fine), Stage::CoarseAndFine | Stage::Trimming) = (&self.fine, stage) else {
+        let (Some(fine), Stage::CoarseAndFine | Stage::Trimming) = (fine, stage) else {
             return Ok(None);
         };
         let m = &cfg.model;
+        // The batch's device: a data-parallel shard's, or the trainer's own.
+        let device = batch.tokens.device();
         let grid = self.grid();
         let np = grid.0 * grid.1;
         let n = coarse_cells.len() / np;
@@ -333,7 +512,7 @@ impl Trainer {
             .iter()
             .map(|&v| if v { 1.0 } else { 0.0 })
             .collect();
-        let key = Tensor::<1>::from_floats(key.as_slice(), &self.device).reshape([n, np]);
+        let key = Tensor::<1>::from_floats(key.as_slice(), &device).reshape([n, np]);
         let (fine_loss, fine_out) = fine.loss(
             m.objective,
             batch,
@@ -353,7 +532,7 @@ impl Trainer {
         let trim = match cfg.trim.target {
             TrimTarget::Paper => {
                 let fine_box =
-                    Tensor::<1>::from_floats(fine_box.as_slice(), &self.device).reshape([n, np]);
+                    Tensor::<1>::from_floats(fine_box.as_slice(), &device).reshape([n, np]);
                 let rows = trim::active_rows(
                     coarse_cells,
                     &fine_cells,
@@ -363,7 +542,7 @@ impl Trainer {
                 )
                 .map(|keep| {
                     log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
-                    Tensor::<1>::from_floats(keep.as_slice(), &self.device)
+                    Tensor::<1>::from_floats(keep.as_slice(), &device)
                 });
                 trim::trim_loss(
                     coarse_out.head_maps.clone(),
@@ -383,8 +562,7 @@ impl Trainer {
                             .map(|v| v as u8 as f32),
                     );
                 }
-                let target =
-                    Tensor::<1>::from_floats(target.as_slice(), &self.device).reshape([n, np]);
+                let target = Tensor::<1>::from_floats(target.as_slice(), &device).reshape([n, np]);
                 let weights = tensor_vec(coarse_out.head_weights.clone())?;
                 let keep = self.meta_heads() - cfg.roi.drop_heads;
                 trim::trim_loss_authors(coarse_out.head_maps.clone(), &weights, target, keep)
@@ -441,6 +619,11 @@ impl Trainer {
         if let Some(fine) = self.fine.take() {
             self.fine = Some(apply(&mut self.optim, lr, fine, &mut grads));
         }
+        self.advance();
+    }
+
+    /// The EMA after an update, and the next step.
+    fn advance(&mut self) {
         let decay = self.cfg.optim.ema_decay_after(self.step);
         let ema = self.ema.clone();
         self.ema = ema_update(ema, &self.coarse, decay);

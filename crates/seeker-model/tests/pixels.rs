@@ -1,8 +1,9 @@
 //! Training from pixels: the tokens a batch computes through the backbone from the stored
 //! frames equal the feature cache's for the centre view (so the two paths train the same
 //! model), and the augmented views are fresh crops and overlays, drawn again identically for
-//! the same step (so a resumed pixel run repeats its batches). Real EfficientNet-Lite0 weights
-//! (`scripts/setup.sh`).
+//! the same step (so a resumed pixel run repeats its batches); the ViTs on burn's device give
+//! the kernels' tokens; a data-parallel step equals the single-device one. Real
+//! EfficientNet-Lite0 weights (`scripts/setup.sh`).
 
 use std::path::{Path, PathBuf};
 
@@ -210,4 +211,165 @@ fn device_vit_matches_the_cpu_kernels() {
             }
         }
     }
+}
+
+/// In a GPU build, a ViT's pixel batches are embedded on the device (`backbone_device`), and
+/// the centre view's tokens equal the cached ones (the CPU kernels, stored in half precision).
+/// `cargo test --release -p seeker-model --features wgpu --test pixels` (lavapipe runs it).
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
+#[test]
+fn a_gpu_build_embeds_pixel_batches_on_the_device() {
+    use seeker_vision::testing::Manifest;
+    use seeker_vision::weights::write_f32;
+    assert_ne!(seeker_model::device::backend_name(), "flex");
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    make_dataset(&data);
+    let kind = BackboneKind::Dinov3Vits16;
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../seeker-vision/tests/fixtures/dinov3-vits16/manifest.json");
+    let vit = dir.path().join("vit.safetensors");
+    write_f32(&vit, &Manifest::read(&fixture).unwrap().tensors()).unwrap();
+    let backbone = Backbone::load(kind, &vit).unwrap();
+    let textures = TextureBank::procedural(4, 64, 0).unwrap();
+    let feats = dir.path().join("d.features");
+    let build = BuildConfig {
+        camera: "agentview".into(),
+        augment: AugmentSpec {
+            count: 0,
+            seed: 0,
+            crop_px: 224,
+            overlay_alpha: 0.6,
+            overlay_prob: 0.5,
+            textures: "procedural:4:0".into(),
+            policy: None,
+        },
+        textures: &textures,
+        batch_frames: 4,
+        boxes: None,
+        masks: None,
+    };
+    let ds = Dataset::open(&data).unwrap();
+    cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
+    let with_vit = |features: Option<PathBuf>| {
+        let mut cfg = config(&data, features);
+        cfg.pixels.backbone = kind.name().into();
+        cfg.pixels.weights = vit.clone();
+        cfg
+    };
+    let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
+    let cached = TrainingSet::load(&with_vit(Some(feats)), None, &mut embed, None).unwrap();
+    let pixels = TrainingSet::load(&with_vit(None), None, &mut embed, None).unwrap();
+    let device = seeker_model::device::training();
+    let a = values(cached.batch(1, 2, false, &device).unwrap().tokens);
+    let p = values(pixels.batch(1, 2, false, &device).unwrap().tokens);
+    assert_eq!(a.len(), p.len());
+    // The cache rounds to half precision (2^-11 relative); the device may differ from the
+    // kernels by the parity tolerance, 1e-4.
+    let worst = p
+        .iter()
+        .zip(&a)
+        .map(|(x, y)| (x - y).abs() - (x.abs() / 2048.0 + 1e-4))
+        .fold(f32::NEG_INFINITY, f32::max);
+    assert!(
+        worst <= 0.0,
+        "device tokens differ from the cache's by {worst:e} beyond f16 rounding + 1e-4"
+    );
+}
+
+/// Every float parameter of a module, in visiting order.
+fn parameters<M: burn::module::Module>(m: &M) -> Vec<f32> {
+    struct Collect(Vec<f32>);
+    impl burn::module::ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            self.0
+                .extend(p.val().into_data().try_to_vec::<f32>().unwrap());
+        }
+    }
+    let mut c = Collect(Vec::new());
+    m.visit(&mut c);
+    c.0
+}
+
+/// Data-parallel training (`schedule.devices`): a step whose batch of 5 is split into shards of
+/// 2 and 3 rows gives the single-device step, through the coarse stage, the fine branch and
+/// trimming (τ = 1): the same gradient, the same losses, and the same EMA weights after three
+/// steps, within 1e-5.
+/// The regression objective draws no noise, so the shards see what the whole batch sees. On one
+/// machine both shards run on the same device, in turn; a GPU build sends them to two.
+#[test]
+fn a_data_parallel_step_equals_the_single_device_step() {
+    use seeker_model::diffusion_head::Objective;
+    use seeker_model::train::Trainer;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    make_dataset(&data);
+    let mut cfg = config(&data, None);
+    cfg.model.objective = Objective::Regression;
+    cfg.model.down_dims = vec![32, 64];
+    cfg.optim.batch_size = 5;
+    cfg.schedule.steps = 3;
+    cfg.schedule.augmented_views = false;
+    cfg.trim.tau_steps = 1;
+    cfg.trim.ramp_steps = 0;
+    let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
+    cfg.run_dir = dir.path().join("one");
+    let mut one = Trainer::new(cfg.clone(), false, &mut embed).unwrap();
+    cfg.run_dir = dir.path().join("two");
+    let mut two = Trainer::new(cfg, false, &mut embed).unwrap();
+    let device = seeker_model::device::training();
+    two.set_devices(vec![device.clone(), device]).unwrap();
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * a.abs().max(1.0);
+    let initial = parameters(one.ema());
+    let mut stages = Vec::new();
+    for _ in 0..3 {
+        // The gradient itself: Adam's update is blind to a gradient's scale.
+        let (ga, gb) = (
+            one.coarse_gradient().unwrap(),
+            two.coarse_gradient().unwrap(),
+        );
+        assert_eq!(ga.len(), gb.len());
+        let scale = ga.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let worst = ga
+            .iter()
+            .zip(&gb)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            scale > 0.0 && worst <= 1e-5 * scale,
+            "step {}: gradients differ by {worst:e} (largest {scale:e})",
+            one.step
+        );
+        let (a, b) = (one.step().unwrap(), two.step().unwrap());
+        assert!(
+            close(a.loss, b.loss),
+            "step {}: loss {} vs {}",
+            a.step,
+            a.loss,
+            b.loss
+        );
+        for (what, x, y) in [
+            ("fine loss", a.fine_loss, b.fine_loss),
+            ("trim loss", a.trim_loss, b.trim_loss),
+        ] {
+            assert_eq!(x.is_some(), y.is_some(), "step {}: {what}", a.step);
+            if let (Some(x), Some(y)) = (x, y) {
+                assert!(close(x, y), "step {}: {what} {x} vs {y}", a.step);
+            }
+        }
+        assert_eq!(a.stage, b.stage);
+        stages.push(a.stage);
+    }
+    assert_eq!(stages, ["coarse", "coarse+fine", "trimming"]);
+    let (pa, pb) = (parameters(one.ema()), parameters(two.ema()));
+    assert_eq!(pa.len(), pb.len());
+    let worst = pa
+        .iter()
+        .zip(&pb)
+        .map(|(x, y)| (x - y).abs() / x.abs().max(1.0))
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst <= 1e-5,
+        "EMA weights differ by {worst:e} after three steps"
+    );
+    assert_ne!(pa, initial, "three steps must have moved the weights");
 }
