@@ -336,6 +336,12 @@ impl Trainer {
         for (i, device) in self.devices.iter().take(k).enumerate() {
             let rows = i * b / k..(i + 1) * b / k;
             let n = rows.len();
+            if i > 0 {
+                // The first device was seeded by `batch`; the others from (seed, step, shard),
+                // so a resumed data-parallel run draws the same noise again.
+                let seed = self.cfg.schedule.seed.wrapping_add(1 + self.step as u64);
+                device.seed(seed.wrapping_mul(0x9E37_79B9) ^ (i as u64).wrapping_mul(0xA076_1D64));
+            }
             let shard = batch.shard(rows, device);
             let coarse = self.coarse.clone().fork(device);
             let fine = self.fine.clone().map(|f| f.fork(device));
