@@ -74,18 +74,8 @@ fn config(data: &Path, features: Option<PathBuf>) -> TrainConfig {
     cfg
 }
 
-fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().try_to_vec::<f32>().unwrap()
-}
-
-#[test]
-fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("d.hdf5");
-    make_dataset(&data);
-    let feats = dir.path().join("d.features");
-    let ds = Dataset::open(&data).unwrap();
-    let backbone = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+/// The agentview tokens of every frame's centre view (no augmented views) into `out`.
+fn centre_cache(ds: &Dataset, backbone: &Backbone, out: &Path) {
     let textures = TextureBank::procedural(4, 64, 0).unwrap();
     let build = BuildConfig {
         camera: "agentview".into(),
@@ -103,7 +93,22 @@ fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
         boxes: None,
         masks: None,
     };
-    cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
+    cache::build(ds, backbone, &build, out, &mut |_| {}, &|| false).unwrap();
+}
+
+fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap()
+}
+
+#[test]
+fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    make_dataset(&data);
+    let feats = dir.path().join("d.features");
+    let ds = Dataset::open(&data).unwrap();
+    let backbone = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
+    centre_cache(&ds, &backbone, &feats);
 
     let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
     let cached = TrainingSet::load(&config(&data, Some(feats)), None, &mut embed, None).unwrap();
@@ -230,27 +235,12 @@ fn a_gpu_build_embeds_pixel_batches_on_the_device() {
         .join("../seeker-vision/tests/fixtures/dinov3-vits16/manifest.json");
     let vit = dir.path().join("vit.safetensors");
     write_f32(&vit, &Manifest::read(&fixture).unwrap().tensors()).unwrap();
-    let backbone = Backbone::load(kind, &vit).unwrap();
-    let textures = TextureBank::procedural(4, 64, 0).unwrap();
     let feats = dir.path().join("d.features");
-    let build = BuildConfig {
-        camera: "agentview".into(),
-        augment: AugmentSpec {
-            count: 0,
-            seed: 0,
-            crop_px: 224,
-            overlay_alpha: 0.6,
-            overlay_prob: 0.5,
-            textures: "procedural:4:0".into(),
-            policy: None,
-        },
-        textures: &textures,
-        batch_frames: 4,
-        boxes: None,
-        masks: None,
-    };
-    let ds = Dataset::open(&data).unwrap();
-    cache::build(&ds, &backbone, &build, &feats, &mut |_| {}, &|| false).unwrap();
+    centre_cache(
+        &Dataset::open(&data).unwrap(),
+        &Backbone::load(kind, &vit).unwrap(),
+        &feats,
+    );
     let with_vit = |features: Option<PathBuf>| {
         let mut cfg = config(&data, features);
         cfg.pixels.backbone = kind.name().into();
