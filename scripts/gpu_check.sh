@@ -19,11 +19,12 @@
 #   backbone  ROI extraction's front: DINOv3 ViT-S/16 from pixels on the GPU (burn's tensor ops,
 #             seeker_model::backbone_device), ms per frame at batch 1 and 16, and its tokens'
 #             largest difference from the CPU kernels. Target < 3 ms per frame (the paper ≈ 12).
-#   readout   a Seeker training step (readout + U-Net, forward, backward, AdamW) at batch 128 (READOUT_BATCH) on
-#             ViT-S tokens (D = 384, 14 × 14), the paper's head [256, 512, 1024].
-#   pixels    a training step at batch 128 from pixels: the backbone at batch 256 (two
-#             observation frames) plus the readout step (the sum of the two measured figures).
-#   serve     with POLICY_RUN and DATASET set: `seeker bench policy`'s control step.
+#   readout   a Seeker training step (readout + U-Net, forward, backward, AdamW) at batch
+#             READOUT_BATCH (128) on ViT-S tokens (D = 384, 14 × 14), the paper's head
+#             [256, 512, 1024].
+#   pixels    the same step from pixels: the backbone at twice the batch (two observation
+#             frames) plus the readout step (the sum of the two measured figures).
+#   policy    with POLICY_RUN and DATASET set: `seeker bench policy`'s control step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/gpu_check}
@@ -43,9 +44,9 @@ else
   log "building with --features $FEATURE (offline)"
   cargo build --release --locked --offline -p seeker-cli --features "$FEATURE"
   S=target/release/seeker
-  log "parity suite: the $FEATURE backend against flex"
+  log "parity suite: the $FEATURE backend against flex, and the GPU-build pixel tests"
   if cargo test --release --locked --offline -p seeker-model --features "$FEATURE" \
-      --test backend_parity > "$OUT/parity.log" 2>&1; then
+      --test backend_parity --test pixels > "$OUT/parity.log" 2>&1; then
     parity=passed
   else
     parity=failed
