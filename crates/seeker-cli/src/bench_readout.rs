@@ -64,6 +64,10 @@ struct Report {
     train_step_ms: f64,
     forward_ms: f64,
     roi_extraction_ms_per_frame: f64,
+    /// A trimming step's boxes for the batch's frames, drawn on the host from read-back maps.
+    batch_boxes_host_ms: f64,
+    /// The same boxes as tensor operations on the device (`roi_device::roi_boxes`).
+    batch_boxes_device_ms: f64,
     backend: &'static str,
     torch_train_step_ms: Option<f64>,
     ratio_vs_torch: Option<f64>,
@@ -126,6 +130,7 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
             .try_to_vec::<f32>()
             .map_err(|e| anyhow::anyhow!("reading the readout's maps back: {e:?}"))
     };
+    let (maps_t, weights_t) = (out.head_maps.clone(), out.head_weights.clone());
     let maps: Vec<f32> = read(out.head_maps)?;
     let weights: Vec<f32> = read(out.head_weights.unsqueeze_dim(2))?;
     let forward_ms = 1e3 * t.elapsed().as_secs_f64();
@@ -147,6 +152,40 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         )?;
     }
     let extract_ms = 1e3 * t.elapsed().as_secs_f64();
+    // A trimming step's boxes for the whole batch (top-p, tight box, a 4-cell floor), as a
+    // mask on the device: drawn per frame by the host code from read-back maps (what `flex`
+    // trains with), and as `roi_device`'s tensor operations (what a GPU trains with). Each ends
+    // reading the mask back, so both are timed to completion.
+    let grid = (14, 14);
+    let roi_cfg = RoiConfig::default();
+    let t = Instant::now();
+    let (m, w) = (
+        read(maps_t.clone())?,
+        read(weights_t.clone().unsqueeze_dim(2))?,
+    );
+    let mut flat = Vec::with_capacity(frames * 196);
+    for i in 0..frames {
+        let cells = roi::roi_cells(
+            &m[i * 1176..(i + 1) * 1176],
+            &w[i * 6..(i + 1) * 6],
+            grid,
+            &roi_cfg,
+        )?;
+        flat.extend(
+            seeker_model::trim::grow_box(&cells, grid, 4)
+                .into_iter()
+                .map(|v| v as u8 as f32),
+        );
+    }
+    let mask = Tensor::<1>::from_floats(flat.as_slice(), &cpu).reshape([frames, 196]);
+    read(mask.unsqueeze_dim(2))?;
+    let host_boxes_ms = 1e3 * t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mask = seeker_model::roi_device::roi_boxes(maps_t, weights_t, grid, &roi_cfg)
+        .grow(4)
+        .cells();
+    read(mask.unsqueeze_dim(2))?;
+    let device_boxes_ms = 1e3 * t.elapsed().as_secs_f64();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -180,6 +219,8 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
         train_step_ms,
         forward_ms,
         roi_extraction_ms_per_frame: (forward_ms + extract_ms) / frames as f64,
+        batch_boxes_host_ms: host_boxes_ms,
+        batch_boxes_device_ms: device_boxes_ms,
         backend: seeker_model::device::backend_name(),
         torch_train_step_ms: torch_ms,
         ratio_vs_torch: torch_ms.map(|t| train_step_ms / t),
@@ -200,6 +241,10 @@ pub fn bench_readout(args: ReadoutArgs) -> Result<ExitCode> {
             println!("  PyTorch 2.15, same modules and shapes, {threads} threads: {t:.1} ms -> ratio {r:.2}x");
         }
         println!("  ROI extraction from cached tokens: {:.3} ms/frame (readout {:.1} ms for {frames} frames)", report.roi_extraction_ms_per_frame, forward_ms);
+        println!(
+            "  a trimming step's boxes for {frames} frames: {:.2} ms by the host code from read-back maps (flex trains so), {:.2} ms as tensor operations (the GPU path) on {}",
+            report.batch_boxes_host_ms, report.batch_boxes_device_ms, report.backend
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -101,8 +101,9 @@ pub(crate) trait Steps {
     type Log: serde::Serialize;
     /// Optimizer steps done.
     fn done(&self) -> usize;
-    /// One step; its log's own step number.
-    fn step(&mut self) -> Result<(Self::Log, usize)>;
+    /// One step; its log's own step number. With `read` the log's figures are read back
+    /// (and a non-finite loss refused); without, the step need not wait for the device.
+    fn step(&mut self, read: bool) -> Result<(Self::Log, usize)>;
     /// Stamps the wall-clock figures into a log.
     fn stamp(log: &mut Self::Log, elapsed_s: f64, steps_per_s: f64);
     /// The progress bar's message for a log.
@@ -154,7 +155,13 @@ pub(crate) fn drive<T: Steps>(t: &mut T, run: &RunDir, s: &Schedule) -> Result<E
             );
             return Ok(ExitCode::from(130));
         }
-        let (mut log, step) = t.step()?;
+        // Read the step's figures back only where they are used: the logged steps, and the
+        // step before each checkpoint (whose loss must be finite before it is saved).
+        let next = t.done() + 1;
+        let read = t.done().is_multiple_of(s.log_every.max(1))
+            || next == stop
+            || next.is_multiple_of(s.checkpoint_every.max(1));
+        let (mut log, step) = t.step(read)?;
         let done = t.done();
         let elapsed = start.elapsed().as_secs_f64();
         T::stamp(&mut log, elapsed, (done - first) as f64 / elapsed.max(1e-9));
@@ -185,9 +192,9 @@ pub(crate) fn drive<T: Steps>(t: &mut T, run: &RunDir, s: &Schedule) -> Result<E
     Ok(ExitCode::SUCCESS)
 }
 
-/// `impl Steps` for a trainer whose `step()` returns a log with `step`, `elapsed_s` and
-/// `steps_per_s` fields, `step` counts its optimizer steps and `save()` writes a checkpoint;
-/// only the progress bar's message differs.
+/// `impl Steps` for a trainer whose `step_reading(read)` returns a log with `step`,
+/// `elapsed_s` and `steps_per_s` fields, `step` counts its optimizer steps and `save()` writes
+/// a checkpoint; only the progress bar's message differs.
 macro_rules! steps_for {
     ($trainer:ty, $log:ty, |$l:ident| $message:expr) => {
         impl $crate::train::Steps for $trainer {
@@ -197,8 +204,8 @@ macro_rules! steps_for {
                 self.step
             }
 
-            fn step(&mut self) -> anyhow::Result<(Self::Log, usize)> {
-                let log = <$trainer>::step(self)?;
+            fn step(&mut self, read: bool) -> anyhow::Result<(Self::Log, usize)> {
+                let log = <$trainer>::step_reading(self, read)?;
                 let step = log.step;
                 Ok((log, step))
             }

@@ -93,6 +93,12 @@ pub fn training_devices(n: usize) -> Result<Vec<Device>, String> {
     }
 }
 
+/// Whether tensors on `device` live in host memory (the `flex` CPU backend, with or without
+/// autodiff), so that reading one back costs no device synchronisation.
+pub fn host_resident(device: &Device) -> bool {
+    device.clone().inner() == Device::flex()
+}
+
 /// The device for training: [`inference`]'s with autodiff.
 pub fn training() -> Device {
     inference().autodiff()
@@ -120,6 +126,7 @@ mod tests {
             return;
         }
         assert_eq!(backend_name(), "flex");
+        assert!(host_resident(&training()) && host_resident(&inference()));
         // Autodiff: a gradient flows on the training device and not on the inference one.
         let x = Tensor::<1>::from_floats([1.0, 2.0, 3.0], &training()).require_grad();
         let g = (x.clone() * x.clone()).sum().backward();

@@ -12,6 +12,7 @@
 //! | | [`optim`] | DP's AdamW, cosine schedule with warm-up, EMA — for any model |
 //! | | [`scheduler`] | DDPM and DDIM over device tensors (the `Scheduler` trait) |
 //! | | [`roi`] | §3 "Action-supervised ROI interface", App. A.2 mask extraction: drop the two lowest heads, top-p mask, tight box |
+//! | | [`roi_device`] | the same boxes for a batch on the maps' device (ranks, top-p, square, grow): a training step that never reads its maps back |
 //! | | [`roi_metrics`] | ROI quality against oracle boxes: hit rate, IoU, area, peak rate, grid ceiling |
 //! | | [`trim`] | App. A.2 coarse-to-fine attention trimming: stages, box mask, `L_trim` |
 //! | | [`keyframes`] | keyframe score: cosine distance between consecutive contexts |
@@ -41,6 +42,7 @@ pub mod optim;
 pub mod proprio;
 pub mod pth;
 pub mod roi;
+pub mod roi_device;
 pub mod roi_metrics;
 pub mod scheduler;
 pub mod trim;

@@ -36,10 +36,11 @@ use burn::prelude::*;
 use burn::tensor::activation::{gelu, softmax};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{self, tensor_vec, SeekerError};
+use crate::error::{self, SeekerError};
 pub use crate::nn::entmax::AttentionKind;
 use crate::nn::{entmax::entmax, mish};
-use crate::roi::{roi_cells, RoiConfig};
+use crate::roi::RoiConfig;
+use crate::roi_device::CellBoxes;
 
 /// How the head weights ω are scored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -364,15 +365,15 @@ impl Readout {
     }
 
     /// The box mask `[B, Np]` (1 inside) of each row's last-round maps `[B, H, Np]` and
-    /// weights `[B, H]`; a row whose map has no mass (NaN) keeps every token. A failed
-    /// read-back or maps off the grid are errors: the bottleneck is never silently off.
+    /// weights `[B, H]` (on the maps' device off `flex`); a row whose map is not finite keeps
+    /// every token. Maps off the grid are an error: the bottleneck is never silently off.
     fn box_mask(
         &self,
         roi: &RoiConfig,
         maps: &Tensor<3>,
         weights: &Tensor<2>,
     ) -> error::Result<Tensor<2>> {
-        let [b, h, np] = maps.dims();
+        let np = maps.dims()[2];
         let grid = (self.grid_h, self.grid_w);
         if np != grid.0 * grid.1 {
             return Err(SeekerError::Invalid(format!(
@@ -380,23 +381,15 @@ impl Readout {
                 grid.0, grid.1
             )));
         }
-        let m = tensor_vec(maps.clone().detach())?;
-        let w = tensor_vec(weights.clone().detach())?;
-        let mut flat = vec![1.0f32; b * np];
-        for (i, row) in flat.chunks_mut(np).enumerate() {
-            let Ok(cells) = roi_cells(
-                &m[i * h * np..(i + 1) * h * np],
-                &w[i * h..(i + 1) * h],
-                grid,
-                roi,
-            ) else {
-                continue;
-            };
-            for (v, inside) in row.iter_mut().zip(cells) {
-                *v = if inside { 1.0 } else { 0.0 };
-            }
-        }
-        Ok(Tensor::<1>::from_floats(flat.as_slice(), &maps.device()).reshape([b, np]))
+        // Off `flex` drawn on the maps' device: the forward never reads its maps back.
+        Ok(CellBoxes::draw(
+            maps.clone().detach(),
+            weights.clone().detach(),
+            grid,
+            roi,
+            0,
+        )?
+        .cells())
     }
 
     /// The fixed position embedding `[Np, D]` when it applies to `np` tokens of width `d`.

@@ -586,8 +586,14 @@ impl Rvt2Trainer {
         ))
     }
 
-    /// One optimizer step.
+    /// One optimizer step, its loss and peak accuracy read back.
     pub fn step(&mut self) -> Result<Rvt2StepLog> {
+        self.step_reading(true)
+    }
+
+    /// One optimizer step; the loss (checked) and the peak accuracy are read back only with
+    /// `read`, NaN otherwise.
+    pub fn step_reading(&mut self, read: bool) -> Result<Rvt2StepLog> {
         let step = self.step;
         let lr = self.cfg.lr_at(step);
         self.device.seed(
@@ -604,19 +610,24 @@ impl Rvt2Trainer {
         let targets =
             Tensor::<1>::from_floats(targets.as_slice(), &self.device).reshape([b, g[0] * g[1]]);
         let logits = self.model.forward(tokens, grip, task);
-        let peaks = tensor_vec(logits.clone().argmax(1).float())?;
-        let acc = peaks
-            .iter()
-            .zip(&cells)
-            .filter(|(p, c)| **p as usize == **c)
-            .count() as f32
-            / b as f32;
+        let (mut acc, mut value) = (f32::NAN, f32::NAN);
+        if read {
+            let peaks = tensor_vec(logits.clone().argmax(1).float())?;
+            acc = peaks
+                .iter()
+                .zip(&cells)
+                .filter(|(p, c)| **p as usize == **c)
+                .count() as f32
+                / b as f32;
+        }
         let loss = heatmap_loss(logits, targets);
-        let value = loss.clone().into_scalar::<f32>();
-        if !value.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {value} at step {step}; lower optim.lr"
-            )));
+        if read {
+            value = loss.clone().into_scalar::<f32>();
+            if !value.is_finite() {
+                return Err(SeekerError::Invalid(format!(
+                    "loss is {value} at step {step}; lower optim.lr"
+                )));
+            }
         }
         let mut grads = loss.backward();
         let model = self.model.clone();

@@ -22,7 +22,8 @@ use crate::error::{tensor_vec, Result, SeekerError};
 use crate::extract::first_view_contexts;
 use crate::optim::{adamw, apply, ema_update};
 use crate::readout::ReadoutOutput;
-use crate::roi::{self, RoiConfig};
+use crate::roi::RoiConfig;
+use crate::roi_device::CellBoxes;
 use crate::run::RunDir;
 use crate::samples::{FirstViewSource, TrainingSet};
 use crate::scheduler::{DdpmScheduler, NoiseSchedule};
@@ -77,31 +78,27 @@ impl StepLog {
     }
 }
 
-/// The top-p box (in cells) of each row's fused map, grown to at least `min_cells` cells;
-/// maps `[N, H, Np]`, weights `[N, H]` → `[N · Np]` (1 inside the box).
-fn box_masks(
+/// The ROI boxes of a readout output, drawn as extraction draws them (top-p set, box of the
+/// configured shape) and grown to at least `min_cells` cells: on the device off `flex`, so
+/// the step never waits for it ([`CellBoxes::draw`]).
+fn step_boxes(
     out: &ReadoutOutput,
     grid: (usize, usize),
     roi: &RoiConfig,
     min_cells: usize,
-) -> Result<(Vec<f32>, Vec<bool>)> {
-    let [n, h, np] = out.head_maps.dims();
-    let maps: Vec<f32> = tensor_vec(out.head_maps.clone())?;
-    let weights: Vec<f32> = tensor_vec(out.head_weights.clone())?;
-    let mut cells = Vec::with_capacity(n * np);
-    let mut flat = Vec::with_capacity(n * np);
-    for i in 0..n {
-        let cells_i = roi::roi_cells(
-            &maps[i * h * np..(i + 1) * h * np],
-            &weights[i * h..(i + 1) * h],
-            grid,
-            roi,
-        )?;
-        let b = trim::grow_box(&cells_i, grid, min_cells);
-        flat.extend(b.iter().map(|&v| if v { 1.0 } else { 0.0 }));
-        cells.extend(b);
-    }
-    Ok((flat, cells))
+) -> Result<CellBoxes> {
+    CellBoxes::draw(
+        out.head_maps.clone().detach(),
+        out.head_weights.clone().detach(),
+        grid,
+        roi,
+        min_cells,
+    )
+}
+
+/// A scalar `[1]` read back to the host: only on the steps that log.
+fn scalar(t: &Tensor<1>) -> f32 {
+    t.clone().into_scalar::<f32>()
 }
 
 /// A training run: the coarse Seeker, its EMA, the fine branch when trimming is on.
@@ -281,14 +278,23 @@ impl Trainer {
 
     /// One optimizer step; returns the losses and the ROI diagnostics of the batch.
     pub fn step(&mut self) -> Result<StepLog> {
+        self.step_reading(true)
+    }
+
+    /// One optimizer step. With `read` the losses and the ROI diagnostics come back into the
+    /// log and a non-finite loss is refused. Without, the log's figures are NaN and, off
+    /// `flex`, nothing is read back (trimming's ROI boxes are drawn on the device), so a GPU
+    /// step never waits for the host. `seeker train` reads on the steps it logs and on the step
+    /// before each checkpoint.
+    pub fn step_reading(&mut self, read: bool) -> Result<StepLog> {
         let lr = self.cfg.optim.lr_at(self.step, self.cfg.schedule.steps);
         let (batch, mut rng) = self.batch(self.step)?;
         if self.devices.len() > 1 {
-            return self.step_parallel(&batch, &mut rng, lr);
+            return self.step_parallel(&batch, &mut rng, lr, read);
         }
         let (total, log) =
-            self.total_loss(&self.coarse, self.fine.as_ref(), &batch, &mut rng, lr)?;
-        self.check_finite(&log)?;
+            self.total_loss(&self.coarse, self.fine.as_ref(), &batch, &mut rng, lr, read)?;
+        self.check_finite(&log, read)?;
         self.update(total, lr);
         Ok(log)
     }
@@ -296,9 +302,15 @@ impl Trainer {
     /// [`Trainer::step`] over the data-parallel devices: shard `i` of `k` is rows
     /// `i·B/k .. (i+1)·B/k`, run on device `i` by replicas of the models; burn sums the
     /// weighted gradients, and the updated models come back to the first device.
-    fn step_parallel(&mut self, batch: &Batch, rng: &mut ChaCha8Rng, lr: f64) -> Result<StepLog> {
-        let (coarse_grads, fine_grads, log) = self.shard_gradients(batch, rng, lr)?;
-        self.check_finite(&log)?;
+    fn step_parallel(
+        &mut self,
+        batch: &Batch,
+        rng: &mut ChaCha8Rng,
+        lr: f64,
+        read: bool,
+    ) -> Result<StepLog> {
+        let (coarse_grads, fine_grads, log) = self.shard_gradients(batch, rng, lr, read)?;
+        self.check_finite(&log, read)?;
         // step_multi leaves each parameter on the device its gradients were summed on.
         let coarse = self.coarse.clone();
         self.coarse = self
@@ -325,6 +337,7 @@ impl Trainer {
         batch: &Batch,
         rng: &mut ChaCha8Rng,
         lr: f64,
+        read: bool,
     ) -> Result<(MultiGradientsParams, MultiGradientsParams, StepLog)> {
         let b = batch.tokens.dims()[0];
         let k = self.devices.len().min(b);
@@ -345,7 +358,7 @@ impl Trainer {
             let shard = batch.shard(rows, device);
             let coarse = self.coarse.clone().fork(device);
             let fine = self.fine.clone().map(|f| f.fork(device));
-            let (total, log) = self.total_loss(&coarse, fine.as_ref(), &shard, rng, lr)?;
+            let (total, log) = self.total_loss(&coarse, fine.as_ref(), &shard, rng, lr, read)?;
             let mut grads = (total * (n as f32 / b as f32)).backward();
             let g = GradientsParams::from_module(&mut grads, &coarse);
             coarse_grads.grads.push((g, device.clone()));
@@ -365,10 +378,16 @@ impl Trainer {
         let lr = self.cfg.optim.lr_at(self.step, self.cfg.schedule.steps);
         let (batch, mut rng) = self.batch(self.step)?;
         let mut grads = if self.devices.len() > 1 {
-            self.shard_gradients(&batch, &mut rng, lr)?.0
+            self.shard_gradients(&batch, &mut rng, lr, false)?.0
         } else {
-            let (total, _) =
-                self.total_loss(&self.coarse, self.fine.as_ref(), &batch, &mut rng, lr)?;
+            let (total, _) = self.total_loss(
+                &self.coarse,
+                self.fine.as_ref(),
+                &batch,
+                &mut rng,
+                lr,
+                false,
+            )?;
             let mut g = total.backward();
             MultiGradientsParams {
                 grads: vec![(
@@ -401,18 +420,28 @@ impl Trainer {
         Ok(flat)
     }
 
-    fn check_finite(&self, log: &StepLog) -> Result<()> {
-        if !log.loss.is_finite() {
-            return Err(SeekerError::Invalid(format!(
-                "loss is {} at step {}; lower optim.lr",
-                log.loss, self.step
-            )));
+    /// A read step's losses must be finite (an unread step's are NaN and not looked at).
+    fn check_finite(&self, log: &StepLog, read: bool) -> Result<()> {
+        if !read {
+            return Ok(());
+        }
+        for (name, v) in [
+            ("loss", Some(log.loss)),
+            ("fine_loss", log.fine_loss),
+            ("trim_loss", log.trim_loss),
+        ] {
+            if let Some(v) = v.filter(|v| !v.is_finite()) {
+                return Err(SeekerError::Invalid(format!(
+                    "{name} is {v} at step {}; lower optim.lr",
+                    self.step
+                )));
+            }
         }
         Ok(())
     }
 
     /// The step's total loss on `batch` with these models (the trainer's own, or their
-    /// replicas on a data-parallel device), and its log.
+    /// replicas on a data-parallel device), and its log (figures read back only with `read`).
     fn total_loss(
         &self,
         coarse: &Seeker,
@@ -420,17 +449,21 @@ impl Trainer {
         batch: &Batch,
         rng: &mut ChaCha8Rng,
         lr: f64,
+        read: bool,
     ) -> Result<(Tensor<1>, StepLog)> {
         let (loss, out) = self.coarse_loss(coarse, batch, rng)?;
-        let (_, coarse_cells) = box_masks(&out, self.grid(), &self.cfg.roi.config(), 0)?;
+        let coarse_cells = step_boxes(&out, self.grid(), &self.cfg.roi.config(), 0)?.cells();
         let mut log = StepLog {
             step: self.step,
             lr,
-            loss: loss.clone().into_scalar::<f32>(),
+            loss: if read { scalar(&loss) } else { f32::NAN },
+            box_cells: f32::NAN,
+            peak_mass: f32::NAN,
             stage: "coarse".into(),
             ..StepLog::default()
         };
-        let total = match self.trimming(fine, batch, &out, &coarse_cells, rng, &mut log)? {
+        let trimmed = self.trimming(fine, batch, &out, &coarse_cells, rng, &mut log, read)?;
+        let total = match trimmed {
             Some((fine, trim)) => {
                 // trim.average_branches: the two action losses averaged (the authors'
                 // `loss /= 2`), L_trim added after.
@@ -446,7 +479,9 @@ impl Trainer {
             }
             None => loss,
         };
-        self.diagnostics(&out, &coarse_cells, &mut log)?;
+        if read {
+            self.diagnostics(&out, &coarse_cells, &mut log)?;
+        }
         Ok((total, log))
     }
 
@@ -488,15 +523,18 @@ impl Trainer {
     /// Coarse-to-fine trimming (App. A.2): from τ the fine branch learns on the tokens inside
     /// the coarse box; from 2τ `L_trim` pulls the coarse maps into the fine box. Returns the
     /// fine branch's action loss and the weighted `L_trim` (`None` before τ or with trimming
-    /// off; no `L_trim` before 2τ) and logs them.
+    /// off; no `L_trim` before 2τ) and logs them (their values only with `read`).
+    /// `coarse_cells` `[B, Np]`: the coarse ROI boxes, 1 inside.
+    #[allow(clippy::too_many_arguments)]
     pub fn trimming(
         &self,
         fine: Option<&Seeker>,
         batch: &Batch,
         coarse_out: &ReadoutOutput,
-        coarse_cells: &[bool],
+        coarse_cells: &Tensor<2>,
         rng: &mut ChaCha8Rng,
         log: &mut StepLog,
+        read: bool,
     ) -> Result<Option<(Tensor<1>, Option<Tensor<1>>)>> {
         let cfg = &self.cfg;
         let tau = cfg.trim.tau_steps;
@@ -509,72 +547,49 @@ impl Trainer {
             return Ok(None);
         };
         let m = &cfg.model;
-        // The batch's device: a data-parallel shard's, or the trainer's own.
-        let device = batch.tokens.device();
         let grid = self.grid();
-        let np = grid.0 * grid.1;
-        let n = coarse_cells.len() / np;
-        let key: Vec<f32> = coarse_cells
-            .iter()
-            .map(|&v| if v { 1.0 } else { 0.0 })
-            .collect();
-        let key = Tensor::<1>::from_floats(key.as_slice(), &device).reshape([n, np]);
         let (fine_loss, fine_out) = fine.loss(
             m.objective,
             batch,
-            Some(key),
+            Some(coarse_cells.clone()),
             &self.scheduler,
             m.imle_samples,
             rng,
         )?;
-        log.fine_loss = Some(fine_loss.clone().into_scalar::<f32>());
+        if read {
+            log.fine_loss = Some(scalar(&fine_loss));
+        }
         log.stage = "coarse+fine".into();
         if stage != Stage::Trimming {
             return Ok(Some((fine_loss, None)));
         }
-        let (fine_box, fine_cells) =
-            box_masks(&fine_out, grid, &cfg.roi.config(), cfg.trim.min_box_cells)?;
+        let fine_boxes = step_boxes(&fine_out, grid, &cfg.roi.config(), cfg.trim.min_box_cells)?;
         let weight = cfg.trim.weight_at(self.step);
+        let maps = coarse_out.head_maps.clone();
+        let weights = coarse_out.head_weights.clone();
         let trim = match cfg.trim.target {
             TrimTarget::Paper => {
-                let fine_box =
-                    Tensor::<1>::from_floats(fine_box.as_slice(), &device).reshape([n, np]);
+                let fine_box = fine_boxes.cells();
                 let rows = trim::active_rows(
-                    coarse_cells,
-                    &fine_cells,
-                    np,
+                    coarse_cells.clone(),
+                    fine_box.clone(),
                     cfg.trim.stop_when_inside,
                     cfg.trim.stop_below_cells,
-                )
-                .map(|keep| {
-                    log.trim_rows = Some(keep.iter().sum::<f32>() / n as f32);
-                    Tensor::<1>::from_floats(keep.as_slice(), &device)
-                });
-                trim::trim_loss(
-                    coarse_out.head_maps.clone(),
-                    coarse_out.head_weights.clone(),
-                    fine_box,
-                    rows,
-                )
+                );
+                if let (true, Some(r)) = (read, &rows) {
+                    log.trim_rows = Some(scalar(&r.clone().mean()));
+                }
+                trim::trim_loss(maps, weights, fine_box, rows)
             }
             TrimTarget::Authors => {
-                let mut target = Vec::with_capacity(n * np);
-                for cells in fine_cells.chunks(np) {
-                    let b = roi::cell_bounds(cells, grid).unwrap_or((0, grid.0 - 1, 0, grid.1 - 1));
-                    let t = trim::authors_target_box(b, grid, 224.0, 8.0);
-                    target.extend(
-                        roi::cell_rectangle(t, grid)
-                            .into_iter()
-                            .map(|v| v as u8 as f32),
-                    );
-                }
-                let target = Tensor::<1>::from_floats(target.as_slice(), &device).reshape([n, np]);
-                let weights = tensor_vec(coarse_out.head_weights.clone())?;
+                let target = fine_boxes.authors_target(224.0, 8.0).cells();
                 let keep = self.meta_heads() - cfg.roi.drop_heads;
-                trim::trim_loss_authors(coarse_out.head_maps.clone(), &weights, target, keep)
+                trim::trim_loss_authors(maps, weights, target, keep)
             }
         };
-        log.trim_loss = Some(trim.clone().into_scalar::<f32>());
+        if read {
+            log.trim_loss = Some(scalar(&trim));
+        }
         log.trim_weight = Some(weight as f32);
         log.stage = "trimming".into();
         Ok(Some((fine_loss, Some(trim * weight as f32))))
@@ -586,33 +601,31 @@ impl Trainer {
     }
 
     /// ROI diagnostics of the coarse maps on the batch's current frames (the last
-    /// observation step): mean box size (fraction of the grid) and mean peak mass.
+    /// observation step): mean box size (fraction of the grid) and mean peak mass. Reads them
+    /// back. `coarse_cells` `[B, Np]`: the coarse ROI boxes, 1 inside.
     pub fn diagnostics(
         &self,
         out: &ReadoutOutput,
-        coarse_cells: &[bool],
+        coarse_cells: &Tensor<2>,
         log: &mut StepLog,
     ) -> Result<()> {
-        let to = self.cfg.model.n_obs;
-        let (gh, gw) = self.grid();
-        let np = gh * gw;
-        let n = coarse_cells.len() / np;
-        let fused = tensor_vec(out.fused.clone())?;
-        let (mut cells, mut peak) = (0.0f32, 0.0f32);
-        for i in (to - 1..n).step_by(to) {
-            cells += coarse_cells[i * np..(i + 1) * np]
-                .iter()
-                .filter(|v| **v)
-                .count() as f32
-                / np as f32;
-            peak += fused[i * np..(i + 1) * np]
-                .iter()
-                .cloned()
-                .fold(0.0, f32::max);
+        let to = self.cfg.model.n_obs.max(1);
+        let [n, np] = coarse_cells.dims();
+        let frames = n / to;
+        if frames == 0 {
+            return Ok(());
         }
-        let frames = (n / to).max(1) as f32;
-        log.box_cells = cells / frames;
-        log.peak_mass = peak / frames;
+        // Rows are (frame, observation step), the step fastest: the current one is the last.
+        let current = |t: Tensor<2>| {
+            t.narrow(0, 0, frames * to)
+                .reshape([frames, to, np])
+                .narrow(1, to - 1, 1)
+                .reshape([frames, np])
+        };
+        let cells = current(coarse_cells.clone()).sum_dim(1).mean() / np as f32;
+        let peak = current(out.fused.clone().detach()).max_dim(1).mean();
+        log.box_cells = scalar(&cells);
+        log.peak_mass = scalar(&peak);
         Ok(())
     }
 

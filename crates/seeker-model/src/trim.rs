@@ -20,6 +20,7 @@
 use burn::prelude::*;
 
 use crate::roi::{cell_bounds, cell_rectangle};
+use crate::roi_device::top_heads;
 
 /// Training stage at `epoch` with stage stride `tau` (in epochs, or steps).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -122,27 +123,18 @@ pub fn authors_target_box(
 
 /// The authors' `L_trim`: maps `[B, H, Np]` (coarse, last round), weights `[B, H]`, box_mask
 /// `[B, Np]` (1 inside [`authors_target_box`]), `keep` heads per row (their
-/// `select_n_heads`, 4) → scalar `[1]`: the mean over rows, kept heads and tokens of
-/// `q (ln q − ln p)`, with `q` the box-masked map renormalised (a constant) and `p` the map
-/// renormalised and clamped at 1e-4.
+/// `select_n_heads`, 4; ties: the lower head) → scalar `[1]`: the mean over rows, kept heads
+/// and tokens of `q (ln q − ln p)`, with `q` the box-masked map renormalised (a constant) and
+/// `p` the map renormalised and clamped at 1e-4.
 pub fn trim_loss_authors(
     maps: Tensor<3>,
-    weights: &[f32],
+    weights: Tensor<2>,
     box_mask: Tensor<2>,
     keep: usize,
 ) -> Tensor<1> {
     let [b, h, np] = maps.dims();
     let keep = keep.clamp(1, h);
-    let mut selected = vec![0.0f32; b * h];
-    for (row, w) in selected.chunks_mut(h).zip(weights.chunks(h)) {
-        let mut order: Vec<usize> = (0..h).collect();
-        order.sort_by(|&x, &y| w[y].total_cmp(&w[x]).then(x.cmp(&y)));
-        for &i in &order[..keep] {
-            row[i] = 1.0;
-        }
-    }
-    let device = maps.device();
-    let selected = Tensor::<1>::from_floats(selected.as_slice(), &device).reshape([b, h, 1]);
+    let selected = top_heads(weights.detach(), keep).reshape([b, h, 1]);
     let eps = 1e-8;
     let masked = maps.clone().detach() * box_mask.reshape([b, 1, np]);
     let q = masked.clone() / (masked.sum_dim(2) + eps);
@@ -153,44 +145,36 @@ pub fn trim_loss_authors(
     (kl * selected).sum() / (b * keep * np) as f32
 }
 
-/// Whether each row's coarse box lies inside its fine box (both `[B·Np]` cells, row-major):
-/// `[B]`. Trimming with `trim.stop_when_inside` leaves those rows out.
-pub fn inside(coarse: &[bool], fine: &[bool], np: usize) -> Vec<bool> {
-    coarse
-        .chunks(np)
-        .zip(fine.chunks(np))
-        .map(|(c, f)| c.iter().zip(f).all(|(c, f)| !*c || *f))
-        .collect()
+/// Whether each row's coarse box lies inside its fine box (both `[B, Np]`, 1 = in the box):
+/// `[B]`, 1 when inside. Trimming with `trim.stop_when_inside` leaves those rows out.
+pub fn inside(coarse: Tensor<2>, fine: Tensor<2>) -> Tensor<1> {
+    let [b, _] = coarse.dims();
+    let outside = (coarse * (fine.neg() + 1.0)).sum_dim(1).reshape([b]);
+    outside.lower_elem(0.5).float()
 }
 
 /// The rows `L_trim` still applies to (`[B]`, 1 or 0), from the coarse and fine boxes (both
-/// `[B·Np]` cells): a row leaves once its coarse box is inside its fine box (with
+/// `[B, Np]`, 1 = in the box): a row leaves once its coarse box is inside its fine box (with
 /// `stop_when_inside`) or holds at most `stop_below` cells (when > 0). `None`: every row.
 pub fn active_rows(
-    coarse: &[bool],
-    fine: &[bool],
-    np: usize,
+    coarse: Tensor<2>,
+    fine: Tensor<2>,
     stop_when_inside: bool,
     stop_below: usize,
-) -> Option<Vec<f32>> {
+) -> Option<Tensor<1>> {
     if !stop_when_inside && stop_below == 0 {
         return None;
     }
-    let within = inside(coarse, fine, np);
-    Some(
-        coarse
-            .chunks(np)
-            .zip(within)
-            .map(|(c, within)| {
-                let small = stop_below > 0 && c.iter().filter(|v| **v).count() <= stop_below;
-                if (stop_when_inside && within) || small {
-                    0.0
-                } else {
-                    1.0
-                }
-            })
-            .collect(),
-    )
+    let [b, _] = coarse.dims();
+    let mut leave = coarse.zeros_like().sum_dim(1).reshape([b]);
+    if stop_when_inside {
+        leave = leave + inside(coarse.clone(), fine);
+    }
+    if stop_below > 0 {
+        let cells = coarse.sum_dim(1).reshape([b]);
+        leave = leave + cells.lower_equal_elem(stop_below as f32 + 0.5).float();
+    }
+    Some(leave.lower_elem(0.5).float())
 }
 
 #[cfg(test)]
@@ -248,36 +232,35 @@ mod tests {
         assert_eq!(l, 0.0);
     }
 
+    fn rows(v: &[u8], np: usize) -> Tensor<2> {
+        let f: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+        Tensor::<1>::from_floats(f.as_slice(), &Device::flex()).reshape([v.len() / np, np])
+    }
+
+    fn host(t: Tensor<1>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
     #[test]
     fn a_coarse_box_inside_the_fine_box_counts_as_inside() {
         // two rows of 4 cells
-        let coarse = [true, true, false, false, false, true, true, false];
-        let fine = [true, true, true, false, false, false, true, true];
-        assert_eq!(inside(&coarse, &fine, 4), [true, false]);
+        let coarse = rows(&[1, 1, 0, 0, 0, 1, 1, 0], 4);
+        let fine = rows(&[1, 1, 1, 0, 0, 0, 1, 1], 4);
+        assert_eq!(host(inside(coarse, fine)), [1.0, 0.0]);
     }
 
     #[test]
     fn rows_leave_trimming_when_inside_or_small() {
         // three rows of 4 cells: inside and 2 cells; not inside, 2 cells; not inside, 3 cells
-        let coarse = [
-            true, true, false, false, false, true, true, false, true, true, true, false,
-        ];
-        let fine = [
-            true, true, true, false, false, false, true, true, false, false, false, true,
-        ];
-        assert_eq!(active_rows(&coarse, &fine, 4, false, 0), None);
-        assert_eq!(
-            active_rows(&coarse, &fine, 4, true, 0),
-            Some(vec![0.0, 1.0, 1.0])
-        );
-        assert_eq!(
-            active_rows(&coarse, &fine, 4, false, 2),
-            Some(vec![0.0, 0.0, 1.0])
-        );
-        assert_eq!(
-            active_rows(&coarse, &fine, 4, true, 3),
-            Some(vec![0.0, 0.0, 0.0])
-        );
+        let coarse = || rows(&[1, 1, 0, 0, 0, 1, 1, 0, 1, 1, 1, 0], 4);
+        let fine = || rows(&[1, 1, 1, 0, 0, 0, 1, 1, 0, 0, 0, 1], 4);
+        assert!(active_rows(coarse(), fine(), false, 0).is_none());
+        let active = |inside: bool, below: usize| {
+            host(active_rows(coarse(), fine(), inside, below).unwrap())
+        };
+        assert_eq!(active(true, 0), [0.0, 1.0, 1.0]);
+        assert_eq!(active(false, 2), [0.0, 0.0, 1.0]);
+        assert_eq!(active(true, 3), [0.0, 0.0, 0.0]);
     }
 
     #[test]
@@ -306,10 +289,11 @@ mod tests {
         let maps = Tensor::<1>::from_floats([0.5, 0.5, 0.0, 0.0, 0.25, 0.25, 0.25, 0.25], &device)
             .reshape([1, 2, 4]);
         let mask = Tensor::<2>::from_floats([[1.0, 0.0, 0.0, 0.0]], &device);
-        let l = trim_loss_authors(maps.clone(), &[0.9, 0.1], mask.clone(), 1).into_scalar::<f32>();
+        let w = || Tensor::<2>::from_floats([[0.9, 0.1]], &device);
+        let l = trim_loss_authors(maps.clone(), w(), mask.clone(), 1).into_scalar::<f32>();
         // q = (1, 0, 0, 0), p = (0.5, 0.5, 1e-4, 1e-4): KL = ln 2, averaged over 4 tokens.
         assert!((l - 2f32.ln() / 4.0).abs() < 1e-6, "{l}");
-        let both = trim_loss_authors(maps, &[0.9, 0.1], mask, 2).into_scalar::<f32>();
+        let both = trim_loss_authors(maps, w(), mask, 2).into_scalar::<f32>();
         // head 1: q = (1, 0, 0, 0), p = 0.25 each: ln 4; mean over 2 heads × 4 tokens.
         assert!(
             (both - (2f32.ln() + 4f32.ln()) / 8.0).abs() < 1e-6,

@@ -199,6 +199,72 @@ fn the_gpu_backend_trains_and_extracts_as_flex_does() {
     assert!(a.loss_after_step != a.loss, "the step changed nothing");
 }
 
+/// The authors' readout (α-entmax, whose threshold search on a GPU takes a fixed number of
+/// Newton steps instead of testing convergence on the host; three rounds, cosine gating)
+/// matches `flex` within 1e-4, and the ROI boxes drawn on the GPU from its maps are the host's
+/// boxes, cell for cell: tight, square, and grown to a floor, as a training step draws them.
+#[test]
+fn entmax_and_the_device_boxes_on_the_gpu_match_flex() {
+    use seeker_model::nn::entmax::AttentionKind;
+    use seeker_model::readout::GatingKind;
+    use seeker_model::roi::BoxShape;
+    use seeker_model::roi_device;
+    let cpu = Device::flex().autodiff();
+    cpu.seed(5);
+    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
+        .with_film_hidden(16)
+        .with_dim(32)
+        .with_heads(4)
+        .with_steps(3)
+        .with_attention(AttentionKind::Entmax)
+        .with_gating(GatingKind::Cosine);
+    let model = SeekerConfig::new(readout, 2)
+        .with_horizon(4)
+        .with_down_dims(vec![32, 64])
+        .with_task_proj_dim(8)
+        .init(&cpu);
+    let device = gpu();
+    let other = model.clone().fork(&device);
+    let inputs = Inputs::new(17);
+    let a = figures(model, &inputs, &cpu);
+    let b = figures(other, &inputs, &device);
+    close("entmax: head maps", &a.maps, &b.maps);
+    close("entmax: context", &a.context, &b.context);
+    close("entmax: d loss / d tokens", &a.grad, &b.grad);
+    assert_eq!(a.masks, b.masks, "entmax: top-p masks");
+    // The boxes of the flex maps, drawn on the host and on the GPU.
+    let (n, h, np) = (a.weights.len() / 4, 4, 16);
+    for (shape, min_cells) in [
+        (BoxShape::Tight, 0),
+        (BoxShape::Square, 0),
+        (BoxShape::Tight, 6),
+    ] {
+        let cfg = RoiConfig {
+            shape,
+            ..RoiConfig::default()
+        };
+        let maps = Tensor::<1>::from_floats(a.maps.as_slice(), &device).reshape([n, h, np]);
+        let weights = Tensor::<1>::from_floats(a.weights.as_slice(), &device).reshape([n, h]);
+        let got = host(
+            roi_device::roi_boxes(maps, weights, (4, 4), &cfg)
+                .grow(min_cells)
+                .cells(),
+        );
+        for i in 0..n {
+            let want = roi::roi_cells(
+                &a.maps[i * h * np..(i + 1) * h * np],
+                &a.weights[i * h..(i + 1) * h],
+                (4, 4),
+                &cfg,
+            )
+            .unwrap();
+            let want = seeker_model::trim::grow_box(&want, (4, 4), min_cells);
+            let row: Vec<bool> = got[i * np..(i + 1) * np].iter().map(|&v| v > 0.5).collect();
+            assert_eq!(row, want, "{shape:?} floor {min_cells}, frame {i}");
+        }
+    }
+}
+
 /// The device ViT on the GPU gives the CPU kernels' tokens within 1e-4, on the vision parity
 /// fixtures' seeded random weights (DINOv3 ViT-S+/16: RoPE, registers, the gated MLP; and
 /// DINOv2 with registers: learned positions).
@@ -235,5 +301,90 @@ fn the_vit_on_the_gpu_matches_the_cpu_kernels() {
             &cpu.patches,
         );
         close(&format!("{kind} cls"), &host(out.cls), &cpu.cls);
+    }
+}
+
+/// One AdamW step (DP's optimizer) on the regression loss of `inputs`: the stepped model and
+/// the loss before it.
+fn adam_step(
+    model: Seeker,
+    optim: &mut burn::optim::ModuleOptimizer,
+    inputs: &Inputs,
+    device: &Device,
+) -> (Seeker, f32) {
+    let scheduler = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 100);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let (loss, _) = model
+        .loss(
+            Objective::Regression,
+            &inputs.batch(device),
+            None,
+            &scheduler,
+            1,
+            &mut rng,
+        )
+        .unwrap();
+    let value = loss.clone().into_scalar::<f32>();
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    (optim.step(1e-3, model, grads), value)
+}
+
+/// A checkpoint written by a run on one backend resumes on the other: the model state and
+/// AdamW's moments saved on the GPU load into a fresh `flex` model (and the reverse), whose
+/// next losses follow the run that kept going on its own backend, within 1e-4. The
+/// inference weights (`readout.safetensors`' form) load across as well.
+#[test]
+fn a_checkpoint_from_one_backend_resumes_on_the_other() {
+    use seeker_model::optim::{adamw, OptimConfig};
+    use seeker_model::run::{CheckpointDir, RunDir};
+    let cpu = Device::flex().autodiff();
+    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
+        .with_film_hidden(16)
+        .with_dim(32)
+        .with_heads(4);
+    let config = SeekerConfig::new(readout, 2)
+        .with_horizon(4)
+        .with_down_dims(vec![32, 64])
+        .with_task_proj_dim(8);
+    let inputs = Inputs::new(23);
+    for (from, to) in [(gpu(), cpu.clone()), (cpu.clone(), gpu())] {
+        cpu.seed(9);
+        let mut model = config.init(&cpu).fork(&from);
+        let mut optim = adamw(&OptimConfig::default());
+        for _ in 0..2 {
+            model = adam_step(model, &mut optim, &inputs, &from).0;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let w = RunDir::new(dir.path()).begin(2).unwrap();
+        w.state("coarse", &model).unwrap();
+        w.safetensors("model.safetensors", &model).unwrap();
+        w.optimizer(&optim).unwrap();
+        let saved = CheckpointDir::open(&w.commit(2, &[]).unwrap()).unwrap();
+        let mut resumed = config.init(&to);
+        saved.load_state("coarse", &mut resumed).unwrap();
+        let mut resumed_optim = saved.optimizer(&OptimConfig::default()).unwrap();
+        let weights = saved
+            .load_safetensors("model.safetensors", config.init(&to), "Seeker")
+            .unwrap();
+        let (a, b) = (
+            figures(model.clone(), &inputs, &from),
+            figures(weights, &inputs, &to),
+        );
+        close(
+            "inference weights across backends: head maps",
+            &a.maps,
+            &b.maps,
+        );
+        close(
+            "inference weights across backends: loss",
+            &[a.loss],
+            &[b.loss],
+        );
+        for k in 0..2 {
+            let (m, la) = adam_step(model, &mut optim, &inputs, &from);
+            let (r, lr) = adam_step(resumed, &mut resumed_optim, &inputs, &to);
+            close(&format!("loss {k} steps after the resume"), &[la], &[lr]);
+            (model, resumed) = (m, r);
+        }
     }
 }

@@ -19,6 +19,7 @@ const LAYERS: &[(usize, &[&str])] = &[
             "proprio",
             "pth",
             "roi",
+            "roi_device",
             "roi_metrics",
             "scheduler",
             "trim",

@@ -96,12 +96,22 @@ fn centre_cache(ds: &Dataset, backbone: &Backbone, out: &Path) {
     cache::build(ds, backbone, &build, out, &mut |_| {}, &|| false).unwrap();
 }
 
+/// Held by the tests that seed `flex`'s one random generator and then draw from it (model
+/// initialisation, augmentation): tests run in parallel threads, and one test's seed or
+/// draws between another's would change what the second draws.
+static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn device_rng() -> std::sync::MutexGuard<'static, ()> {
+    DEVICE_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().try_to_vec::<f32>().unwrap()
 }
 
 #[test]
 fn pixel_tokens_match_the_cache_and_augment_reproducibly() {
+    let _rng = device_rng();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.hdf5");
     make_dataset(&data);
@@ -289,6 +299,7 @@ fn parameters<M: burn::module::Module>(m: &M) -> Vec<f32> {
 /// machine both shards run on the same device, in turn; a GPU build sends them to two.
 #[test]
 fn a_data_parallel_step_equals_the_single_device_step() {
+    let _rng = device_rng();
     use seeker_model::diffusion_head::Objective;
     use seeker_model::train::Trainer;
     let dir = tempfile::tempdir().unwrap();
@@ -362,4 +373,68 @@ fn a_data_parallel_step_equals_the_single_device_step() {
         "EMA weights differ by {worst:e} after three steps"
     );
     assert_ne!(pa, initial, "three steps must have moved the weights");
+}
+
+/// A step that reads nothing back (what `seeker train` runs between its logged steps, and a
+/// GPU step without host synchronisation) makes exactly the update a read step makes, through
+/// every stage, for the paper's trimming with its stop rules and for the authors' square box
+/// and target; its log carries no figures.
+#[test]
+fn an_unread_step_makes_the_update_a_read_step_makes() {
+    let _rng = device_rng();
+    use seeker_model::config::TrimTarget;
+    use seeker_model::diffusion_head::Objective;
+    use seeker_model::roi::BoxShape;
+    use seeker_model::train::Trainer;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d.hdf5");
+    make_dataset(&data);
+    for authors in [false, true] {
+        let mut cfg = config(&data, None);
+        cfg.model.objective = Objective::Regression;
+        cfg.model.down_dims = vec![32, 64];
+        cfg.optim.batch_size = 4;
+        cfg.schedule.steps = 4;
+        cfg.schedule.augmented_views = false;
+        cfg.trim.tau_steps = 1;
+        cfg.trim.ramp_steps = 0;
+        cfg.trim.min_box_cells = 4;
+        if authors {
+            cfg.trim.target = TrimTarget::Authors;
+            cfg.roi.shape = BoxShape::Square;
+        } else {
+            cfg.trim.stop_when_inside = true;
+            cfg.trim.stop_below_cells = 2;
+        }
+        let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
+        cfg.run_dir = dir.path().join(format!("read-{authors}"));
+        let mut read = Trainer::new(cfg.clone(), false, &mut embed).unwrap();
+        cfg.run_dir = dir.path().join(format!("unread-{authors}"));
+        let mut unread = Trainer::new(cfg, false, &mut embed).unwrap();
+        let mut stages = Vec::new();
+        for _ in 0..4 {
+            let (a, b) = (
+                read.step_reading(true).unwrap(),
+                unread.step_reading(false).unwrap(),
+            );
+            assert!(a.loss.is_finite() && a.box_cells.is_finite(), "{a:?}");
+            assert!(
+                b.loss.is_nan() && b.box_cells.is_nan() && b.peak_mass.is_nan(),
+                "{b:?}"
+            );
+            assert_eq!((b.fine_loss, b.trim_loss, b.trim_rows), (None, None, None));
+            assert_eq!(a.stage, b.stage);
+            if a.stage == "trimming" {
+                assert!(a.trim_loss.is_some_and(f32::is_finite), "{a:?}");
+                assert_eq!(a.trim_rows.is_some(), !authors, "{a:?}");
+            }
+            stages.push(a.stage);
+        }
+        assert_eq!(stages, ["coarse", "coarse+fine", "trimming", "trimming"]);
+        assert_eq!(
+            parameters(read.ema()),
+            parameters(unread.ema()),
+            "authors {authors}: the unread steps moved the weights differently"
+        );
+    }
 }

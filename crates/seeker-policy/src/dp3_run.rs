@@ -736,8 +736,13 @@ impl Dp3Trainer {
         self.model.num_params()
     }
 
-    /// One optimizer step.
+    /// One optimizer step, its loss read back.
     pub fn step(&mut self) -> Result<Dp3StepLog> {
+        self.step_reading(true)
+    }
+
+    /// One optimizer step; the loss is read back (and checked) only with `read`.
+    pub fn step_reading(&mut self, read: bool) -> Result<Dp3StepLog> {
         let step = self.step;
         let cfg = &self.cfg;
         let lr = cfg.optim.lr_at(step, cfg.schedule.steps);
@@ -751,15 +756,15 @@ impl Dp3Trainer {
             &mut rng,
         )?;
         let decay = cfg.optim.ema_decay_after(step);
-        let value = crate::train::descend(
+        let value = crate::train::read_loss(&loss, step, read)?;
+        crate::train::descend(
             loss,
-            step,
             lr,
             decay,
             &mut self.optim,
             &mut self.model,
             &mut self.ema,
-        )?;
+        );
         self.step += 1;
         Ok(Dp3StepLog {
             step,

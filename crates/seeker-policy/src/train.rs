@@ -23,27 +23,35 @@ pub(crate) fn step_rng(device: &Device, seed: u64, step: usize) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed ^ (step as u64).wrapping_mul(0xA24B_AED4_963E_E407))
 }
 
-/// One descent on `loss` (`[1]`): refused when it is not finite, else the optimizer step on
-/// `model` and the EMA blend with `decay`. Returns the loss.
-pub(crate) fn descend<M: burn::module::Module>(
-    loss: Tensor<1>,
-    step: usize,
-    lr: f64,
-    decay: f64,
-    optim: &mut ModuleOptimizer,
-    model: &mut M,
-    ema: &mut M,
-) -> Result<f32> {
+/// The loss `[1]` of step `step` read back and refused when it is not finite, on the steps
+/// that log (`read`); NaN without a read-back on the others, so a GPU step never waits for
+/// the host.
+pub(crate) fn read_loss(loss: &Tensor<1>, step: usize, read: bool) -> Result<f32> {
+    if !read {
+        return Ok(f32::NAN);
+    }
     let value = loss.clone().into_scalar::<f32>();
     if !value.is_finite() {
         return Err(SeekerError::Invalid(format!(
             "loss is {value} at step {step}; lower optim.lr"
         )));
     }
+    Ok(value)
+}
+
+/// One descent on `loss` (`[1]`): the optimizer step on `model` and the EMA blend with
+/// `decay`.
+pub(crate) fn descend<M: burn::module::Module>(
+    loss: Tensor<1>,
+    lr: f64,
+    decay: f64,
+    optim: &mut ModuleOptimizer,
+    model: &mut M,
+    ema: &mut M,
+) {
     let mut grads = loss.backward();
     *model = apply(optim, lr, model.clone(), &mut grads);
     *ema = ema_update(ema.clone(), model, decay);
-    Ok(value)
 }
 
 /// One logged step.
@@ -128,8 +136,13 @@ impl PolicyTrainer {
         self.model.num_params()
     }
 
-    /// One optimizer step.
+    /// One optimizer step, its loss read back.
     pub fn step(&mut self) -> Result<PolicyStepLog> {
+        self.step_reading(true)
+    }
+
+    /// One optimizer step; the loss is read back (and checked) only with `read`.
+    pub fn step_reading(&mut self, read: bool) -> Result<PolicyStepLog> {
         let step = self.step;
         let cfg = &self.cfg;
         let lr = cfg.optim.lr_at(step, cfg.schedule.steps);
@@ -142,15 +155,15 @@ impl PolicyTrainer {
             .model
             .compute_loss(batch.obs, batch.actions, &self.scheduler, &mut rng)?;
         let decay = cfg.optim.ema_decay_after(step);
-        let value = descend(
+        let value = read_loss(&loss, step, read)?;
+        descend(
             loss,
-            step,
             lr,
             decay,
             &mut self.optim,
             &mut self.model,
             &mut self.ema,
-        )?;
+        );
         self.step += 1;
         Ok(PolicyStepLog {
             step,

@@ -23,9 +23,17 @@ use burn::tensor::activation::softmax;
 
 /// At most this many Newton steps of the threshold search. From `τ = max − 1` the log of the
 /// sum falls by about 1 per step while it is large (it starts at most at ln N, 5.3 for a
-/// 14 × 14 grid), then converges quadratically; the search stops early once every row's sum
-/// is within [`TOLERANCE`] of 1.
+/// 14 × 14 grid), then converges quadratically. On the host the search stops early once every
+/// row's sum is within [`TOLERANCE`] of 1; on a GPU that test would read the sums back at
+/// every step, so there it takes [`device_steps`] steps without looking.
 pub const NEWTON_STEPS: usize = 30;
+
+/// The Newton steps a device search takes over `n` entries without testing convergence:
+/// `⌈ln n⌉` for the linear phase, then 8 for the quadratic one (from a relative error of 1 it
+/// needs 5 to reach f32 rounding), at most [`NEWTON_STEPS`].
+pub fn device_steps(n: usize) -> usize {
+    ((n.max(2) as f64).ln().ceil() as usize + 8).min(NEWTON_STEPS)
+}
 
 /// The largest `|Σ p − 1|` the search accepts before renormalising.
 pub const TOLERANCE: f32 = 1e-6;
@@ -42,7 +50,8 @@ pub fn entmax<const D: usize>(x: Tensor<D>, alpha: f32) -> Tensor<D> {
     if alpha == 1.0 {
         return softmax(x, D - 1);
     }
-    let p = threshold_search(x.clone().detach(), alpha);
+    let host = crate::device::host_resident(&x.device());
+    let p = threshold_search(x.clone().detach(), alpha, host);
     // g = p^{2−α} on the support.
     let support = p.clone().greater_elem(0.0);
     let g = p
@@ -54,13 +63,20 @@ pub fn entmax<const D: usize>(x: Tensor<D>, alpha: f32) -> Tensor<D> {
     p + (jx.clone() - jx.detach())
 }
 
-/// The forward value (no gradient): Newton on τ, then renormalised. `x` `[…, N]`.
-fn threshold_search<const D: usize>(x: Tensor<D>, alpha: f32) -> Tensor<D> {
+/// The forward value (no gradient): Newton on τ, then renormalised. `x` `[…, N]`. With
+/// `check` the search stops once converged (a read-back per step); without, it takes
+/// [`device_steps`] steps.
+fn threshold_search<const D: usize>(x: Tensor<D>, alpha: f32, check: bool) -> Tensor<D> {
     let last = D - 1;
     let k = 1.0 / (alpha - 1.0);
+    let steps = if check {
+        NEWTON_STEPS
+    } else {
+        device_steps(x.dims()[last])
+    };
     let xs = x * (alpha - 1.0);
     let mut tau = xs.clone().max_dim(last) - 1.0;
-    for _ in 0..NEWTON_STEPS {
+    for _ in 0..steps {
         let y = (xs.clone() - tau.clone()).clamp_min(0.0);
         let inside = y.clone().greater_elem(0.0);
         // y^{k−1} on the support only (0^0 would count the zeros for α = 2).
@@ -71,7 +87,7 @@ fn threshold_search<const D: usize>(x: Tensor<D>, alpha: f32) -> Tensor<D> {
         let f = (yk1.clone() * y).sum_dim(last) - 1.0;
         let slope = yk1.sum_dim(last) * k;
         tau = tau + f.clone() / slope;
-        if f.abs().max().into_scalar::<f32>() <= TOLERANCE {
+        if check && f.abs().max().into_scalar::<f32>() <= TOLERANCE {
             break;
         }
     }
@@ -241,6 +257,47 @@ mod tests {
         assert_eq!(&p[..3], a.as_slice());
         for v in &p[3..] {
             assert!((v - 1.0 / 3.0).abs() < 1e-6);
+        }
+    }
+
+    /// The device search (no convergence test, [`device_steps`] steps) gives the host's
+    /// answer: rows of 49, 196 and 1 024 scores at the scales unscaled `q·k` reaches, flat
+    /// and peaked, for α from 1.05 to 2.
+    #[test]
+    fn the_fixed_step_search_matches_the_converged_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for n in [49usize, 196, 1024] {
+            for scale in [0.01f32, 1.0, 10.0, 100.0] {
+                let rows = 16;
+                let v: Vec<f32> = (0..rows * n)
+                    .map(|i| {
+                        let u: f32 = rng.random::<f32>() * 2.0 - 1.0;
+                        // Every fourth row peaked: one score far above the rest.
+                        if i % (4 * n) == 0 {
+                            5.0 * scale
+                        } else {
+                            u * scale
+                        }
+                    })
+                    .collect();
+                for alpha in [1.05f32, 1.3, 1.5, 2.0] {
+                    let x =
+                        Tensor::<1>::from_floats(v.as_slice(), &Device::flex()).reshape([rows, n]);
+                    let a = vec2(threshold_search(x.clone(), alpha, true));
+                    let b = vec2(threshold_search(x, alpha, false));
+                    let worst = a
+                        .iter()
+                        .zip(&b)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0.0f32, f32::max);
+                    assert!(
+                        worst <= 1e-6,
+                        "n {n}, scale {scale}, alpha {alpha}: the fixed {} steps differ by {worst}",
+                        device_steps(n)
+                    );
+                }
+            }
         }
     }
 }
