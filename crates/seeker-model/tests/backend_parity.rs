@@ -166,24 +166,40 @@ fn figures(model: Seeker, inputs: &Inputs, device: &Device) -> Figures {
     }
 }
 
-#[test]
-fn the_gpu_backend_trains_and_extracts_as_flex_does() {
-    let cpu = Device::flex().autodiff();
-    cpu.seed(3);
-    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
+/// The tests' readout: 4 × 4 tokens of width 8, state 3, task 6, D = 32 over 4 heads.
+fn small_readout() -> ReadoutConfig {
+    ReadoutConfig::new(8, 4, 4, 3, 6)
         .with_film_hidden(16)
         .with_dim(32)
-        .with_heads(4);
-    let model = SeekerConfig::new(readout, 2)
+        .with_heads(4)
+}
+
+/// A Seeker around `readout`: two frames, horizon 4, a [32, 64] U-Net.
+fn small_seeker(readout: ReadoutConfig) -> SeekerConfig {
+    SeekerConfig::new(readout, 2)
         .with_horizon(4)
         .with_down_dims(vec![32, 64])
         .with_task_proj_dim(8)
-        .init(&cpu);
+}
+
+/// `readout`'s Seeker initialised on `flex` from `seed`, and the same weights forked to the
+/// GPU: the figures of each on the inputs drawn from `inputs_seed` (flex's first).
+fn on_both(readout: ReadoutConfig, seed: u64, inputs_seed: u64) -> (Figures, Figures) {
+    let cpu = Device::flex().autodiff();
+    cpu.seed(seed);
+    let model = small_seeker(readout).init(&cpu);
     let device = gpu();
     let other = model.clone().fork(&device);
-    let inputs = Inputs::new(11);
-    let a = figures(model, &inputs, &cpu);
-    let b = figures(other, &inputs, &device);
+    let inputs = Inputs::new(inputs_seed);
+    (
+        figures(model, &inputs, &cpu),
+        figures(other, &inputs, &device),
+    )
+}
+
+#[test]
+fn the_gpu_backend_trains_and_extracts_as_flex_does() {
+    let (a, b) = on_both(small_readout(), 3, 11);
     close("fused map", &a.fused, &b.fused);
     close("head maps", &a.maps, &b.maps);
     close("head weights", &a.weights, &b.weights);
@@ -209,25 +225,12 @@ fn entmax_and_the_device_boxes_on_the_gpu_match_flex() {
     use seeker_model::readout::GatingKind;
     use seeker_model::roi::BoxShape;
     use seeker_model::roi_device;
-    let cpu = Device::flex().autodiff();
-    cpu.seed(5);
-    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
-        .with_film_hidden(16)
-        .with_dim(32)
-        .with_heads(4)
+    let readout = small_readout()
         .with_steps(3)
         .with_attention(AttentionKind::Entmax)
         .with_gating(GatingKind::Cosine);
-    let model = SeekerConfig::new(readout, 2)
-        .with_horizon(4)
-        .with_down_dims(vec![32, 64])
-        .with_task_proj_dim(8)
-        .init(&cpu);
+    let (a, b) = on_both(readout, 5, 17);
     let device = gpu();
-    let other = model.clone().fork(&device);
-    let inputs = Inputs::new(17);
-    let a = figures(model, &inputs, &cpu);
-    let b = figures(other, &inputs, &device);
     close("entmax: head maps", &a.maps, &b.maps);
     close("entmax: context", &a.context, &b.context);
     close("entmax: d loss / d tokens", &a.grad, &b.grad);
@@ -338,14 +341,7 @@ fn a_checkpoint_from_one_backend_resumes_on_the_other() {
     use seeker_model::optim::{adamw, OptimConfig};
     use seeker_model::run::{CheckpointDir, RunDir};
     let cpu = Device::flex().autodiff();
-    let readout = ReadoutConfig::new(8, 4, 4, 3, 6)
-        .with_film_hidden(16)
-        .with_dim(32)
-        .with_heads(4);
-    let config = SeekerConfig::new(readout, 2)
-        .with_horizon(4)
-        .with_down_dims(vec![32, 64])
-        .with_task_proj_dim(8);
+    let config = small_seeker(small_readout());
     let inputs = Inputs::new(23);
     for (from, to) in [(gpu(), cpu.clone()), (cpu.clone(), gpu())] {
         cpu.seed(9);
@@ -356,6 +352,7 @@ fn a_checkpoint_from_one_backend_resumes_on_the_other() {
         }
         let dir = tempfile::tempdir().unwrap();
         let w = RunDir::new(dir.path()).begin(2).unwrap();
+        w.json("meta.json", &2).unwrap();
         w.state("coarse", &model).unwrap();
         w.safetensors("model.safetensors", &model).unwrap();
         w.optimizer(&optim).unwrap();
