@@ -65,8 +65,8 @@ pub fn fuse_heads(maps: Tensor<3>, weights: Tensor<2>, drop: usize) -> Tensor<2>
     let [b, h, np] = maps.dims();
     let keep = top_heads(weights.clone(), h - drop.min(h - 1));
     let w = weights.clamp_min(0.0) * keep.clone();
-    let total = w.clone().sum_dim(1); // [B, 1]
-                                      // All kept weights ≤ 0: the kept heads equally.
+    // The kept weights' total `[B, 1]`; where it is ≤ 0, the kept heads count equally.
+    let total = w.clone().sum_dim(1);
     let uniform = keep.clone() / keep.sum_dim(1);
     let w = (w / total.clone().clamp_min(1e-30))
         .mask_where(total.lower_equal_elem(0.0).expand([b, h]), uniform);
