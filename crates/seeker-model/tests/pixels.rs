@@ -297,22 +297,28 @@ fn parameters<M: burn::module::Module>(m: &M) -> Vec<f32> {
 /// steps, within 1e-5.
 /// The regression objective draws no noise, so the shards see what the whole batch sees. On one
 /// machine both shards run on the same device, in turn; a GPU build sends them to two.
+/// The trainer tests' run: the regression objective (no noise drawn), a [32, 64] U-Net, no
+/// augmented views, fine branch from step 1 and trimming from step 2 at full weight.
+fn trainer_config(data: &Path, batch: usize, steps: usize) -> TrainConfig {
+    let mut cfg = config(data, None);
+    cfg.model.objective = seeker_model::diffusion_head::Objective::Regression;
+    cfg.model.down_dims = vec![32, 64];
+    cfg.optim.batch_size = batch;
+    cfg.schedule.steps = steps;
+    cfg.schedule.augmented_views = false;
+    cfg.trim.tau_steps = 1;
+    cfg.trim.ramp_steps = 0;
+    cfg
+}
+
 #[test]
 fn a_data_parallel_step_equals_the_single_device_step() {
     let _rng = device_rng();
-    use seeker_model::diffusion_head::Objective;
     use seeker_model::train::Trainer;
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.hdf5");
     make_dataset(&data);
-    let mut cfg = config(&data, None);
-    cfg.model.objective = Objective::Regression;
-    cfg.model.down_dims = vec![32, 64];
-    cfg.optim.batch_size = 5;
-    cfg.schedule.steps = 3;
-    cfg.schedule.augmented_views = false;
-    cfg.trim.tau_steps = 1;
-    cfg.trim.ramp_steps = 0;
+    let mut cfg = trainer_config(&data, 5, 3);
     let mut embed = |_: &str| Ok(vec![0.5f32; 8]);
     cfg.run_dir = dir.path().join("one");
     let mut one = Trainer::new(cfg.clone(), false, &mut embed).unwrap();
@@ -383,21 +389,13 @@ fn a_data_parallel_step_equals_the_single_device_step() {
 fn an_unread_step_makes_the_update_a_read_step_makes() {
     let _rng = device_rng();
     use seeker_model::config::TrimTarget;
-    use seeker_model::diffusion_head::Objective;
     use seeker_model::roi::BoxShape;
     use seeker_model::train::Trainer;
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d.hdf5");
     make_dataset(&data);
     for authors in [false, true] {
-        let mut cfg = config(&data, None);
-        cfg.model.objective = Objective::Regression;
-        cfg.model.down_dims = vec![32, 64];
-        cfg.optim.batch_size = 4;
-        cfg.schedule.steps = 4;
-        cfg.schedule.augmented_views = false;
-        cfg.trim.tau_steps = 1;
-        cfg.trim.ramp_steps = 0;
+        let mut cfg = trainer_config(&data, 4, 4);
         cfg.trim.min_box_cells = 4;
         if authors {
             cfg.trim.target = TrimTarget::Authors;
