@@ -9,7 +9,10 @@
 #   trim      + square box and the authors' trimming (s = steps/6, ramp s/2, weight 1, their
 #               target box and loss, the action losses averaged)
 #   all       + the rest of their model: query composer, head-sized context, their head
-#               condition and proprioception, one observation frame, proprioception noise
+#               condition and proprioception, one observation frame, proprioception noise,
+#               no EMA, task-balanced sampling. Not theirs here: the position embedding stays
+#               on (CNN tokens carry no position; their ViT tokens do), lr 3e-4, batch 64 and
+#               the 64/128 U-Net (the CPU budget), and the cached crop/overlay views.
 # Every row trains on the same cached tokens, then its held-out ROIs are extracted and scored
 # (seeker eval-roi); the table is printed at the end and written to $OUT/table.md.
 #
@@ -83,8 +86,10 @@ $(model_keys $row)
 [optim]
 lr = 3e-4
 warmup_steps = 300
+$(case $row in all) echo "ema_max_decay = 0.0";; esac)
 [schedule]
 steps = $STEPS
+$(case $row in all) echo "task_balanced = true";; esac)
 log_every = 25
 checkpoint_every = 250
 [trim]

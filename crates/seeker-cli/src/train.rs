@@ -16,7 +16,7 @@ use seeker_vision::text::TextEncoder;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    /// The experiment (TOML): `configs/seeker.toml` has the paper's defaults for Seeker,
+    /// The experiment (TOML): `configs/seeker.toml` has the authors' defaults for Seeker,
     /// `configs/policy/*.toml` the rows of the policy table.
     #[arg(long)]
     pub config: PathBuf,
