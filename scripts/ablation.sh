@@ -13,6 +13,9 @@
 #               no EMA, task-balanced sampling. Not theirs here: the position embedding stays
 #               on (CNN tokens carry no position; their ViT tokens do), lr 3e-4, batch 64 and
 #               the 64/128 U-Net (the CPU budget), and the cached crop/overlay views.
+#   norm      + every token LayerNormed over its channels (`token_norm`): the scale of the
+#               authors' DINOv3 x_norm_patchtokens, which EfficientNet-Lite0's tokens lack
+#               (‖x‖ ≈ 60). Not one of the issue's rows; a candidate cause of entmax's collapse.
 # Every row trains on the same cached tokens, then its held-out ROIs are extracted and scored
 # (seeker eval-roi); the table is printed at the end and written to $OUT/table.md.
 #
@@ -25,7 +28,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-data/authors}; STEPS=${STEPS:-8000}; OUT=${OUT:-runs/ablation}
-ROWS=${ROWS:-"base entmax absolute iters trim all"}
+ROWS=${ROWS:-"base entmax absolute iters trim all norm"}
 S=target/release/seeker
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
 mkdir -p "$OUT"
@@ -41,7 +44,7 @@ actions = \"absolute\"";; esac
   case $r in base|entmax|absolute) ;; *) k="$k
 steps = 3
 gating = \"cosine\"";; esac
-  case $r in all) k="$k
+  case $r in all|norm) k="$k
 composer = \"authors\"
 context = \"head\"
 condition = \"authors\"
@@ -49,6 +52,8 @@ proprio = \"authors\"
 proprio_noise = 0.005
 n_obs = 1
 task_proj_dim = 16";; esac
+  case $r in norm) k="$k
+token_norm = true";; esac
   echo "$k"
 }
 
@@ -70,7 +75,7 @@ average_branches = true";;
 for row in $ROWS; do
   run="$OUT/$row"
   mkdir -p "$run"
-  shape=tight; case $row in trim|all) shape=square;; esac
+  shape=tight; case $row in trim|all|norm) shape=square;; esac
   cat > "$run/experiment.toml" <<EOF
 run_dir = "$run"
 [[datasets]]
@@ -86,10 +91,10 @@ $(model_keys $row)
 [optim]
 lr = 3e-4
 warmup_steps = 300
-$(case $row in all) echo "ema_max_decay = 0.0";; esac)
+$(case $row in all|norm) echo "ema_max_decay = 0.0";; esac)
 [schedule]
 steps = $STEPS
-$(case $row in all) echo "task_balanced = true";; esac)
+$(case $row in all|norm) echo "task_balanced = true";; esac)
 log_every = 25
 checkpoint_every = 250
 [trim]

@@ -90,6 +90,9 @@ pub struct ModelSection {
     pub steps: usize,
     pub film_hidden: usize,
     pub position_embedding: bool,
+    /// LayerNorm each token over its channels (no affine) before the readout's φk, φv: the
+    /// scale of the authors' LayerNormed ViT tokens, for CNN tokens. Off in the paper.
+    pub token_norm: bool,
     pub horizon: usize,
     pub n_obs: usize,
     pub task_proj_dim: usize,
@@ -136,6 +139,7 @@ impl Default for ModelSection {
             steps: 2,
             film_hidden: 256,
             position_embedding: true,
+            token_norm: false,
             horizon: 16,
             n_obs: 2,
             task_proj_dim: 64,
@@ -532,6 +536,7 @@ impl TrainConfig {
             .with_steps(m.steps)
             .with_film_hidden(m.film_hidden)
             .with_position_embedding(m.position_embedding)
+            .with_token_norm(m.token_norm)
             .with_attention(m.attention)
             .with_entmax_alpha(m.entmax_alpha)
             .with_gating(m.gating)

@@ -99,6 +99,11 @@ pub struct ReadoutConfig {
     /// Add the fixed 2-D sin-cos position embedding to K and V.
     #[config(default = true)]
     pub position_embedding: bool,
+    /// LayerNorm every token over its channels, without affine, before φk and φv: the scale
+    /// the authors' ViT tokens have (they read DINOv3's `x_norm_patchtokens`), for tokens
+    /// that lack it (EfficientNet-Lite0's last map, ‖x‖ ≈ 60).
+    #[config(default = false)]
+    pub token_norm: bool,
     #[config(default = "AttentionKind::Softmax")]
     pub attention: AttentionKind,
     /// α of `attention = entmax`, in (1, 2].
@@ -214,6 +219,8 @@ pub struct Readout {
     grid_w: usize,
     position_embedding: bool,
     #[module(skip)]
+    token_norm: bool,
+    #[module(skip)]
     attention: AttentionKind,
     #[module(skip)]
     entmax_alpha: f32,
@@ -273,6 +280,7 @@ impl ReadoutConfig {
             grid_h: self.grid_h,
             grid_w: self.grid_w,
             position_embedding: self.position_embedding,
+            token_norm: self.token_norm,
             attention: self.attention,
             entmax_alpha: self.entmax_alpha,
             gating: self.gating,
@@ -338,6 +346,14 @@ fn attention(
     }
 }
 
+/// tokens `[B, Np, D_in]` → each token minus its channel mean, over its channel standard
+/// deviation (LayerNorm without affine, ε = 1e-6 as DINOv3's).
+fn layer_norm_tokens(tokens: Tensor<3>) -> Tensor<3> {
+    let centred = tokens.clone() - tokens.mean_dim(2);
+    let var = centred.clone().powf_scalar(2.0).mean_dim(2);
+    centred / (var + 1e-6).sqrt()
+}
+
 /// `x / max(‖x‖, 1e-6)` over the last dimension.
 fn normalize<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let norm = x
@@ -392,6 +408,15 @@ impl Readout {
         .cells())
     }
 
+    /// tokens `[B, Np, D_in]` as φk and φv read them: LayerNormed with `token_norm`.
+    fn tokens_in(&self, tokens: Tensor<3>) -> Tensor<3> {
+        if self.token_norm {
+            layer_norm_tokens(tokens)
+        } else {
+            tokens
+        }
+    }
+
     /// The fixed position embedding `[Np, D]` when it applies to `np` tokens of width `d`.
     fn positions(&self, np: usize, d: usize, device: &Device) -> Option<Tensor<2>> {
         (self.position_embedding && np == self.grid_h * self.grid_w).then(|| {
@@ -420,6 +445,7 @@ impl Readout {
         state: Tensor<2>,
         key_mask: Option<Tensor<2>>,
     ) -> error::Result<ReadoutOutput> {
+        let tokens = self.tokens_in(tokens);
         let [b, np, din] = tokens.dims();
         let wk = self.key.weight.val();
         let d = wk.dims()[1];
@@ -479,6 +505,7 @@ impl Readout {
         state: Tensor<2>,
         key_mask: Option<Tensor<2>>,
     ) -> error::Result<ReadoutOutput> {
+        let tokens = self.tokens_in(tokens);
         let [b, np, _] = tokens.dims();
         let mut k = self.key.forward(tokens.clone());
         let mut v = self.value.forward(tokens);

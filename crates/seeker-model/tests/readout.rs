@@ -65,6 +65,50 @@ fn the_authors_readout_has_its_shapes_sums_and_exact_zeros() {
     }
 }
 
+/// With `token_norm` the readout sees each token only up to its channel mean and scale: a
+/// token scaled by its own positive factor and shifted by its own offset gives the same
+/// outputs (to 1e-4 relative; the factors span 0.1–50, as CNN token norms do), where the
+/// readout without it changes.
+#[test]
+fn token_norm_makes_the_readout_blind_to_each_tokens_scale_and_offset() {
+    let device = Device::flex();
+    device.seed(3);
+    let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+    let tokens = Tensor::<3>::random([2, 9, 5], normal, &device);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let scale: Vec<f32> = (0..18).map(|_| rng.random_range(0.1..50.0)).collect();
+    let shift: Vec<f32> = (0..18).map(|_| rng.random_range(-20.0..20.0)).collect();
+    let scale = Tensor::<1>::from_floats(scale.as_slice(), &device).reshape([2, 9, 1]);
+    let shift = Tensor::<1>::from_floats(shift.as_slice(), &device).reshape([2, 9, 1]);
+    let moved = tokens.clone() * scale + shift;
+    let task = Tensor::<2>::random([2, 6], normal, &device);
+    let state = Tensor::<2>::random([2, 3], normal, &device);
+    for (cfg, name) in [(tiny(5, 3), "paper"), (tiny_authors(5, 3), "authors")] {
+        let worst = |token_norm: bool| {
+            let r = cfg.clone().with_token_norm(token_norm).init(&device);
+            let a = r
+                .forward(tokens.clone(), task.clone(), state.clone(), None)
+                .unwrap();
+            let b = r
+                .forward(moved.clone(), task.clone(), state.clone(), None)
+                .unwrap();
+            [(a.context, b.context), (a.fused, b.fused)]
+                .into_iter()
+                .flat_map(|(x, y)| {
+                    values(x)
+                        .into_iter()
+                        .zip(values(y))
+                        .map(|(x, y)| (x - y).abs() / (1e-3 + x.abs()))
+                        .collect::<Vec<_>>()
+                })
+                .fold(0.0f32, f32::max)
+        };
+        let (with, without) = (worst(true), worst(false));
+        assert!(with < 1e-4, "{name}: token_norm outputs moved by {with}");
+        assert!(without > 1e-2, "{name}: without token_norm only {without}");
+    }
+}
+
 /// Shapes, sums and key masking of one readout; returns its unmasked fused map.
 fn outputs_check(cfg: ReadoutConfig, context_dim: usize) -> Vec<f32> {
     let device = Device::flex();
@@ -180,18 +224,21 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
     let device = Device::flex().autodiff();
     device.seed(11);
     let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
-    for (grid, masked, authors) in [
-        (3, false, false),
-        (3, true, false),
-        (2, true, false),
-        (3, false, true),
-        (3, true, true),
+    for (grid, masked, authors, token_norm) in [
+        (3, false, false, false),
+        (3, true, false, false),
+        (2, true, false, false),
+        (3, false, true, false),
+        (3, true, true, false),
+        (3, true, false, true),
+        (3, false, true, true),
     ] {
         let cfg = if authors {
             tiny_authors(5, 3)
         } else {
             tiny(5, 3).with_steps(2)
-        };
+        }
+        .with_token_norm(token_norm);
         let cdim = cfg.context_dim();
         let r = cfg.init(&device);
         let np = grid * grid; // a 2×2 grid on a 3×3 readout: no position embedding
@@ -255,7 +302,7 @@ fn the_fast_form_equals_the_direct_one_with_its_gradients() {
                 .fold(0.0f32, f32::max);
             assert!(
                 worst < 1e-5,
-                "grid {grid} mask {masked} authors {authors}: {} differs by {worst}",
+                "grid {grid} mask {masked} authors {authors} token_norm {token_norm}: {} differs by {worst}",
                 what[i]
             );
         }
