@@ -16,6 +16,7 @@
 #   norm      + every token LayerNormed over its channels (`token_norm`): the scale of the
 #               authors' DINOv3 x_norm_patchtokens, which EfficientNet-Lite0's tokens lack
 #               (‖x‖ ≈ 60). Not one of the issue's rows; a candidate cause of entmax's collapse.
+#   ROW-norm  any row above with `token_norm` on as its one change (base-norm: run 7's recipe).
 # Every row trains on the same cached tokens, then its held-out ROIs are extracted and scored
 # (seeker eval-roi); the table is printed at the end and written to $OUT/table.md.
 #
@@ -35,8 +36,13 @@ mkdir -p "$OUT"
 # run 7's schedule scaled to STEPS: trimming from 3/8 of the run, ramp 1/16.
 TAU=$((STEPS * 3 / 8)); RAMP=$((STEPS / 16)); S6=$((STEPS / 6))
 
+recipe() {  # the row whose recipe row $1 takes: norm is all-norm
+  case $1 in norm) echo all;; *-norm) echo "${1%-norm}";; *) echo "$1";; esac
+}
+
 model_keys() {  # the [model] keys of row $1
-  local r=$1 k="down_dims = [64, 128]"
+  local r k="down_dims = [64, 128]"
+  r=$(recipe "$1")
   case $r in base) ;; *) k="$k
 attention = \"entmax\"";; esac
   case $r in base|entmax) ;; *) k="$k
@@ -44,7 +50,7 @@ actions = \"absolute\"";; esac
   case $r in base|entmax|absolute) ;; *) k="$k
 steps = 3
 gating = \"cosine\"";; esac
-  case $r in all|norm) k="$k
+  case $r in all) k="$k
 composer = \"authors\"
 context = \"head\"
 condition = \"authors\"
@@ -52,13 +58,13 @@ proprio = \"authors\"
 proprio_noise = 0.005
 n_obs = 1
 task_proj_dim = 16";; esac
-  case $r in norm) k="$k
+  case $1 in norm|*-norm) k="$k
 token_norm = true";; esac
   echo "$k"
 }
 
 trim_keys() {
-  case $1 in
+  case $(recipe "$1") in
     base|entmax|absolute|iters) echo "tau_steps = $TAU
 weight = 0.2
 ramp_steps = $RAMP
@@ -75,7 +81,7 @@ average_branches = true";;
 for row in $ROWS; do
   run="$OUT/$row"
   mkdir -p "$run"
-  shape=tight; case $row in trim|all|norm) shape=square;; esac
+  shape=tight; case $(recipe "$row") in trim|all) shape=square;; esac
   cat > "$run/experiment.toml" <<EOF
 run_dir = "$run"
 [[datasets]]
@@ -91,10 +97,10 @@ $(model_keys $row)
 [optim]
 lr = 3e-4
 warmup_steps = 300
-$(case $row in all|norm) echo "ema_max_decay = 0.0";; esac)
+$(case $(recipe "$row") in all) echo "ema_max_decay = 0.0";; esac)
 [schedule]
 steps = $STEPS
-$(case $row in all|norm) echo "task_balanced = true";; esac)
+$(case $(recipe "$row") in all) echo "task_balanced = true";; esac)
 log_every = 25
 checkpoint_every = 250
 [trim]
