@@ -15,7 +15,8 @@
 #               the 64/128 U-Net (the CPU budget), and the cached crop/overlay views.
 #   norm      + every token LayerNormed over its channels (`token_norm`): the scale of the
 #               authors' DINOv3 x_norm_patchtokens, which EfficientNet-Lite0's tokens lack
-#               (‖x‖ ≈ 60). Not one of the issue's rows; a candidate cause of entmax's collapse.
+#               (‖x‖ ≈ 60). Not one of the issue's rows; it turned the worst row into the
+#               best on NutAssemblySquare's IoU (docs/experiments.md).
 #   ROW-norm  any row above with `token_norm` on as its one change (base-norm: run 7's recipe).
 # Every row trains on the same cached tokens, then its held-out ROIs are extracted and scored
 # (seeker eval-roi); the table is printed at the end and written to $OUT/table.md.

@@ -30,6 +30,8 @@
 //! is pooled only from the tokens inside the ROI box that round's maps give, with the full
 //! maps' gradient. The position embedding is fixed, not learned: CNN tokens carry little
 //! absolute position, and a learned one would be one more thing for the action loss to move.
+//! With `token_norm` set, x is LayerNormed per token (no affine) before φk and φv: the scale
+//! of the authors' DINOv3 tokens, given to CNN tokens that lack it.
 
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
