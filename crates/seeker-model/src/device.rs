@@ -104,6 +104,15 @@ pub fn training() -> Device {
     inference().autodiff()
 }
 
+/// Held while seeding burn's random generator and drawing from it, where what is drawn must
+/// be what that seed gives. `flex` keeps one generator per process: in a test binary, whose
+/// tests run in parallel threads, another test's `seed` between this one's seed and its draws
+/// (or both seeding the same value) changes this one's initial weights. Tests that seed hold it.
+pub fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

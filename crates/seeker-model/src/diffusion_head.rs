@@ -285,7 +285,10 @@ mod tests {
     #[test]
     fn the_head_learns_actions_from_a_clean_condition() {
         // The condition holds the answer (a one-hot cell); the U-Net must map it to the
-        // action chunk. It plateaus near the action variance for ~150 steps, then learns.
+        // action chunk. It plateaus near the action variance, then learns: initialised from
+        // seeds 0..12 it fell below 0.01 by step 131-181. In CI it once stayed at 0.53 after
+        // 300 steps, with another test seeding the same generator beside it; hence the lock.
+        let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(5);
         let cond_dim = 16;
@@ -325,6 +328,7 @@ mod tests {
         // The action chunk is the same for every sample (a ramp); both ablation objectives
         // must fit it from noise. IMLE's loss is the distance of its nearest sample, so it
         // falls towards 0; flow matching's towards the variance of the velocity given x_t.
+        let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(9);
         let schedule = DdimScheduler::new(NoiseSchedule::diffusion_policy(), 8);

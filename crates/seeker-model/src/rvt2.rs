@@ -192,6 +192,7 @@ mod tests {
 
     #[test]
     fn the_loss_is_the_cross_entropy_and_falls_when_trained() {
+        let _rng = crate::device::rng_lock();
         let device = crate::device::training();
         device.seed(3);
         let cfg = Rvt2Config::new(8, 6, 4)

@@ -285,6 +285,7 @@ mod tests {
                 }
             }
         }
+        let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(3);
         for composer in [
@@ -340,6 +341,7 @@ mod tests {
         // task are the same for every sample): only a head that sees that context can fit it.
         // The U-Net sits at the action variance for a while before it uses a condition (150
         // steps were enough for one initialisation and not for another), hence 400 steps.
+        let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(5);
         let readout = ReadoutConfig::new(4, 2, 2, 3, 4)

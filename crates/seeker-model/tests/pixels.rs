@@ -97,12 +97,9 @@ fn centre_cache(ds: &Dataset, backbone: &Backbone, out: &Path) {
 }
 
 /// Held by the tests that seed `flex`'s one random generator and then draw from it (model
-/// initialisation, augmentation): tests run in parallel threads, and one test's seed or
-/// draws between another's would change what the second draws.
-static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
+/// initialisation, augmentation): see `seeker_model::device::rng_lock`.
 fn device_rng() -> std::sync::MutexGuard<'static, ()> {
-    DEVICE_RNG.lock().unwrap_or_else(|e| e.into_inner())
+    seeker_model::device::rng_lock()
 }
 
 fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -173,6 +173,7 @@ mod tests {
 
     #[test]
     fn convolutions_and_group_norm_match_burns_forward_and_backward() {
+        let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(3);
         // The U-Net's shapes: k 5 same, k 3 stride 2 (down), k 1 (residual, output).
