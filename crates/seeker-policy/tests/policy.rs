@@ -181,6 +181,12 @@ struct Fixture {
     root: PathBuf,
 }
 
+/// Held by every test here: training seeds `flex`'s one generator at each step, and another
+/// test's draws in between would change the noise (and break the exact-resume comparison).
+fn device_rng() -> std::sync::MutexGuard<'static, ()> {
+    seeker_model::device::rng_lock()
+}
+
 fn fixture() -> Fixture {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().to_path_buf();
@@ -256,6 +262,7 @@ fn config(root: &Path, agentview: &str, film: bool, run: &str, steps: usize) -> 
 fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
     let fx = fixture();
     let root = &fx.root;
+    let _rng = device_rng();
     let ds = Dataset::open(root.join("d.hdf5")).unwrap();
     let crop = seeker_vision::cache::FeatureCache::open(root.join("crop")).unwrap();
     assert_eq!(
@@ -347,6 +354,7 @@ fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
 fn bad_input_is_refused_in_one_line() {
     let fx = fixture();
     let root = &fx.root;
+    let _rng = device_rng();
     // Box FiLM on a whole view made without boxes.
     let err = PolicySet::load(&config(root, "whole", true, "r", 10), None)
         .err()
@@ -457,6 +465,7 @@ fn bad_input_is_refused_in_one_line() {
 fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
     let fx = fixture();
     let root = &fx.root;
+    let _rng = device_rng();
     let ds = Dataset::open(root.join("d.hdf5")).unwrap();
     let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
     for (camera, out) in [
@@ -551,6 +560,7 @@ fn mirror_aug_draws_flipped_views_with_reflected_state_and_actions() {
 fn the_overlay_key_must_match_the_agentview_cache() {
     let fx = fixture();
     let root = &fx.root;
+    let _rng = device_rng();
     let ds = Dataset::open(root.join("d.hdf5")).unwrap();
     let net = Backbone::load(BackboneKind::EfficientNetLite0, weights()).unwrap();
     let grid = seeker_data::roi_file::TokenGrid {
