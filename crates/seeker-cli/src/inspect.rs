@@ -9,7 +9,8 @@ use seeker_data::inspect::Inspection;
 
 #[derive(Args, Debug)]
 pub struct InspectArgs {
-    /// The robomimic .hdf5 file.
+    /// The robomimic .hdf5 file or LeRobot folder (or a sidecar a seeker verb wrote: ROIs,
+    /// point clouds).
     pub file: PathBuf,
     /// Print the report as JSON (for scripts) instead of text.
     #[arg(long)]
@@ -35,11 +36,21 @@ fn render(r: &Inspection) -> String {
     use std::fmt::Write;
     let mut s = String::new();
     let _ = writeln!(s, "{}", r.path);
-    let _ = writeln!(
-        s,
-        "  env: {}",
-        r.env_name.as_deref().unwrap_or("(no env_args attribute)")
-    );
+    match &r.sidecar_of {
+        Some(src) => {
+            let _ = writeln!(
+                s,
+                "  sidecar of: {src} (only the keys a seeker verb wrote; the dataset is that file)"
+            );
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "  env: {}",
+                r.env_name.as_deref().unwrap_or("(no env_args attribute)")
+            );
+        }
+    }
     let _ = writeln!(
         s,
         "  demos: {}   frames: {} total, {}..{} per demo (mean {:.1})",
@@ -85,7 +96,12 @@ fn render(r: &Inspection) -> String {
         );
     }
     if r.problems.is_empty() {
-        let _ = writeln!(s, "  valid {} dataset", r.format);
+        match r.sidecar_of {
+            Some(_) => s.push_str("  valid sidecar\n"),
+            None => {
+                let _ = writeln!(s, "  valid {} dataset", r.format);
+            }
+        }
     } else {
         let _ = writeln!(s, "  {} problem(s):", r.problems.len());
         for p in &r.problems {

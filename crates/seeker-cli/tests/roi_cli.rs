@@ -166,6 +166,24 @@ fn roi_oracle_scores_perfectly_and_box_only_files_skip_the_map_figures() {
         "{err}"
     );
 
+    // `inspect` says what the ROI file is; given where a dataset belongs, it is refused in
+    // one line that names the dataset to give instead.
+    let (code, text, err) = seeker(&["inspect", s(&out)]);
+    assert_eq!(code, 0, "{err}");
+    let src = data.canonicalize().unwrap().display().to_string();
+    assert!(
+        text.contains(&format!("sidecar of: {src}")) && text.contains("roi/box"),
+        "{text}"
+    );
+    let (code, _, err) = seeker(&["eval-roi", "--dataset", s(&out), "--rois", s(&out)]);
+    assert_eq!(code, 1);
+    assert!(
+        err.contains("data.attrs[seeker_source]")
+            && err.contains(&format!("give {src} as the dataset"))
+            && err.lines().count() == 1,
+        "{err}"
+    );
+
     // viz draws what a box-only file has: the strip, the GIF, the page, no chart.
     let viz = dir.path().join("viz");
     let (code, _, err) = seeker(&[

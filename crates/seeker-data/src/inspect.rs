@@ -30,8 +30,11 @@ pub struct KeyReport {
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Inspection {
     pub path: String,
-    /// `robomimic`, or `LeRobot v3.0` for a LeRobot folder.
+    /// `robomimic`, `LeRobot v3.0` for a LeRobot folder, or `seeker sidecar`.
     pub format: String,
+    /// For a sidecar (ROIs, point clouds: only the keys a seeker verb wrote), the dataset it
+    /// was written beside.
+    pub sidecar_of: Option<String>,
     pub demos: usize,
     pub frames_total: usize,
     pub frames_min: usize,
@@ -59,7 +62,11 @@ impl Inspection {
 /// Inspects `path`. Fails only when the file is not HDF5 or has no `data` group; other
 /// problems are listed in [`Inspection::problems`].
 pub fn inspect(path: &Path) -> Result<Inspection> {
-    let (ds, problems) = Dataset::open_lenient(path)?;
+    let sidecar_of = Dataset::sidecar_source(path);
+    let (ds, problems) = match sidecar_of {
+        Some(_) => Dataset::open_sidecar_lenient(path)?,
+        None => Dataset::open_lenient(path)?,
+    };
     let mut problems: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
     let mut keys: BTreeMap<String, KeyReport> = BTreeMap::new();
     for demo in 0..ds.demos().len() {
@@ -115,9 +122,11 @@ pub fn inspect(path: &Path) -> Result<Inspection> {
     Ok(Inspection {
         path: path.display().to_string(),
         format: match ds.env_args().and_then(|a| a.get("codebase_version")) {
+            _ if sidecar_of.is_some() => "seeker sidecar".into(),
             Some(v) if ds.is_lerobot() => format!("LeRobot {}", v.as_str().unwrap_or("v3")),
             _ => "robomimic".into(),
         },
+        sidecar_of,
         demos: n,
         frames_total: total,
         frames_min: lens.iter().copied().min().unwrap_or(0),

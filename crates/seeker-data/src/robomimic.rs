@@ -196,6 +196,25 @@ impl Dataset {
         }
     }
 
+    /// The dataset a sidecar file was written beside (its `data.attrs[seeker_source]`), or
+    /// `None` for a dataset, a LeRobot folder or a file that is not readable HDF5.
+    pub fn sidecar_source(path: impl AsRef<Path>) -> Option<String> {
+        let path = path.as_ref();
+        if path.is_dir() {
+            return None;
+        }
+        let file = crate::h5::open(path, hdf5::OpenMode::Read).ok()?;
+        let data = file.group("data").ok()?;
+        let attr = data.attr("seeker_source").ok()?;
+        read_string_attr(&attr)
+    }
+
+    /// [`Dataset::open_sidecar`], returning every layout problem (what `seeker inspect` shows
+    /// for a sidecar).
+    pub fn open_sidecar_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
+        Self::open_inner(path.as_ref(), true)
+    }
+
     fn open_inner(path: &Path, sidecar: bool) -> Result<(Dataset, Vec<DataError>)> {
         if path.is_dir() {
             return Err(DataError::layout(
@@ -223,6 +242,22 @@ impl Dataset {
         let data = file.group("data").map_err(|_| {
             DataError::layout(path, "data", "no `data` group: not a robomimic dataset")
         })?;
+        if !sidecar {
+            if let Some(src) = data
+                .attr("seeker_source")
+                .ok()
+                .as_ref()
+                .and_then(read_string_attr)
+            {
+                return Err(DataError::layout(
+                    path,
+                    "data.attrs[seeker_source]",
+                    format!(
+                        "a sidecar of {src} (only the keys a seeker verb wrote, such as ROIs or point clouds), not a dataset: give {src} as the dataset and this file where the verb takes it (--rois for ROIs)"
+                    ),
+                ));
+            }
+        }
         let mut problems = Vec::new();
 
         let mut demos = Vec::new();

@@ -233,10 +233,24 @@ fn sidecar_has_the_demo_structure_and_an_abandoned_write_changes_nothing() {
     // Exactly the new key per demo, nothing else.
     let out = run_script("scripts/fixtures/check_h5.py", &[&side, &extra]);
     assert!(out.starts_with("ok 3 arrays"), "{out}");
-    // The sidecar reads as a dataset of its own with the same demo lengths... except that it
-    // has no actions, which a robomimic dataset needs: opening it as one says so.
+    // Given where a dataset belongs, the sidecar is refused in one line naming the attribute
+    // that marks it and the dataset to give instead.
+    let src = path.canonicalize().unwrap().display().to_string();
     let err = Dataset::open(&side).unwrap_err().to_string();
-    assert!(err.contains("actions: missing"), "{err}");
+    assert!(
+        err.contains("data.attrs[seeker_source]") && err.contains(&format!("a sidecar of {src}")),
+        "{err}"
+    );
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert_eq!(Dataset::sidecar_source(&path), None);
+    // `seeker inspect` reports it as the sidecar it is: valid, its one key, every demo's length.
+    let report = seeker_data::inspect(&side).unwrap();
+    assert!(report.is_valid(), "{:?}", report.problems);
+    assert_eq!(report.sidecar_of.as_deref(), Some(src.as_str()));
+    assert_eq!(report.format, "seeker sidecar");
+    let keys: Vec<&str> = report.keys.iter().map(|k| k.key.as_str()).collect();
+    assert_eq!(keys, ["obs/seeker_box"]);
+    assert_eq!(report.frames_total, ds.total_frames());
 }
 
 #[test]
