@@ -80,7 +80,11 @@ fn guess(path: &Path) -> Result<Kind> {
 }
 
 fn has_roi_keys(path: &Path) -> bool {
-    seeker_data::Dataset::open_lenient(path)
+    let opened = match seeker_data::Dataset::sidecar_source(path) {
+        Some(_) => seeker_data::Dataset::open_sidecar_lenient(path),
+        None => seeker_data::Dataset::open_lenient(path),
+    };
+    opened
         .ok()
         .is_some_and(|(ds, _)| !ds.demos().is_empty() && ds.has(0, "roi/box"))
 }

@@ -175,6 +175,10 @@ fn roi_oracle_scores_perfectly_and_box_only_files_skip_the_map_figures() {
         text.contains(&format!("sidecar of: {src}")) && text.contains("roi/box"),
         "{text}"
     );
+    // `seeker check` tells a ROI file from its keys when its name does not say it.
+    let (code, text, err) = seeker(&["check", s(&out)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(text.contains("ok (ROI file: 2 demos, 35 boxes)"), "{text}");
     let (code, _, err) = seeker(&["eval-roi", "--dataset", s(&out), "--rois", s(&out)]);
     assert_eq!(code, 1);
     assert!(
