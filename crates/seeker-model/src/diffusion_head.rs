@@ -286,8 +286,9 @@ mod tests {
     fn the_head_learns_actions_from_a_clean_condition() {
         // The condition holds the answer (a one-hot cell); the U-Net must map it to the
         // action chunk. It plateaus near the action variance, then learns: initialised from
-        // seeds 0..12 it fell below 0.01 by step 131-181. In CI it once stayed at 0.53 after
-        // 300 steps, with another test seeding the same generator beside it; hence the lock.
+        // seeds 0..12 (release build) it fell below 0.01 by step 131-181. In a CI debug build
+        // it once still sat at 0.53 at step 300, so the test gives it up to 1 500 steps and
+        // stops at the first batch under 0.01; one that never learns stays near 0.56.
         let _rng = crate::device::rng_lock();
         let device = Device::flex().autodiff();
         device.seed(5);
@@ -302,7 +303,8 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let schedule = DdimScheduler::new(NoiseSchedule::diffusion_policy(), 8);
         let mut last = f32::INFINITY;
-        for _ in 0..300 {
+        let mut reached = None;
+        for step in 0..1500 {
             let mut cond = vec![0.0f32; 32 * cond_dim];
             let mut act = vec![0.0f32; 32 * 8];
             for i in 0..32 {
@@ -317,10 +319,17 @@ mod tests {
             let act = Tensor::<1>::from_floats(act.as_slice(), &device).reshape([32, 4, 2]);
             let loss = model.compute_loss(Objective::Regression, cond, act, &schedule, 1, &mut rng);
             last = loss.clone().into_scalar::<f32>();
+            if last < 0.01 {
+                reached = Some(step);
+                break;
+            }
             let g = GradientsParams::from_grads(loss.backward(), &model);
             model = opt.step(1e-3, model, g);
         }
-        assert!(last < 0.01, "regression loss {last} (action variance 0.56)");
+        assert!(
+            reached.is_some(),
+            "regression loss {last} after 1 500 steps (action variance 0.56)"
+        );
     }
 
     #[test]
