@@ -18,7 +18,9 @@ import sys
 import h5py
 import numpy as np
 
-G, STRIDE, OFFSET, INPUT, NEAR_PX = 14, 16.0, 7.5, 224.0, 24.0
+from grid import G, OFFSET, STRIDE, to_frame
+
+NEAR_PX = 24.0
 
 
 def project(p, intrinsics, world_from_camera, width):
@@ -54,10 +56,7 @@ def main():
         boxes = [obs[k][:] for k in objects]
         for t in range(fused.shape[0]):
             r, c = divmod(int(np.argmax(fused[t])), G)
-            top, left, side = view[t]
-            s = side / INPUT
-            px = left + (c * STRIDE + OFFSET + STRIDE / 2) * s
-            py = top + (r * STRIDE + OFFSET + STRIDE / 2) * s
+            px, py = to_frame(view[t], c * STRIDE + OFFSET + STRIDE / 2, r * STRIDE + OFFSET + STRIDE / 2)
             inside = lambda b: b[0] <= px <= b[2] and b[1] <= py <= b[3]
             u, v = project(eef[t], intr[t], pose[t], width)
             sites = [inside(oracle[t]), np.hypot(px - u, py - v) < NEAR_PX]

@@ -17,7 +17,7 @@ import sys
 import h5py
 import numpy as np
 
-G, STRIDE, OFFSET, INPUT = 14, 16.0, 7.5, 224.0
+from grid import G, INPUT, OFFSET, STRIDE, to_frame
 
 
 def largest_part(mask, fused):
@@ -72,9 +72,7 @@ def main():
                     r1, c1 = r0 + side - 1, c0 + side - 1
                 x0, y0 = clip(c0 * STRIDE + OFFSET), clip(r0 * STRIDE + OFFSET)
                 x1, y1 = clip((c1 + 1) * STRIDE + OFFSET), clip((r1 + 1) * STRIDE + OFFSET)
-                top, left, side_px = view[t]
-                s = side_px / INPUT
-                boxes[t] = [left + x0 * s, top + y0 * s, left + x1 * s, top + y1 * s]
+                boxes[t] = [*to_frame(view[t], x0, y0), *to_frame(view[t], x1, y1)]
             g["box"][...] = boxes
 
 
