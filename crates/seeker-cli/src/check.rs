@@ -80,11 +80,7 @@ fn guess(path: &Path) -> Result<Kind> {
 }
 
 fn has_roi_keys(path: &Path) -> bool {
-    let opened = match seeker_data::Dataset::sidecar_source(path) {
-        Some(_) => seeker_data::Dataset::open_sidecar_lenient(path),
-        None => seeker_data::Dataset::open_lenient(path),
-    };
-    opened
+    seeker_data::Dataset::open_any_lenient(path)
         .ok()
         .is_some_and(|(ds, _)| !ds.demos().is_empty() && ds.has(0, "roi/box"))
 }

@@ -1,5 +1,5 @@
-//! Crash safety, proven: `features`, `train`, `extract` and `sim collect` are killed with
-//! SIGKILL at seeded random points, then started again until they finish.
+//! Crash safety, proven: `features`, `train`, `extract`, `sim collect` and `sim rerender` are
+//! killed with SIGKILL at seeded random points, then started again until they finish.
 //!
 //! For every verb the harness checks that
 //! - the finished output is byte-identical to an uninterrupted run's (for `train`: the same
@@ -522,6 +522,125 @@ fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
             assert!(
                 std::fs::read(&out).unwrap() == want,
                 "sim collect: the output differs"
+            );
+            assert_eq!(temporaries(dir.path()), Vec::<String>::new());
+        },
+    );
+    assert!(tally.kills >= KILLS);
+}
+
+/// `sim rerender` under the harness (the real simulator): three Lift demos re-rendered on
+/// three table textures, with depth. Before the torture, one deterministic resume: a run
+/// killed once its first part is written, restarted, keeps that part as it was (the same file)
+/// and goes on from the next demo.
+#[test]
+fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
+    use std::os::unix::fs::MetadataExt;
+    let dir = tempfile::tempdir().unwrap();
+    let source = dir.path().join("lift.hdf5");
+    run_clean(
+        &[
+            "sim",
+            "collect",
+            "--task",
+            "Lift",
+            "--episodes",
+            "3",
+            "--out",
+            s(&source),
+            "--image-size",
+            "32",
+            "--cameras",
+            "agentview",
+        ]
+        .map(String::from),
+    );
+    let rerender = |out: &Path| -> Vec<String> {
+        [
+            "sim",
+            "rerender",
+            "--dataset",
+            s(&source),
+            "--out",
+            s(out),
+            "--table-texture-every",
+            "1",
+            "--texture-count",
+            "3",
+            "--depth",
+            "--depth-size",
+            "16",
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let want_path = dir.path().join("want.hdf5");
+    let clean = run_clean(&rerender(&want_path));
+    let want = std::fs::read(&want_path).unwrap();
+    assert!(
+        !dir.path().join("want.hdf5.parts").exists(),
+        "the parts folder stays after a finished run"
+    );
+
+    let out = dir.path().join("tex.hdf5");
+    let parts = dir.path().join("tex.hdf5.parts");
+    // Starts a run and kills it as soon as `part` exists.
+    let kill_once = |part: &Path| {
+        let mut child = seeker_cmd(&rerender(&out)).spawn().unwrap();
+        let t = Instant::now();
+        while !part.exists() {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "the run ended before writing {part:?}"
+            );
+            assert!(
+                t.elapsed() < Duration::from_secs(300),
+                "no {part:?} after 300 s"
+            );
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+    };
+    let first = parts.join("demo_000000.hdf5");
+    kill_once(&first);
+    let (inode, bytes) = (
+        std::fs::metadata(&first).unwrap().ino(),
+        std::fs::read(&first).unwrap(),
+    );
+    kill_once(&parts.join("demo_000001.hdf5"));
+    assert_eq!(
+        std::fs::metadata(&first).unwrap().ino(),
+        inode,
+        "the first part was rendered again"
+    );
+    assert!(std::fs::read(&first).unwrap() == bytes);
+    run_clean(&rerender(&out));
+    assert!(
+        std::fs::read(&out).unwrap() == want,
+        "sim rerender: the resumed output differs"
+    );
+    assert!(!parts.exists());
+
+    let tally = torture(
+        "sim rerender",
+        5,
+        clean,
+        &|_| rerender(&out),
+        &|| {
+            let _ = std::fs::remove_dir_all(&parts);
+            let _ = std::fs::remove_file(&out);
+        },
+        &|| {
+            assert!(
+                !out.exists() || std::fs::read(&out).unwrap() == want,
+                "sim rerender: after a kill the output exists and is not the finished one"
+            );
+        },
+        &|| {
+            assert!(
+                std::fs::read(&out).unwrap() == want,
+                "sim rerender: the output differs"
             );
             assert_eq!(temporaries(dir.path()), Vec::<String>::new());
         },

@@ -63,10 +63,7 @@ impl Inspection {
 /// problems are listed in [`Inspection::problems`].
 pub fn inspect(path: &Path) -> Result<Inspection> {
     let sidecar_of = Dataset::sidecar_source(path);
-    let (ds, problems) = match sidecar_of {
-        Some(_) => Dataset::open_sidecar_lenient(path)?,
-        None => Dataset::open_lenient(path)?,
-    };
+    let (ds, problems) = Dataset::open_any_lenient(path)?;
     let mut problems: Vec<String> = problems.iter().map(|p| p.to_string()).collect();
     let mut keys: BTreeMap<String, KeyReport> = BTreeMap::new();
     for demo in 0..ds.demos().len() {

@@ -215,6 +215,17 @@ impl Dataset {
         Self::open_inner(path.as_ref(), true)
     }
 
+    /// [`Dataset::open_sidecar_lenient`] for a sidecar (a file naming its source dataset),
+    /// [`Dataset::open_lenient`] for anything else: what `seeker inspect` and `seeker check`
+    /// open when they are not told which the file is.
+    pub fn open_any_lenient(path: impl AsRef<Path>) -> Result<(Dataset, Vec<DataError>)> {
+        let path = path.as_ref();
+        match Self::sidecar_source(path) {
+            Some(_) => Self::open_sidecar_lenient(path),
+            None => Self::open_lenient(path),
+        }
+    }
+
     fn open_inner(path: &Path, sidecar: bool) -> Result<(Dataset, Vec<DataError>)> {
         if path.is_dir() {
             return Err(DataError::layout(

@@ -243,6 +243,14 @@ fn sidecar_has_the_demo_structure_and_an_abandoned_write_changes_nothing() {
     );
     assert_eq!(err.lines().count(), 1, "{err}");
     assert_eq!(Dataset::sidecar_source(&path), None);
+    // Opened without being told which it is, each is read as what it is: the sidecar with
+    // its one key and no problems, the dataset with its actions.
+    let (any_side, problems) = Dataset::open_any_lenient(&side).unwrap();
+    assert!(problems.is_empty(), "{problems:?}");
+    assert!(any_side.has(0, "obs/seeker_box") && !any_side.has(0, "actions"));
+    let (any_ds, problems) = Dataset::open_any_lenient(&path).unwrap();
+    assert!(problems.is_empty(), "{problems:?}");
+    assert!(any_ds.has(0, "actions"));
     // `seeker inspect` reports it as the sidecar it is: valid, its one key, every demo's length.
     let report = seeker_data::inspect(&side).unwrap();
     assert!(report.is_valid(), "{:?}", report.problems);

@@ -173,8 +173,13 @@ pub struct RerenderReport {
 /// Re-renders every demo of a collected dataset from its saved states with the table texture
 /// changed every `every` demos (or the original table kept, with its stored images), and with
 /// `depth` added, into a new file (written atomically); every key but the re-rendered images
-/// and depth is copied unchanged. Each demo is re-rendered in the model its
-/// seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
+/// and depth is copied unchanged, and so are the filter keys. Each demo is re-rendered in the
+/// model its seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
+///
+/// Resumable: each demo is written atomically as its own part file (`OUT.parts/demo_<r>.hdf5`)
+/// as soon as it is rendered; a rerun renders only the demos without one, then merges the
+/// parts into OUT in file order and removes the folder. The folder's manifest names the source
+/// and the settings, and a rerun with others is refused.
 pub fn rerender(
     config: &RerenderConfig,
     server: &ServerConfig,
@@ -217,45 +222,38 @@ pub fn rerender(
         .first()
         .ok_or_else(|| SimError::Invalid(format!("{path}: no demos")))?;
     // The cameras and sizes the file was rendered with.
-    let mut cameras = Vec::new();
-    let mut image_size = 0;
-    let mut depth_size = None;
-    let mut depth_cams: Vec<String> = Vec::new();
+    let mut view = Views {
+        cameras: Vec::new(),
+        image_size: 0,
+        depth_size: None,
+        depth_cams: Vec::new(),
+    };
     for a in ds.arrays(0)? {
         let key = a.key().rsplit('/').next().unwrap_or("").to_string();
         if let (Some(cam), [_, h, w, 3]) = (key.strip_suffix("_image"), a.shape()) {
             if h != w {
                 return Err(SimError::Invalid(format!("{path}: {key} is not square")));
             }
-            cameras.push(cam.to_string());
-            image_size = *h;
+            view.cameras.push(cam.to_string());
+            view.image_size = *h;
         }
         if let (Some(cam), [_, h, _, 1], Dtype::U16) =
             (key.strip_suffix("_depth"), a.shape(), a.dtype())
         {
-            depth_size = Some(*h as u32);
-            depth_cams.push(cam.to_string());
+            view.depth_size = Some(*h as u32);
+            view.depth_cams.push(cam.to_string());
         }
     }
-    if cameras.is_empty() {
+    if view.cameras.is_empty() {
         return Err(SimError::Invalid(format!(
             "{path}: data/{}: no obs/<camera>_image to re-render",
             first.name
         )));
     }
     if let Some(side) = config.depth {
-        depth_size = Some(side);
-        depth_cams = cameras.clone();
+        view.depth_size = Some(side);
+        view.depth_cams = view.cameras.clone();
     }
-    let mut client = SimClient::spawn(server)?;
-    client.make(
-        task.name(),
-        None,
-        &cameras,
-        image_size as u32,
-        depth_size,
-        true,
-    )?;
 
     let n_tex = config.textures.as_ref().map_or(0, TableTextures::len);
     let demos = ds.demos().len();
@@ -286,93 +284,82 @@ pub fn rerender(
             );
         }
     }
+
+    let parts = crate::collect::parts_dir(&config.out);
+    std::fs::create_dir_all(&parts)
+        .map_err(|e| SimError::Invalid(format!("{}: {e}", parts.display())))?;
+    check_rerender_manifest(config, &ds, &parts)?;
+    let missing: Vec<usize> = (0..demos)
+        .filter(|&r| !demo_part(&parts, r).exists())
+        .collect();
+    let mut done = demos - missing.len();
+    progress.demo_done(done, demos);
+    if !missing.is_empty() {
+        let mut client = SimClient::spawn(server)?;
+        client.make(
+            task.name(),
+            None,
+            &view.cameras,
+            view.image_size as u32,
+            view.depth_size,
+            true,
+        )?;
+        for &r in &missing {
+            let label = match &config.textures {
+                Some(textures) => {
+                    let tex = texture_of_demo(r, config.every, n_tex);
+                    textures.apply(&mut client, tex)?;
+                    Some(textures.label(tex).to_string())
+                }
+                None => None,
+            };
+            render_part(
+                &ds,
+                r,
+                &mut client,
+                &view,
+                config.textures.is_some(),
+                label.as_deref(),
+                &env_out,
+                &demo_part(&parts, r),
+            )?;
+            done += 1;
+            progress.demo_done(done, demos);
+        }
+        client.close();
+    }
+
+    // The merge: every part in file order, then the source's filter keys under the new names.
     let mut w = DatasetWriter::create(&config.out, &env_out, WriteOptions::default())?;
     let mut frames = 0;
-    for (r, d) in ds.demos().iter().enumerate() {
-        let label = match &config.textures {
-            Some(textures) => {
-                let tex = texture_of_demo(r, config.every, n_tex);
-                textures.apply(&mut client, tex)?;
-                Some(textures.label(tex).to_string())
-            }
-            None => None,
-        };
-        // The model of the demo's own seed: robosuite draws object sizes (Lift's cube) when it
-        // builds the model, and the states hold only poses. Collection rendered in it too.
-        let seed = ds.demo_int_attr(r, "seed");
-        if let Some(seed) = seed {
-            client.reset(Some(seed as u64), false)?;
-        }
-        let states = ds.array(r, "states")?;
-        let width = states.shape().get(1).copied().unwrap_or(0);
-        if states.shape() != [d.len, width] || width == 0 {
-            return Err(SimError::Invalid(format!(
-                "{path}: data/{}/states: expected [{}, state], found {:?}",
-                d.name,
-                d.len,
-                states.shape()
-            )));
-        }
-        let values: Vec<f64> = states.read_rows(0, d.len)?;
-        let mut images: Vec<Vec<u8>> = vec![Vec::new(); cameras.len()];
-        let mut depths: Vec<Vec<u16>> = vec![Vec::new(); cameras.len()];
-        for state in values.chunks_exact(width) {
-            seeker_data::atomic::check_interrupt()?;
-            let obs = client.set_state(state, true)?;
-            for (k, cam) in cameras.iter().enumerate() {
-                let f = obs.cameras.get(cam).ok_or_else(|| {
-                    SimError::Protocol(format!("set_state rendered no camera `{cam}`"))
-                })?;
-                images[k].extend_from_slice(&f.image);
-                if let Some(raw) = &f.depth_mm {
-                    depths[k].extend(
-                        raw.chunks_exact(2)
-                            .map(|b| u16::from_le_bytes([b[0], b[1]])),
-                    );
-                }
-            }
-        }
+    for r in 0..demos {
+        seeker_data::atomic::check_interrupt()?;
+        let part = Dataset::open(demo_part(&parts, r))?;
         let mut demo = w.demo()?;
-        // Without textures the stored images stay: only depth is new.
-        let new_images = config.textures.is_some();
-        let replaced = |key: &str| {
-            (new_images && cameras.iter().any(|c| key == format!("obs/{c}_image")))
-                || depth_cams.iter().any(|c| key == format!("obs/{c}_depth"))
-        };
-        demo.copy_from_except(&ds, r, &replaced)?;
-        for (k, cam) in cameras.iter().enumerate() {
-            if new_images {
-                demo.write(
-                    &format!("obs/{cam}_image"),
-                    &[d.len, image_size, image_size, 3],
-                    &images[k],
-                )?;
-            }
-            if let (Some(side), true) = (depth_size, depth_cams.contains(cam)) {
-                let side = side as usize;
-                demo.write(
-                    &format!("obs/{cam}_depth"),
-                    &[d.len, side, side, 1],
-                    &depths[k],
-                )?;
-            }
-        }
-        if let Some(seed) = seed {
+        demo.copy_from(&part, 0)?;
+        if let Some(seed) = part.demo_int_attr(0, "seed") {
             demo.int_attr("seed", seed)?;
         }
-        if let Some(objects) = ds.demo_string_attr(r, "objects") {
-            demo.string_attr("objects", &objects)?;
-        }
-        if let Some(label) = &label {
-            demo.string_attr("table_texture", label)?;
+        for attr in ["objects", "table_texture"] {
+            if let Some(value) = part.demo_string_attr(0, attr) {
+                demo.string_attr(attr, &value)?;
+            }
         }
         demo.finish()?;
-        frames += d.len;
-        progress.demo_done(r + 1, demos);
+        frames += part.total_frames();
     }
-    client.close();
+    let names: Vec<&str> = ds.demos().iter().map(|d| d.name.as_str()).collect();
+    for (key, listed) in ds.filter_keys() {
+        let renamed: Vec<String> = listed
+            .iter()
+            .filter_map(|n| names.iter().position(|m| m == n))
+            .map(|i| format!("demo_{i}"))
+            .collect();
+        w.filter_key(key, &renamed)?;
+    }
     drop(ds);
     w.finish()?;
+    let _ = std::fs::remove_dir_all(&parts);
     Ok(RerenderReport {
         dataset: path,
         out: config.out.display().to_string(),
@@ -381,4 +368,158 @@ pub fn rerender(
         textures_used: used,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The cameras a re-render draws: every colour camera at `image_size`, and depth at
+/// `depth_size` for `depth_cams`.
+struct Views {
+    cameras: Vec<String>,
+    image_size: usize,
+    depth_size: Option<u32>,
+    depth_cams: Vec<String>,
+}
+
+fn demo_part(parts: &Path, r: usize) -> PathBuf {
+    parts.join(format!("demo_{r:06}.hdf5"))
+}
+
+/// What every part of one re-render shares: the source (its path, size, demos and frames)
+/// and the settings. Written into a new parts folder; a folder with another is refused.
+fn rerender_manifest(config: &RerenderConfig, ds: &Dataset) -> serde_json::Value {
+    let source = config
+        .dataset
+        .canonicalize()
+        .unwrap_or_else(|_| config.dataset.clone());
+    serde_json::json!({
+        "source": source.display().to_string(),
+        "source_bytes": std::fs::metadata(&config.dataset).map(|m| m.len()).unwrap_or(0),
+        "source_demos": ds.demos().len(),
+        "source_frames": ds.total_frames(),
+        "demos_per_texture": config.every,
+        "textures": config.textures.as_ref().map(|t| t.source.clone()),
+        "depth": config.depth,
+    })
+}
+
+fn check_rerender_manifest(config: &RerenderConfig, ds: &Dataset, parts: &Path) -> Result<()> {
+    let want = rerender_manifest(config, ds);
+    let manifest_path = parts.join("manifest.json");
+    if !manifest_path.exists() {
+        seeker_data::atomic::write_bytes(&manifest_path, want.to_string().as_bytes())?;
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(&manifest_path).map_err(SimError::Io)?;
+    let found: serde_json::Value = serde_json::from_str(&text).map_err(|e| {
+        SimError::Invalid(format!(
+            "{}: not a re-render manifest ({e}); delete {} to start again",
+            manifest_path.display(),
+            parts.display()
+        ))
+    })?;
+    if let Some(map) = want.as_object() {
+        for (key, value) in map {
+            if found.get(key) != Some(value) {
+                return Err(SimError::Invalid(format!(
+                    "{}: was started with {key} = {}, this run asks for {value}; delete {} or use another --out",
+                    manifest_path.display(),
+                    found.get(key).unwrap_or(&serde_json::Value::Null),
+                    parts.display()
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Re-renders demo `r` of `ds` from its states and writes it, with every other key copied,
+/// as the one-demo file `part` (atomically).
+#[allow(clippy::too_many_arguments)]
+fn render_part(
+    ds: &Dataset,
+    r: usize,
+    client: &mut SimClient,
+    view: &Views,
+    new_images: bool,
+    label: Option<&str>,
+    env: &serde_json::Value,
+    part: &Path,
+) -> Result<()> {
+    let path = ds.path().display().to_string();
+    let d = &ds.demos()[r];
+    // The model of the demo's own seed: robosuite draws object sizes (Lift's cube) when it
+    // builds the model, and the states hold only poses. Collection rendered in it too.
+    let seed = ds.demo_int_attr(r, "seed");
+    if let Some(seed) = seed {
+        client.reset(Some(seed as u64), false)?;
+    }
+    let states = ds.array(r, "states")?;
+    let width = states.shape().get(1).copied().unwrap_or(0);
+    if states.shape() != [d.len, width] || width == 0 {
+        return Err(SimError::Invalid(format!(
+            "{path}: data/{}/states: expected [{}, state], found {:?}",
+            d.name,
+            d.len,
+            states.shape()
+        )));
+    }
+    let values: Vec<f64> = states.read_rows(0, d.len)?;
+    let cameras = &view.cameras;
+    let mut images: Vec<Vec<u8>> = vec![Vec::new(); cameras.len()];
+    let mut depths: Vec<Vec<u16>> = vec![Vec::new(); cameras.len()];
+    for state in values.chunks_exact(width) {
+        seeker_data::atomic::check_interrupt()?;
+        let obs = client.set_state(state, true)?;
+        for (k, cam) in cameras.iter().enumerate() {
+            let f = obs.cameras.get(cam).ok_or_else(|| {
+                SimError::Protocol(format!("set_state rendered no camera `{cam}`"))
+            })?;
+            images[k].extend_from_slice(&f.image);
+            if let Some(raw) = &f.depth_mm {
+                depths[k].extend(
+                    raw.chunks_exact(2)
+                        .map(|b| u16::from_le_bytes([b[0], b[1]])),
+                );
+            }
+        }
+    }
+    let mut w = DatasetWriter::create(part, env, WriteOptions::default())?;
+    let mut demo = w.demo()?;
+    // Without textures the stored images stay: only depth is new.
+    let replaced = |key: &str| {
+        (new_images && cameras.iter().any(|c| key == format!("obs/{c}_image")))
+            || view
+                .depth_cams
+                .iter()
+                .any(|c| key == format!("obs/{c}_depth"))
+    };
+    demo.copy_from_except(ds, r, &replaced)?;
+    for (k, cam) in cameras.iter().enumerate() {
+        if new_images {
+            demo.write(
+                &format!("obs/{cam}_image"),
+                &[d.len, view.image_size, view.image_size, 3],
+                &images[k],
+            )?;
+        }
+        if let (Some(side), true) = (view.depth_size, view.depth_cams.contains(cam)) {
+            let side = side as usize;
+            demo.write(
+                &format!("obs/{cam}_depth"),
+                &[d.len, side, side, 1],
+                &depths[k],
+            )?;
+        }
+    }
+    if let Some(seed) = seed {
+        demo.int_attr("seed", seed)?;
+    }
+    if let Some(objects) = ds.demo_string_attr(r, "objects") {
+        demo.string_attr("objects", &objects)?;
+    }
+    if let Some(label) = label {
+        demo.string_attr("table_texture", label)?;
+    }
+    demo.finish()?;
+    w.finish()?;
+    Ok(())
 }

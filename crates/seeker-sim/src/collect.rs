@@ -112,7 +112,8 @@ impl Progress for () {
     fn demo_done(&self, _: usize, _: usize) {}
 }
 
-fn parts_dir(out: &Path) -> PathBuf {
+/// `OUT.parts`, beside OUT: where a resumable job keeps its finished pieces.
+pub(crate) fn parts_dir(out: &Path) -> PathBuf {
     let mut name = out
         .file_name()
         .map(|n| n.to_os_string())

@@ -516,10 +516,26 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
     assert_eq!(env["seeker"]["table_textures"]["demos_per_texture"], 1);
 
     // Keeping the table and adding depth of another size: the stored images stay as they
-    // were, the depth is the new size, and a re-render that changes nothing is refused.
+    // were, the depth is the new size, the source's filter keys carry over, and a re-render
+    // that changes nothing is refused.
+    let masked = dir.path().join("Lift_masked.hdf5");
+    {
+        use seeker_data::{DatasetWriter, WriteOptions};
+        let mut w =
+            DatasetWriter::create(&masked, a.env_args().unwrap(), WriteOptions::default()).unwrap();
+        for d in 0..2 {
+            let mut demo = w.demo().unwrap();
+            demo.copy_from(&a, d).unwrap();
+            demo.int_attr("seed", a.demo_int_attr(d, "seed").unwrap())
+                .unwrap();
+            demo.finish().unwrap();
+        }
+        w.filter_key("valid", &["demo_1".to_string()]).unwrap();
+        w.finish().unwrap();
+    }
     let deep = dir.path().join("Lift_depth16.hdf5");
     let keep = |depth| RerenderConfig {
-        dataset: out.clone(),
+        dataset: masked.clone(),
         out: deep.clone(),
         every: 4,
         textures: None,
@@ -540,6 +556,7 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
         assert_eq!(&depth.shape()[1..], &[16, 16, 1]);
         assert!(c.demo_string_attr(d, "table_texture").is_none());
     }
+    assert_eq!(c.filter("valid").unwrap(), [1]);
 
     let mut ec = EvalConfig::new(Task::Lift, 2);
     ec.seed = 100_000;
