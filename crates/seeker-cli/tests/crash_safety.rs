@@ -118,6 +118,16 @@ fn assert_same_files(
     }
 }
 
+/// A round's end for a verb writing one file: `out` holds `want`'s bytes, and no temporary
+/// file is left under `dir`.
+fn finished_as(verb: &str, out: &Path, want: &[u8], dir: &Path) {
+    assert!(
+        std::fs::read(out).unwrap() == want,
+        "{verb}: the output differs"
+    );
+    assert_eq!(temporaries(dir), Vec::<String>::new());
+}
+
 #[derive(Debug, Default)]
 struct Tally {
     kills: usize,
@@ -469,29 +479,32 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     assert!(tally.kills >= KILLS);
 }
 
+/// `sim collect` of `episodes` Lift demos at 32 px from the agentview, into `out`.
+fn lift_collect_args(out: &Path, episodes: usize) -> Vec<String> {
+    [
+        "sim",
+        "collect",
+        "--task",
+        "Lift",
+        "--episodes",
+        &episodes.to_string(),
+        "--out",
+        s(out),
+        "--image-size",
+        "32",
+        "--cameras",
+        "agentview",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
 /// `sim collect` under the harness (the real simulator, `scripts/setup.sh`): extending an
 /// earlier collection from one Lift demo to three.
 #[test]
 fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
     let dir = tempfile::tempdir().unwrap();
-    let collect = |out: &Path, episodes: usize| -> Vec<String> {
-        [
-            "sim",
-            "collect",
-            "--task",
-            "Lift",
-            "--episodes",
-            &episodes.to_string(),
-            "--out",
-            s(out),
-            "--image-size",
-            "32",
-            "--cameras",
-            "agentview",
-        ]
-        .map(String::from)
-        .to_vec()
-    };
+    let collect = lift_collect_args;
     let first = dir.path().join("first.hdf5");
     run_clean(&collect(&first, 1));
     let earlier = std::fs::read(&first).unwrap();
@@ -518,13 +531,7 @@ fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
                 "sim collect: after a kill the output is neither the earlier one nor the new one"
             );
         },
-        &|| {
-            assert!(
-                std::fs::read(&out).unwrap() == want,
-                "sim collect: the output differs"
-            );
-            assert_eq!(temporaries(dir.path()), Vec::<String>::new());
-        },
+        &|| finished_as("sim collect", &out, &want, dir.path()),
     );
     assert!(tally.kills >= KILLS);
 }
@@ -538,23 +545,7 @@ fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
     use std::os::unix::fs::MetadataExt;
     let dir = tempfile::tempdir().unwrap();
     let source = dir.path().join("lift.hdf5");
-    run_clean(
-        &[
-            "sim",
-            "collect",
-            "--task",
-            "Lift",
-            "--episodes",
-            "3",
-            "--out",
-            s(&source),
-            "--image-size",
-            "32",
-            "--cameras",
-            "agentview",
-        ]
-        .map(String::from),
-    );
+    run_clean(&lift_collect_args(&source, 3));
     let rerender = |out: &Path| -> Vec<String> {
         [
             "sim",
@@ -637,13 +628,7 @@ fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
                 "sim rerender: after a kill the output exists and is not the finished one"
             );
         },
-        &|| {
-            assert!(
-                std::fs::read(&out).unwrap() == want,
-                "sim rerender: the output differs"
-            );
-            assert_eq!(temporaries(dir.path()), Vec::<String>::new());
-        },
+        &|| finished_as("sim rerender", &out, &want, dir.path()),
     );
     assert!(tally.kills >= KILLS);
 }
