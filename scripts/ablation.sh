@@ -26,16 +26,33 @@
 #
 # DATA holds {Stack,NutAssemblySquare}_{train,test}.hdf5 and their .features caches, as
 # scripts/ablation_data.sh makes them (`seeker sim collect` records the actions_abs the
-# absolute rows need). ROWS picks rows; every step resumes.
+# absolute rows need). ROWS picks rows; TASKS trains and scores a Seeker of fewer tasks
+# (TASKS=NutAssemblySquare: a single-task Seeker, as the DP3 rows of that task use); every
+# step resumes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-data/authors}; STEPS=${STEPS:-8000}; OUT=${OUT:-runs/ablation}
 ROWS=${ROWS:-"base entmax absolute iters trim all norm"}
+TASKS=${TASKS:-"Stack NutAssemblySquare"}
+for t in $TASKS; do case $t in Stack|NutAssemblySquare) ;; *)
+  echo "ablation.sh: TASKS: unknown task '$t' (expected Stack or NutAssemblySquare)" >&2; exit 2;; esac; done
 S=target/release/seeker
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
 mkdir -p "$OUT"
 # run 7's schedule scaled to STEPS: trimming from 3/8 of the run, ramp 1/16.
 TAU=$((STEPS * 3 / 8)); RAMP=$((STEPS / 16)); S6=$((STEPS / 6))
+
+datasets() {  # one [[datasets]] table per task of TASKS, with the task string it is trained on
+  local t phrase
+  for t in $TASKS; do
+    case $t in
+      Stack) phrase="stack the red cube on the green cube";;
+      NutAssemblySquare) phrase="put the square nut on the square peg";;
+    esac
+    printf '[[datasets]]\npath = "%s"\nfeatures = "%s"\ntask = "%s"\n' \
+      "$DATA/${t}_train.hdf5" "$DATA/${t}_train.features" "$phrase"
+  done
+}
 
 recipe() {  # the row whose recipe row $1 takes: norm is all-norm
   case $1 in norm) echo all;; *-norm) echo "${1%-norm}";; *) echo "$1";; esac
@@ -85,14 +102,7 @@ for row in $ROWS; do
   shape=tight; case $(recipe "$row") in trim|all) shape=square;; esac
   cat > "$run/experiment.toml" <<EOF
 run_dir = "$run"
-[[datasets]]
-path = "$DATA/Stack_train.hdf5"
-features = "$DATA/Stack_train.features"
-task = "stack the red cube on the green cube"
-[[datasets]]
-path = "$DATA/NutAssemblySquare_train.hdf5"
-features = "$DATA/NutAssemblySquare_train.features"
-task = "put the square nut on the square peg"
+$(datasets)
 [model]
 $(model_keys $row)
 [optim]
@@ -116,7 +126,7 @@ EOF
     echo $(( $(date +%s) - start )) >> "$run/train_seconds"
     touch "$run/done"
   fi
-  for task in Stack NutAssemblySquare; do
+  for task in $TASKS; do
     [ -f "$run/${task}_eval.json" ] && continue
     $S extract --checkpoint "$run" --dataset "$DATA/${task}_test.hdf5" \
       --features "$DATA/${task}_test.features" --out "$run/${task}_test.rois.hdf5" --overwrite
