@@ -17,12 +17,17 @@
 #     scripts/policy_table.sh
 #       # the background table's second column: every row trained on the demos re-rendered with
 #       # 25 table textures (4 demos each; `seeker sim rerender`), runs in runs/policy_tex25/
+#   TASK=NutAssemblySquare SEEKER=runs/square/norm SOURCE=data/authors/NutAssemblySquare_train.hdf5 \
+#     scripts/policy_table.sh    # another task: its configs and runs in runs/policy/NutAssemblySquare/
 #
 # Every step resumes: collection adds missing demos, caches extend, training continues from
 # its latest checkpoint, an evaluation already written is kept (delete its JSON to redo it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-TASK=Stack                      # configs/policy/*.toml name Stack's files
+TASK=${TASK:-Stack}             # configs/policy/*.toml name Stack's files; another task's are
+                                # rewritten into its runs folder (runs/policy/NutAssemblySquare/)
+case $TASK in Stack|NutAssemblySquare) ;; *)
+  echo "policy_table.sh: TASK is Stack or NutAssemblySquare, not $TASK" >&2; exit 2 ;; esac
 TRAIN_EP=${TRAIN_EP:-100}
 EPISODES=${EPISODES:-50}
 SEEDS=${SEEDS:-1}
@@ -40,6 +45,7 @@ D=data/policy
 P="$D/${TASK}_train"
 TRAIN_SET=${TRAIN_SET:-}       # tex25: train on the texture re-render of the demos
 RUNS=runs/policy${TRAIN_SET:+_$TRAIN_SET}
+[ "$TASK" = Stack ] || RUNS="$RUNS/$TASK"
 mkdir -p "$D" "$RUNS"
 [ -x "$S" ] || cargo build --release --locked -p seeker-cli
 NEEDS_SEEKER=""; for r in $ROWS; do case $r in seeker|seeker_guided|film_only|lowres_crop) NEEDS_SEEKER=1 ;; esac; done
@@ -98,9 +104,9 @@ done
 for row in $ROWS; do
   RUN=$RUNS/$row
   CFG=configs/policy/$row.toml
-  if [ -n "$TRAIN_SET" ]; then  # the shipped row on the re-render's files
+  if [ -n "$TRAIN_SET" ] || [ "$TASK" != Stack ]; then  # the shipped row on this task's files
     CFG="$RUNS/$row.toml"
-    sed -e "s|data/policy/${TASK}_train\.|$P.|g" -e "s|runs/policy/|$RUNS/|" "configs/policy/$row.toml" > "$CFG"
+    sed -e "s|data/policy/Stack_train\.|$P.|g" -e "s|runs/policy/|$RUNS/|" "configs/policy/$row.toml" > "$CFG"
   fi
   RESUME=""; [ -f "$RUN/latest" ] && RESUME="--resume"
   $S policy train --config "$CFG" $RESUME --quiet
