@@ -57,7 +57,7 @@ fi
 # A collection made elsewhere with the same seeds (scripts/demo.sh --full) is linked, not redone.
 if [ -n "${SOURCE:-}" ] && [ -f "$SOURCE" ] && [ ! -e "$P.hdf5" ]; then ln "$SOURCE" "$P.hdf5"; fi
 # A linked collection made with depth (DP3's, `sim collect --depth`) is extended with depth too.
-DEPTH=(); [ -f "$P.hdf5" ] && $S inspect "$P.hdf5" | grep -q "obs/agentview_depth " && DEPTH=(--depth)
+DEPTH=(); [ -f "$P.hdf5" ] && $S inspect "$P.hdf5" | grep "obs/agentview_depth " >/dev/null && DEPTH=(--depth)
 $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$WORKERS" --seed 0 "${DEPTH[@]}"
 if [ -n "$TRAIN_SET" ]; then
   case $TRAIN_SET in tex25) ;; *) echo "TRAIN_SET is tex25 or empty, not $TRAIN_SET" >&2; exit 2 ;; esac
