@@ -14,6 +14,8 @@
 #
 #   DATA=data/abl REF=runs/ablation/iters RVT2_STEPS=500 RVT2_BATCH=32 scripts/baselines.sh
 #   DATA=data/authors REF=runs/ablation-full/iters scripts/baselines.sh     # the issue's scale
+#   DATA=data/authors REF=runs/square/norm TASKS=NutAssemblySquare OUT=runs/square/baselines \
+#     RVT2_STEPS=500 RVT2_BATCH=32 PARTS=rvt2 scripts/baselines.sh   # one task's RVT2 run
 #
 # The objective rows train the reference row's experiment ($REF/experiment.toml, its length
 # included) with only model.objective changed.
@@ -27,7 +29,9 @@ RVT2_BATCH=${RVT2_BATCH:-128}   # the authors' 128; a 2-core CPU takes ~10 s a s
 PARTS=${PARTS:-"joints keyframes rvt2 objectives"}
 S=target/release/seeker
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
-TASKS="Stack NutAssemblySquare"
+TASKS=${TASKS:-"Stack NutAssemblySquare"}   # one task: TASKS=NutAssemblySquare
+for task in $TASKS; do case $task in Stack|NutAssemblySquare) ;; *)
+  echo "baselines.sh: TASKS holds Stack and NutAssemblySquare, not $task" >&2; exit 2 ;; esac; done
 mkdir -p "$OUT"
 has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
 
@@ -57,14 +61,12 @@ if has rvt2; then
   cat > "$run/experiment.toml" <<EOF
 run_dir = "$run"
 text_encoder = "weights/all-MiniLM-L6-v2"
-[[datasets]]
-path = "$DATA/Stack_train.hdf5"
-features = "$DATA/Stack_train.features"
-task = "stack the red cube on the green cube"
-[[datasets]]
-path = "$DATA/NutAssemblySquare_train.hdf5"
-features = "$DATA/NutAssemblySquare_train.features"
-task = "put the square nut on the square peg"
+$(for task in $TASKS; do
+  case $task in Stack) text="stack the red cube on the green cube" ;;
+    NutAssemblySquare) text="put the square nut on the square peg" ;; esac
+  printf '[[datasets]]\npath = "%s"\nfeatures = "%s"\ntask = "%s"\n' \
+    "$DATA/${task}_train.hdf5" "$DATA/${task}_train.features" "$text"
+done)
 [optim]
 batch_size = $RVT2_BATCH
 [schedule]
