@@ -813,18 +813,7 @@ pub(crate) fn env_actions(
 
 /// The state the stage rule reads, from a live observation.
 fn state_frame(obs: &Observation, task: Task) -> Result<StateFrame> {
-    let picked = obs.object(task.picked())?;
-    let target = task.target().map(|t| obs.object(t)).transpose()?;
-    let g = &obs.gripper_qpos;
-    if g.len() < 2 {
-        bail!("gripper_qpos has {} values, expected 2", g.len());
-    }
-    Ok(StateFrame {
-        eef_pos: obs.eef_pos,
-        fingers: [g[0], g[1]],
-        object_pos: picked.pos,
-        target_pos: target.map(|t| t.pos),
-    })
+    Ok(seeker_sim::progress::state_frame(obs, task)?)
 }
 
 pub(crate) fn sim_err(e: anyhow::Error) -> SimError {
@@ -1118,6 +1107,8 @@ struct TableRow {
     std: f64,
     eval_s: f64,
     retries: usize,
+    /// Fractions of episodes that grasped / lifted / placed (absent in older reports).
+    reached: Option<seeker_sim::progress::ReachedRates>,
 }
 
 /// The training time of a run: the sum over its sessions of the last `elapsed_s` logged
@@ -1134,6 +1125,16 @@ fn train_seconds(run: &Path) -> Option<f64> {
         last = e;
     }
     Some(total + last)
+}
+
+/// A report's `reached` rates, if it has them (reports before `progress` do not).
+fn reached_rates(v: &serde_json::Value) -> Option<seeker_sim::progress::ReachedRates> {
+    let f = |k: &str| v.get(k)?.as_f64();
+    Some(seeker_sim::progress::ReachedRates {
+        grasp: f("grasp")?,
+        lift: f("lift")?,
+        place: f("place")?,
+    })
 }
 
 fn table(args: TableArgs) -> Result<ExitCode> {
@@ -1191,17 +1192,26 @@ fn table(args: TableArgs) -> Result<ExitCode> {
             std: num(&r["std"], "report.std")?,
             eval_s: num(&v["seconds"], "seconds")?,
             retries: r["retries"].as_u64().unwrap_or(0) as usize,
+            reached: reached_rates(&r["reached"]),
         });
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(ExitCode::SUCCESS);
     }
-    println!("| row | agentview | box FiLM | boxes | training steps (min) | episodes | success % | evaluation (min) |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!("| row | agentview | box FiLM | boxes | training steps (min) | episodes | success % | grasp / lift / place % | evaluation (min) |");
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for r in &rows {
+        let reached = r.reached.map_or("-".into(), |x| {
+            format!(
+                "{:.0} / {:.0} / {:.0}",
+                100.0 * x.grasp,
+                100.0 * x.lift,
+                100.0 * x.place
+            )
+        });
         println!(
-            "| {} | {} | {} | {} | {} ({}) | {} x {} | {:.1} ± {:.1} | {:.0} |",
+            "| {} | {} | {} | {} | {} ({}) | {} x {} | {:.1} ± {:.1} | {reached} | {:.0} |",
             r.row,
             r.agentview,
             if r.film { "yes" } else { "-" },

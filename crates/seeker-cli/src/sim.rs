@@ -110,7 +110,7 @@ pub struct EvalArgs {
     /// Lift, Stack, PickPlaceCan or NutAssemblySquare.
     #[arg(long)]
     pub task: String,
-    /// The policy: `expert` (the scripted expert; learned policies plug in later).
+    /// The policy: `expert` (the scripted expert; a trained policy runs with `seeker policy eval`).
     #[arg(long, default_value = "expert")]
     pub policy: String,
     /// Episodes per seed group.
@@ -460,6 +460,14 @@ pub(crate) fn print_groups(report: &seeker_sim::eval::EvalReport) {
             g.successes,
             g.episodes,
             100.0 * g.success_rate
+        );
+    }
+    if let Some(r) = &report.reached {
+        println!(
+            "  reached (state rule): grasp {:.0} %, lift {:.0} %, place {:.0} % of episodes",
+            100.0 * r.grasp,
+            100.0 * r.lift,
+            100.0 * r.place
         );
     }
 }

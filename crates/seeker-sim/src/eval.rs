@@ -13,6 +13,7 @@ use crate::background::{shuffled_order, TableTextures};
 use crate::client::{ServerConfig, SimClient};
 use crate::error::{Result, SimError};
 use crate::expert::Policy;
+use crate::progress::{Reached, ReachedRates};
 use crate::rollout::{rollout_rendering, Episode};
 use crate::task::Task;
 use crate::workers::{run_workers, Restarting};
@@ -66,6 +67,10 @@ pub struct EpisodeSummary {
     /// The table texture of the episode (`--background shuffled`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub table_texture: Option<String>,
+    /// The stages the episode reached ([`crate::progress`]); absent when an observation
+    /// lacked the task's objects.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reached: Option<Reached>,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -89,6 +94,9 @@ pub struct EvalReport {
     /// Where the evaluation's table textures came from (`--background shuffled`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub table_textures: Option<String>,
+    /// The fraction of episodes that grasped, lifted and placed the object.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reached: Option<ReachedRates>,
     pub episodes: Vec<EpisodeSummary>,
 }
 
@@ -207,6 +215,13 @@ pub fn evaluate_with(
                 steps: episode.steps.len(),
                 retries,
                 table_texture: texture.map(|(t, i)| t.label(i).to_string()),
+                // A diagnostic: an observation without the task's objects leaves it out
+                // rather than failing the evaluation.
+                reached: crate::progress::reached(
+                    config.task,
+                    episode.steps.iter().map(|s| &s.obs),
+                )
+                .ok(),
             };
             let n = {
                 let mut r = results
@@ -246,6 +261,11 @@ pub fn evaluate_with(
         std,
         retries: episodes.iter().map(|e| e.retries).sum(),
         table_textures: config.background.as_ref().map(|t| t.source.clone()),
+        reached: episodes
+            .iter()
+            .map(|e| e.reached)
+            .collect::<Option<Vec<_>>>()
+            .and_then(|r| crate::progress::rates(&r)),
         episodes,
     })
 }

@@ -9,6 +9,7 @@ pub mod collect;
 pub mod error;
 pub mod eval;
 pub mod expert;
+pub mod progress;
 pub mod protocol;
 pub mod rollout;
 pub mod task;
