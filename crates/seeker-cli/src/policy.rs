@@ -1518,6 +1518,15 @@ mod tests {
     use seeker_policy::PolicyMeta;
     use seeker_vision::cache::PolicySpec;
 
+    #[test]
+    fn the_table_reads_reached_rates_and_tolerates_older_reports() {
+        let v = serde_json::json!({"grasp": 0.5, "lift": 0.25, "place": 0.0});
+        let r = reached_rates(&v).unwrap();
+        assert_eq!((r.grasp, r.lift, r.place), (0.5, 0.25, 0.0));
+        assert!(reached_rates(&serde_json::Value::Null).is_none());
+        assert!(reached_rates(&serde_json::json!({"grasp": 0.5})).is_none());
+    }
+
     /// A policy checkpoint folder with everything `live_spec` reads (no weights).
     fn checkpoint(dir: &Path, camera: &str, mode: ViewMode, source: Option<&str>) -> PathBuf {
         let view = |camera: &str, mode, source: Option<&str>| ViewInfo {
