@@ -159,6 +159,18 @@ fn sim_eval_records_every_episode_for_rerun() {
     let report: serde_json::Value = serde_json::from_str(&out).unwrap();
     let steps = report["episodes"][0]["steps"].as_u64().unwrap() as usize;
     assert!(steps > 10, "{out}");
+    // The expert lifts the cube; Lift has no target, so nothing is ever placed.
+    let reached = &report["episodes"][0]["reached"];
+    assert_eq!(
+        (&reached["grasp"], &reached["lift"], &reached["place"]),
+        (
+            &serde_json::json!(true),
+            &serde_json::json!(true),
+            &serde_json::json!(false)
+        ),
+        "{out}"
+    );
+    assert_eq!(report["reached"]["lift"], 1.0, "{out}");
     let rows = support::rrd_rows(&rrd);
     assert_eq!(rows.get("seed_3/agentview/image"), Some(&steps), "{rows:?}");
     assert_eq!(rows.get("seed_3/action"), Some(&steps), "{rows:?}");
