@@ -11,6 +11,8 @@
 #   TASK=NutAssemblySquare scripts/background_table.sh
 #   TASK=Stack SEEKER_STEPS=8000 scripts/background_table.sh
 #   TASK=Stack COLUMNS=original scripts/background_table.sh   # the original-demos column only
+#   SEEKER=RUN ...    # another frozen Seeker (default: runs/stack/norm or runs/square/norm,
+#                     # trained here for SEEKER_STEPS if absent)
 #
 # Every step resumes or is skipped when its output exists, so the script can be started again
 # after an interruption, in another session on the same machine.
@@ -27,21 +29,23 @@ for c in $COLUMNS; do case $c in original|tex25) ;; *)
 ROWS=${ROWS:-"diffpo mirroraug rvt2_guided seeker_guided"}
 EPISODES=${EPISODES:-10}; SEEDS=${SEEDS:-3}; WORKERS=${WORKERS:-2}
 case $TASK in Stack) short=stack ;; NutAssemblySquare) short=square ;; esac
-SEEKER=${SEEKER:-runs/$short/norm}
 RVT2=runs/$short/baselines/rvt2
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
 
 TASKS=$TASK DEPTH=1 DATA=$DATA scripts/ablation_data.sh
-[ -f "$SEEKER/done" ] || DATA=$DATA TASKS=$TASK STEPS=$SEEKER_STEPS OUT=$(dirname "$SEEKER") \
-  ROWS=$(basename "$SEEKER") scripts/ablation.sh
+if [ -z "${SEEKER:-}" ]; then  # a given SEEKER is used as it is
+  SEEKER=runs/$short/norm
+  [ -f "$SEEKER/done" ] || DATA=$DATA TASKS=$TASK STEPS=$SEEKER_STEPS OUT=runs/$short ROWS=norm \
+    scripts/ablation.sh
+fi
 case " $ROWS " in *" rvt2_guided "*)
   DATA=$DATA REF=$SEEKER TASKS=$TASK OUT=$(dirname "$RVT2") RVT2_STEPS=500 RVT2_BATCH=32 \
     PARTS=rvt2 scripts/baselines.sh ;;
 esac
 for column in $COLUMNS; do
-  set_=(); [ "$column" = original ] || set_=(TRAIN_SET=$column)
+  train_set=(); [ "$column" = original ] || train_set=(TRAIN_SET=$column)
   for bg in shuffled original; do
-    env "${set_[@]}" TASK=$TASK SEEKER=$SEEKER RVT2=$RVT2 SOURCE=$DATA/${TASK}_train.hdf5 \
+    env "${train_set[@]}" TASK=$TASK SEEKER=$SEEKER RVT2=$RVT2 SOURCE=$DATA/${TASK}_train.hdf5 \
       FEATURES=$DATA/${TASK}_train.features ROWS="$ROWS" BACKGROUND=$bg EPISODES=$EPISODES \
       SEEDS=$SEEDS WORKERS=$WORKERS scripts/policy_table.sh
   done
