@@ -31,19 +31,25 @@ EPISODES=${EPISODES:-10}; SEEDS=${SEEDS:-3}; WORKERS=${WORKERS:-2}
 case $TASK in Stack) short=stack ;; NutAssemblySquare) short=square ;; esac
 RVT2=runs/$short/baselines/rvt2
 export SEEKER_PYTHON="${SEEKER_PYTHON:-$PWD/.venv/bin/python}"
+[ -x target/release/seeker ] || cargo build --release --locked -p seeker-cli
 
-TASKS=$TASK DEPTH=1 DATA=$DATA scripts/ablation_data.sh
+# EPISODES is the evaluation's here; the collection's sizes are passed explicitly.
+EPISODES=${TRAIN_EP:-100} TEST_EPISODES=20 TASKS=$TASK DEPTH=1 DATA=$DATA scripts/ablation_data.sh
 if [ -z "${SEEKER:-}" ]; then  # a given SEEKER is used as it is
   SEEKER=runs/$short/norm
-  [ -f "$SEEKER/done" ] || DATA=$DATA TASKS=$TASK STEPS=$SEEKER_STEPS OUT=runs/$short ROWS=norm \
-    scripts/ablation.sh
+  # ablation.sh skips what is done, its held-out ROIs included (RVT2's comparison reads them).
+  DATA=$DATA TASKS=$TASK STEPS=$SEEKER_STEPS OUT=runs/$short ROWS=norm scripts/ablation.sh
+elif [ ! -f "$SEEKER/${TASK}_test.rois.hdf5" ]; then
+  echo "background_table.sh: $SEEKER/${TASK}_test.rois.hdf5 is missing: RVT2 is scored against" \
+    "the Seeker's held-out ROIs (seeker extract --checkpoint $SEEKER --dataset $DATA/${TASK}_test.hdf5)" >&2
+  exit 2
 fi
-case " $ROWS " in *" rvt2_guided "*)
+case " $ROWS " in *" rvt2_guided "*|*" rvt2_crop "*)
   DATA=$DATA REF=$SEEKER TASKS=$TASK OUT=$(dirname "$RVT2") RVT2_STEPS=500 RVT2_BATCH=32 \
     PARTS=rvt2 scripts/baselines.sh ;;
 esac
 for column in $COLUMNS; do
-  train_set=(); [ "$column" = original ] || train_set=(TRAIN_SET=$column)
+  train_set=(-u TRAIN_SET); [ "$column" = original ] || train_set=(TRAIN_SET=$column)
   for bg in shuffled original; do
     env "${train_set[@]}" TASK=$TASK SEEKER=$SEEKER RVT2=$RVT2 SOURCE=$DATA/${TASK}_train.hdf5 \
       FEATURES=$DATA/${TASK}_train.features ROWS="$ROWS" BACKGROUND=$bg EPISODES=$EPISODES \

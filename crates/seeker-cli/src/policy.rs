@@ -1127,13 +1127,17 @@ fn train_seconds(run: &Path) -> Option<f64> {
     Some(total + last)
 }
 
-/// A report's `reached` rates, if it has them (reports before `progress` do not).
+/// A report's `reached` rates, if it has them (reports before `progress` do not, and those of
+/// its first rule are read as not having them).
 fn reached_rates(v: &serde_json::Value) -> Option<seeker_sim::progress::ReachedRates> {
     let f = |k: &str| v.get(k)?.as_f64();
     Some(seeker_sim::progress::ReachedRates {
         grasp: f("grasp")?,
         lift: f("lift")?,
         place: f("place")?,
+        // Reports of the first rule, whose `lift` counted the object rising held or not, have
+        // no `rose`: their columns would mean something else, so they are left out.
+        rose: f("rose")?,
     })
 }
 
@@ -1520,9 +1524,11 @@ mod tests {
 
     #[test]
     fn the_table_reads_reached_rates_and_tolerates_older_reports() {
-        let v = serde_json::json!({"grasp": 0.5, "lift": 0.25, "place": 0.0});
+        let v = serde_json::json!({"grasp": 0.5, "lift": 0.25, "place": 0.0, "rose": 0.5});
         let r = reached_rates(&v).unwrap();
-        assert_eq!((r.grasp, r.lift, r.place), (0.5, 0.25, 0.0));
+        assert_eq!((r.grasp, r.lift, r.place, r.rose), (0.5, 0.25, 0.0, 0.5));
+        let first_rule = serde_json::json!({"grasp": 0.5, "lift": 0.25, "place": 0.0});
+        assert!(reached_rates(&first_rule).is_none());
         assert!(reached_rates(&serde_json::Value::Null).is_none());
         assert!(reached_rates(&serde_json::json!({"grasp": 0.5})).is_none());
     }

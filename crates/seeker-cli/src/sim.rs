@@ -464,10 +464,11 @@ pub(crate) fn print_groups(report: &seeker_sim::eval::EvalReport) {
     }
     if let Some(r) = &report.reached {
         println!(
-            "  reached (state rule): grasp {:.0} %, lift {:.0} %, place {:.0} % of episodes",
+            "  reached (state rule): grasp {:.0} %, lift {:.0} %, place {:.0} % of episodes (the object rose in {:.0} %)",
             100.0 * r.grasp,
             100.0 * r.lift,
-            100.0 * r.place
+            100.0 * r.place,
+            100.0 * r.rose
         );
     }
 }

@@ -170,6 +170,7 @@ fn sim_eval_records_every_episode_for_rerun() {
         ),
         "{out}"
     );
+    assert_eq!(reached["rose"], true, "{out}");
     assert_eq!(report["reached"]["lift"], 1.0, "{out}");
     let rows = support::rrd_rows(&rrd);
     assert_eq!(rows.get("seed_3/agentview/image"), Some(&steps), "{rows:?}");

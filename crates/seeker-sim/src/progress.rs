@@ -1,7 +1,7 @@
 //! How far a closed-loop episode got, by the state rule of `seeker_data::stage_rule`: whether
-//! the policy ever closed on the picked object, lifted it, and held it over its target. At a
-//! small training budget every row of a table may succeed 0 times in 30; these fractions
-//! still tell the rows apart (a diagnostic beside success, not in the paper).
+//! the policy ever closed on the picked object, lifted it while holding it, and held it over
+//! its target. At a small training budget every row of a table may succeed 0 times in 30; these
+//! fractions still tell the rows apart (a diagnostic beside success, not in the paper).
 
 use seeker_data::stage_rule::{StageTracker, StateFrame};
 
@@ -31,12 +31,15 @@ pub fn state_frame(obs: &Observation, task: Task) -> Result<StateFrame> {
 /// The stages an episode reached at least once.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct Reached {
-    /// The gripper closed within reach of the object (any stage past reach).
+    /// The gripper closed within reach of the object, or held it (grasp, carry or place).
     pub grasp: bool,
-    /// The object rose above its rest (carry, place or release).
+    /// The object was held above its rest (carry or place).
     pub lift: bool,
     /// The object was held over its target (place).
     pub place: bool,
+    /// The object rose above its rest, held or not (the rule's lift latch: carry, place or
+    /// release). A nut knocked or tipped up rises without a grasp.
+    pub rose: bool,
 }
 
 /// What the rule saw over a sequence of observations, in order.
@@ -50,8 +53,9 @@ pub fn reached<'a>(
         match tracker.update(&state_frame(obs, task)?) {
             Stage::Reach => {}
             Stage::Grasp => r.grasp = true,
-            Stage::Carry | Stage::Release => (r.grasp, r.lift) = (true, true),
-            Stage::Place => (r.grasp, r.lift, r.place) = (true, true, true),
+            Stage::Carry => (r.grasp, r.lift, r.rose) = (true, true, true),
+            Stage::Place => (r.grasp, r.lift, r.place, r.rose) = (true, true, true, true),
+            Stage::Release => r.rose = true,
         }
     }
     Ok(r)
@@ -63,6 +67,7 @@ pub struct ReachedRates {
     pub grasp: f64,
     pub lift: f64,
     pub place: f64,
+    pub rose: f64,
 }
 
 /// `None` for no episodes.
@@ -76,6 +81,7 @@ pub fn rates(episodes: &[Reached]) -> Option<ReachedRates> {
         grasp: frac(|e| e.grasp),
         lift: frac(|e| e.lift),
         place: frac(|e| e.place),
+        rose: frac(|e| e.rose),
     })
 }
 
@@ -132,7 +138,23 @@ mod tests {
             obs([0.0, 0.0, 0.86], CLOSED, REST),
         ];
         let r = reached(TASK, &eps).unwrap();
-        assert_eq!((r.grasp, r.lift, r.place), (true, false, false));
+        assert_eq!(
+            (r.grasp, r.lift, r.place, r.rose),
+            (true, false, false, false)
+        );
+    }
+
+    #[test]
+    fn a_nut_knocked_up_rises_without_a_grasp_or_a_lift() {
+        let eps = [
+            obs([0.0, 0.0, 0.86], OPEN, REST),
+            obs([0.0, 0.0, 0.86], OPEN, [0.02, 0.0, 0.85]),
+        ];
+        let r = reached(TASK, &eps).unwrap();
+        assert_eq!(
+            (r.grasp, r.lift, r.place, r.rose),
+            (false, false, false, true)
+        );
     }
 
     #[test]
@@ -144,7 +166,10 @@ mod tests {
             obs([0.0, 0.0, 0.93], OPEN, [0.05, 0.0, 0.85]),
         ];
         let r = reached(TASK, &eps).unwrap();
-        assert_eq!((r.grasp, r.lift, r.place), (true, true, false));
+        assert_eq!(
+            (r.grasp, r.lift, r.place, r.rose),
+            (true, true, false, true)
+        );
     }
 
     #[test]
@@ -156,9 +181,12 @@ mod tests {
             obs([0.21, 0.1, 0.98], CLOSED, over),
         ];
         let r = reached(TASK, &eps).unwrap();
-        assert_eq!((r.grasp, r.lift, r.place), (true, true, true));
+        assert_eq!((r.grasp, r.lift, r.place, r.rose), (true, true, true, true));
         let all = rates(&[r, Reached::default()]).unwrap();
-        assert_eq!((all.grasp, all.lift, all.place), (0.5, 0.5, 0.5));
+        assert_eq!(
+            (all.grasp, all.lift, all.place, all.rose),
+            (0.5, 0.5, 0.5, 0.5)
+        );
         assert!(rates(&[]).is_none());
     }
 
