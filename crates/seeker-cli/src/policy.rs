@@ -20,7 +20,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use seeker_data::image::{BoxPx, Image, Jitter};
 use seeker_data::rotation::{matrix_to_axis_angle, rotation_6d_to_matrix};
 use seeker_data::stage::oracle_box;
-use seeker_data::stage_rule::{StageTracker, StateFrame};
+use seeker_data::stage_rule::StageTracker;
 use seeker_model::checkpoint::Checkpoint;
 use seeker_model::error::tensor_vec;
 use seeker_model::extract::{DemoRois, Extractor};
@@ -614,7 +614,8 @@ impl LivePolicy {
         let stage = if seen {
             self.stages.current()
         } else {
-            self.stages.update(&state_frame(obs, task)?)
+            self.stages
+                .update(&seeker_sim::progress::state_frame(obs, task)?)
         };
         let held = cam.box_of(&picked.points).0;
         let tbox = target.map(|t| cam.box_of(&t.points).0);
@@ -811,11 +812,6 @@ pub(crate) fn env_actions(
         .collect()
 }
 
-/// The state the stage rule reads, from a live observation.
-fn state_frame(obs: &Observation, task: Task) -> Result<StateFrame> {
-    Ok(seeker_sim::progress::state_frame(obs, task)?)
-}
-
 pub(crate) fn sim_err(e: anyhow::Error) -> SimError {
     SimError::Invalid(format!("{e:#}"))
 }
@@ -846,7 +842,7 @@ impl Policy for LivePolicy {
     fn observe(&mut self, obs: &Observation) -> seeker_sim::Result<()> {
         // The oracle's stage latch must see every step, rendered or not.
         if matches!(self.spec.boxes, BoxSource::Oracle) {
-            let f = state_frame(obs, self.spec.task).map_err(sim_err)?;
+            let f = seeker_sim::progress::state_frame(obs, self.spec.task)?;
             self.stages.update(&f);
         }
         // A rendered observation is one the next decision reads: embed it now.
@@ -1128,17 +1124,9 @@ fn train_seconds(run: &Path) -> Option<f64> {
 }
 
 /// A report's `reached` rates, if it has them (reports before `progress` do not, and those of
-/// its first rule are read as not having them).
+/// its first rule, without `rose`, are read as not having them).
 fn reached_rates(v: &serde_json::Value) -> Option<seeker_sim::progress::ReachedRates> {
-    let f = |k: &str| v.get(k)?.as_f64();
-    Some(seeker_sim::progress::ReachedRates {
-        grasp: f("grasp")?,
-        lift: f("lift")?,
-        place: f("place")?,
-        // Reports of the first rule, whose `lift` counted the object rising held or not, have
-        // no `rose`: their columns would mean something else, so they are left out.
-        rose: f("rose")?,
-    })
+    serde_json::from_value(v.clone()).ok()
 }
 
 fn table(args: TableArgs) -> Result<ExitCode> {

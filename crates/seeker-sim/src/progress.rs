@@ -62,7 +62,7 @@ pub fn reached<'a>(
 }
 
 /// The fraction of episodes that reached each stage.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ReachedRates {
     pub grasp: f64,
     pub lift: f64,
@@ -122,6 +122,12 @@ mod tests {
     const TASK: Task = Task::NutAssemblySquare;
     const REST: [f64; 3] = [0.0, 0.0, 0.83];
 
+    /// (grasp, lift, place, rose) of an episode.
+    fn flags(eps: &[Observation]) -> (bool, bool, bool, bool) {
+        let r = reached(TASK, eps).unwrap();
+        (r.grasp, r.lift, r.place, r.rose)
+    }
+
     #[test]
     fn an_arm_that_never_closes_reaches_nothing() {
         let eps = [
@@ -137,11 +143,7 @@ mod tests {
             obs([0.0, 0.0, 0.86], OPEN, REST),
             obs([0.0, 0.0, 0.86], CLOSED, REST),
         ];
-        let r = reached(TASK, &eps).unwrap();
-        assert_eq!(
-            (r.grasp, r.lift, r.place, r.rose),
-            (true, false, false, false)
-        );
+        assert_eq!(flags(&eps), (true, false, false, false));
     }
 
     #[test]
@@ -150,11 +152,7 @@ mod tests {
             obs([0.0, 0.0, 0.86], OPEN, REST),
             obs([0.0, 0.0, 0.86], OPEN, [0.02, 0.0, 0.85]),
         ];
-        let r = reached(TASK, &eps).unwrap();
-        assert_eq!(
-            (r.grasp, r.lift, r.place, r.rose),
-            (false, false, false, true)
-        );
+        assert_eq!(flags(&eps), (false, false, false, true));
     }
 
     #[test]
@@ -165,11 +163,7 @@ mod tests {
             obs([0.0, 0.0, 0.93], CLOSED, up),
             obs([0.0, 0.0, 0.93], OPEN, [0.05, 0.0, 0.85]),
         ];
-        let r = reached(TASK, &eps).unwrap();
-        assert_eq!(
-            (r.grasp, r.lift, r.place, r.rose),
-            (true, true, false, true)
-        );
+        assert_eq!(flags(&eps), (true, true, false, true));
     }
 
     #[test]
