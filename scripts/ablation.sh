@@ -154,13 +154,19 @@ for r in rows:
         peak = s.get("peak_rate")
         cells += [f"{100*s['hit_rate']:.0f} %", f"{s['mean_iou']:.3f}", f"{100*s['mean_area']:.1f} %",
                   "-" if peak is None else f"{100*peak:.0f} %"]
+    # Training time from the run's own log: the sum over its sessions of the last elapsed_s
+    # before each restart (a resumed run starts its clock again), so a session killed midway
+    # still counts; train_seconds (finished calls only) when the log has no clock.
     secs = os.path.join(out, r, "train_seconds")
     mins = sum(int(l) for l in open(secs)) / 60 if os.path.exists(secs) else float("nan")
     steps = "-"
     m = os.path.join(out, r, "metrics.jsonl")
     if os.path.exists(m):
-        lines = open(m).read().split("\n")
-        last = [l for l in lines if l.strip()]
-        steps = json.loads(last[-1])["step"] + 1 if last else "-"
+        logged = [json.loads(l) for l in open(m) if l.strip()]
+        steps = logged[-1]["step"] + 1 if logged else "-"
+        clock = [x["elapsed_s"] for x in logged if "elapsed_s" in x]
+        if clock:
+            total = sum(a for a, b in zip(clock, clock[1:]) if b < a) + clock[-1]
+            mins = total / 60
     print(f"| {r} | " + " | ".join(cells) + f" | {steps} | {mins:.0f} |")
 EOF
