@@ -17,6 +17,8 @@ use anyhow::{bail, Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use seeker_data::image::{BoxPx, Image, Jitter};
 use seeker_data::rotation::{matrix_to_axis_angle, rotation_6d_to_matrix};
 use seeker_data::stage::oracle_box;
@@ -556,9 +558,28 @@ struct LivePolicy {
     /// only its own frame).
     previous_inputs: Option<FrameInputs>,
     stages: StageTracker,
+    /// The sampler's noise, reseeded from each episode's seed.
+    noise: ChaCha8Rng,
+}
+
+/// The sampler's noise generator of an episode: seeded by the episode's seed alone, so an
+/// episode acts the same on whichever worker thread runs it and whatever ran before it.
+pub(crate) fn episode_noise(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
 }
 
 impl LivePolicy {
+    fn new(spec: Arc<LiveSpec>) -> Self {
+        Self {
+            spec,
+            loaded: None,
+            previous: None,
+            previous_inputs: None,
+            stages: StageTracker::new(),
+            noise: episode_noise(0),
+        }
+    }
+
     fn loaded(&mut self) -> Result<&Loaded> {
         if self.loaded.is_none() {
             let spec = &self.spec;
@@ -716,7 +737,9 @@ impl LivePolicy {
     /// first): one diffusion sampling over `[B, …]`.
     fn chunks(&mut self, decisions: &[[FrameInputs; 2]]) -> Result<Vec<PolicyOutput>> {
         let kind = self.spec.actions;
-        let l = self.loaded()?;
+        self.loaded()?;
+        let Self { loaded, noise, .. } = self;
+        let l = loaded.as_ref().context("the policy did not load")?;
         let (b, to) = (decisions.len(), 2);
         let Some(first) = decisions.first() else {
             return Ok(Vec::new());
@@ -753,7 +776,9 @@ impl LivePolicy {
             state: Tensor::<1>::from_floats(cat(&|f| f.state.clone()).as_slice(), &l.device)
                 .reshape([b, to, s]),
         };
-        let chunk = l.policy.predict_action(obs_t, l.scheduler.as_ref())?;
+        let chunk = l
+            .policy
+            .predict_action(obs_t, l.scheduler.as_ref(), noise)?;
         let v = tensor_vec(chunk)?;
         let norm = l.normalizers.get(kind.key())?;
         v.chunks_exact(v.len() / b)
@@ -817,10 +842,11 @@ pub(crate) fn sim_err(e: anyhow::Error) -> SimError {
 }
 
 impl Policy for LivePolicy {
-    fn reset(&mut self, _seed: u64) {
+    fn reset(&mut self, seed: u64) {
         self.previous = None;
         self.previous_inputs = None;
         self.stages = StageTracker::new();
+        self.noise = episode_noise(seed);
     }
 
     fn act(&mut self, obs: &Observation) -> seeker_sim::Result<PolicyOutput> {
@@ -874,24 +900,10 @@ fn image_row(args: &EvalArgs, task: Task) -> Result<LiveRow> {
     let spec = Arc::new(live_spec(args, task)?);
     let row = PolicyCheckpoint::open(&args.run)?;
     // Load once here so that a bad checkpoint or weights file fails before any simulator starts.
-    let mut probe = LivePolicy {
-        spec: spec.clone(),
-        loaded: None,
-        previous: None,
-        previous_inputs: None,
-        stages: StageTracker::new(),
-    };
+    let mut probe = LivePolicy::new(spec.clone());
     probe.loaded()?;
     drop(probe);
-    let make = move || -> Box<dyn Policy> {
-        Box::new(LivePolicy {
-            spec: spec.clone(),
-            loaded: None,
-            previous: None,
-            previous_inputs: None,
-            stages: StageTracker::new(),
-        })
-    };
+    let make = move || -> Box<dyn Policy> { Box::new(LivePolicy::new(spec.clone())) };
     Ok(LiveRow {
         name: format!("{} (step {})", row.meta.row, row.meta.step),
         row: row.meta.row.clone(),
@@ -972,13 +984,7 @@ impl ServedPolicy {
             rvt2: None,
         };
         let spec = Arc::new(row_spec(&sources, task)?);
-        let mut inner = LivePolicy {
-            spec,
-            loaded: None,
-            previous: None,
-            previous_inputs: None,
-            stages: StageTracker::new(),
-        };
+        let mut inner = LivePolicy::new(spec);
         inner.loaded()?;
         let cameras = [
             ckpt.meta.agentview.camera.clone(),
@@ -1387,13 +1393,7 @@ pub fn bench(args: BenchArgs) -> Result<ExitCode> {
     if matches!(spec.boxes, BoxSource::Oracle) {
         bail!("the oracle needs the simulator's object state; bench a Seeker or DiffPo row");
     }
-    let mut live = LivePolicy {
-        spec,
-        loaded: None,
-        previous: None,
-        previous_inputs: None,
-        stages: StageTracker::new(),
-    };
+    let mut live = LivePolicy::new(spec);
     live.loaded()?;
     let parity = match &args.check_cache {
         Some(c) => Some(live_vs_cache(&mut live, &ds, c, 20)?),

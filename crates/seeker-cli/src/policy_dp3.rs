@@ -10,6 +10,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
 use burn::prelude::*;
+use rand_chacha::ChaCha8Rng;
 use seeker_data::camera::DepthFrame;
 use seeker_data::image::{resize_bilinear_u8, Image};
 use seeker_data::pointcloud::{frame_cloud, BoxFilter, View, Workspace};
@@ -23,7 +24,7 @@ use seeker_policy::dp3_run::{CloudSpec, Dp3Checkpoint, Dp3Config, Dp3Trainer, PO
 use seeker_sim::camera::Camera;
 use seeker_sim::{Observation, Policy, PolicyOutput, Task};
 
-use crate::policy::{env_actions, raw_state, sim_err, LiveRow, LiveSeeker};
+use crate::policy::{env_actions, episode_noise, raw_state, sim_err, LiveRow, LiveSeeker};
 use crate::train::{drive, Schedule};
 
 pub(crate) fn train(args: crate::train::TrainArgs) -> Result<ExitCode> {
@@ -108,9 +109,20 @@ struct LiveDp3 {
     spec: Arc<Dp3Spec>,
     loaded: Option<Dp3Loaded>,
     previous: Option<Dp3Frame>,
+    /// The sampler's noise, reseeded from each episode's seed.
+    noise: ChaCha8Rng,
 }
 
 impl LiveDp3 {
+    fn new(spec: Arc<Dp3Spec>) -> Self {
+        Self {
+            spec,
+            loaded: None,
+            previous: None,
+            noise: episode_noise(0),
+        }
+    }
+
     fn loaded(&mut self) -> Result<&Dp3Loaded> {
         if self.loaded.is_none() {
             let ckpt = Dp3Checkpoint::open(&self.spec.checkpoint)?;
@@ -245,7 +257,9 @@ impl LiveDp3 {
             .channel_count()
             .map_err(anyhow::Error::msg)?;
         let kind = self.spec.actions;
-        let l = self.loaded()?;
+        self.loaded()?;
+        let Self { loaded, noise, .. } = self;
+        let l = loaded.as_ref().context("the DP3 policy did not load")?;
         let s = frames[1].state.len();
         let points: Vec<f32> = frames.iter().flat_map(|f| f.points.clone()).collect();
         let state: Vec<f32> = frames.iter().flat_map(|f| f.state.clone()).collect();
@@ -253,6 +267,7 @@ impl LiveDp3 {
             Tensor::<1>::from_floats(points.as_slice(), &l.device).reshape([1, 2, p, ch]),
             Tensor::<1>::from_floats(state.as_slice(), &l.device).reshape([1, 2, s]),
             &l.scheduler,
+            noise,
         );
         let v = tensor_vec(chunk)?;
         Ok(PolicyOutput {
@@ -264,8 +279,9 @@ impl LiveDp3 {
 }
 
 impl Policy for LiveDp3 {
-    fn reset(&mut self, _seed: u64) {
+    fn reset(&mut self, seed: u64) {
         self.previous = None;
+        self.noise = episode_noise(seed);
     }
 
     fn act(&mut self, obs: &Observation) -> seeker_sim::Result<PolicyOutput> {
@@ -370,21 +386,10 @@ pub(crate) fn live(args: &crate::policy::EvalArgs, task: Task) -> Result<LiveRow
         empty: AtomicUsize::new(0),
     });
     // Load once here so that a bad checkpoint or weights file fails before any simulator starts.
-    LiveDp3 {
-        spec: spec.clone(),
-        loaded: None,
-        previous: None,
-    }
-    .loaded()?;
+    LiveDp3::new(spec.clone()).loaded()?;
     let make = {
         let spec = spec.clone();
-        move || -> Box<dyn Policy> {
-            Box::new(LiveDp3 {
-                spec: spec.clone(),
-                loaded: None,
-                previous: None,
-            })
-        }
+        move || -> Box<dyn Policy> { Box::new(LiveDp3::new(spec.clone())) }
     };
     let record = {
         let spec = spec.clone();

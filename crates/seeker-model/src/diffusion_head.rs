@@ -4,7 +4,7 @@
 //! | DP | here |
 //! | --- | --- |
 //! | `compute_loss` | [`DiffusionHead::compute_loss`]: the training objective on a batch |
-//! | `conditional_sample` | [`DiffusionHead::conditional_sample`]: the reverse process, on the device |
+//! | `conditional_sample` | [`DiffusionHead::conditional_sample`]: the reverse process, on the device; [`DiffusionHead::conditional_sample_seeded`] with host noise from a seeded generator |
 //! | `predict_action` | [`DiffusionHead::predict_action`]: an action chunk for any objective |
 //!
 //! The head knows nothing of where its condition comes from: Seeker's readout conditions it
@@ -16,6 +16,7 @@
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use rand::Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::scheduler::{denoise, Prediction, Scheduler};
@@ -227,6 +228,32 @@ impl DiffusionHead {
         })
     }
 
+    /// [`Self::conditional_sample`] with its noise drawn on the host from `rng`: the initial
+    /// sample, then one `z` per reverse step (drawn even where the step is deterministic, so
+    /// the draws do not depend on the sampler). The chunk depends only on `cond`, the weights
+    /// and `rng`, not on what else draws from the device generator: closed-loop evaluation
+    /// reseeds `rng` per episode, and its worker threads share one device.
+    /// cond `[B, C]` → actions `[B, horizon, A]` in [-1, 1].
+    pub fn conditional_sample_seeded<R: Rng + ?Sized>(
+        &self,
+        cond: Tensor<2>,
+        scheduler: &dyn Scheduler,
+        rng: &mut R,
+    ) -> Tensor<3> {
+        let b = cond.dims()[0];
+        let device = cond.device();
+        let shape = [b, self.horizon, self.action_dim];
+        let mut x = host_normal(shape, rng, &device);
+        for k in scheduler.timesteps() {
+            let eps = self
+                .unet
+                .forward(x.clone(), &vec![k as f32; b], cond.clone());
+            let z = host_normal(shape, rng, &device);
+            x = scheduler.step_with_noise(eps, k, x, Some(z));
+        }
+        x
+    }
+
     /// An action chunk for the objective the head was trained with: cond `[B, C]` →
     /// `[B, horizon, A]` (normalised). Diffusion samples with `scheduler`; regression is one
     /// forward pass; flow matching integrates the velocity with [`FLOW_STEPS`] Euler steps;
@@ -266,10 +293,18 @@ impl DiffusionHead {
     }
 }
 
+/// Standard normal values of `shape`, drawn on the host from `rng` and sent to `device`.
+pub fn host_normal<R: Rng + ?Sized>(shape: [usize; 3], rng: &mut R, device: &Device) -> Tensor<3> {
+    let v: Vec<f32> = (0..shape.iter().product::<usize>())
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
+    Tensor::<1>::from_floats(v.as_slice(), device).reshape(shape)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scheduler::{DdimScheduler, NoiseSchedule};
+    use crate::scheduler::{DdimScheduler, DdpmScheduler, NoiseSchedule};
     use burn::optim::{AdamWConfig, GradientsParams};
     use rand::SeedableRng;
 
@@ -377,6 +412,50 @@ mod tests {
                 .into_scalar::<f32>();
             assert!(mse < 0.5, "{objective:?}: predicted chunk MSE {mse}");
         }
+    }
+
+    #[test]
+    fn a_seeded_sample_ignores_the_device_generator_and_follows_its_own() {
+        let device = Device::flex();
+        let model = head(&device, 3);
+        let cond = Tensor::<2>::ones([2, 3], &device);
+        let sample = |seed: u64, ddpm: bool| -> Vec<f32> {
+            // Draws on the device in between, as another worker thread would.
+            let _ = Tensor::<2>::random([7, 7], Distribution::Normal(0.0, 1.0), &device);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let out = if ddpm {
+                let s = DdpmScheduler::new(NoiseSchedule::diffusion_policy(), 10);
+                model.conditional_sample_seeded(cond.clone(), &s, &mut rng)
+            } else {
+                let s = DdimScheduler::new(NoiseSchedule::diffusion_policy(), 8);
+                model.conditional_sample_seeded(cond.clone(), &s, &mut rng)
+            };
+            out.into_data().try_to_vec::<f32>().unwrap()
+        };
+        for ddpm in [false, true] {
+            let (a, b, c) = (sample(3, ddpm), sample(3, ddpm), sample(4, ddpm));
+            assert_eq!(a.len(), 2 * 4 * 2);
+            assert_eq!(a, b, "ddpm {ddpm}: the same seed gave another chunk");
+            let diff = a
+                .iter()
+                .zip(&c)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f32::max);
+            assert!(diff > 1e-3, "ddpm {ddpm}: another seed gave the same chunk");
+        }
+        // The host draws are standard normal.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let v = host_normal([10, 100, 10], &mut rng, &device)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let n = v.len() as f32;
+        let mean = v.iter().sum::<f32>() / n;
+        let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n;
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "mean {mean}, var {var}"
+        );
     }
 
     #[test]

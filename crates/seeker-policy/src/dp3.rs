@@ -288,15 +288,16 @@ impl Dp3Policy {
     }
 
     /// The actions to execute: `[B, n_action_steps, A]` normalised, from the last observation
-    /// frame on.
-    pub fn predict_action(
+    /// frame on; the sampler's noise from `rng`.
+    pub fn predict_action<R: Rng + ?Sized>(
         &self,
         points: Tensor<4>,
         state: Tensor<3>,
         scheduler: &dyn Scheduler,
+        rng: &mut R,
     ) -> Tensor<3> {
         let cond = self.encoder.forward(points, state);
-        let chunk = self.head.conditional_sample(cond, scheduler);
+        let chunk = self.head.conditional_sample_seeded(cond, scheduler, rng);
         chunk.narrow(1, self.n_obs - 1, self.n_action_steps)
     }
 }
@@ -486,7 +487,7 @@ mod tests {
         let last = losses[losses.len() - 10..].iter().sum::<f32>() / 10.0;
         assert!(last < 0.3 * first, "loss {first} -> {last}");
         let (pts, _) = batch(&mut rng);
-        let pred = tensor_vec(policy.predict_action(pts, state, &scheduler)).unwrap();
+        let pred = tensor_vec(policy.predict_action(pts, state, &scheduler, &mut rng)).unwrap();
         assert_eq!(pred.len(), b * 4 * 2);
         for (i, chunk) in pred.chunks(8).enumerate() {
             let want = if i % 2 == 0 { -0.6 } else { 0.6 };

@@ -84,14 +84,16 @@ impl DiffusionPolicy {
     }
 
     /// The actions to execute: observation → `[B, n_action_steps, A]` normalised, the sampled
-    /// horizon from the last observation frame on (DP: `start = n_obs − 1`).
-    pub fn predict_action(
+    /// horizon from the last observation frame on (DP: `start = n_obs − 1`). The sampler's
+    /// noise comes from `rng` (so a seeded episode acts the same on any worker).
+    pub fn predict_action<R: Rng + ?Sized>(
         &self,
         obs: Observation,
         scheduler: &dyn Scheduler,
+        rng: &mut R,
     ) -> error::Result<Tensor<3>> {
         let cond = self.encoder.forward(obs)?;
-        let chunk = self.head.conditional_sample(cond, scheduler);
+        let chunk = self.head.conditional_sample_seeded(cond, scheduler, rng);
         Ok(chunk.narrow(1, self.n_obs - 1, self.n_action_steps))
     }
 }

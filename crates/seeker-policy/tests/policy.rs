@@ -337,8 +337,10 @@ fn a_policy_trains_resumes_exactly_and_samples_a_chunk() {
             .inference
             .build(seeker_model::scheduler::NoiseSchedule::diffusion_policy())
             .unwrap();
-        device.seed(7);
-        let chunk = policy.predict_action(batch.obs, sched.as_ref()).unwrap();
+        let mut noise = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(7);
+        let chunk = policy
+            .predict_action(batch.obs, sched.as_ref(), &mut noise)
+            .unwrap();
         assert_eq!(chunk.dims(), [2, 8, 7]);
         chunk.into_data().try_to_vec::<f32>().unwrap()
     };
