@@ -416,6 +416,8 @@ mod tests {
 
     #[test]
     fn a_seeded_sample_ignores_the_device_generator_and_follows_its_own() {
+        // It draws on the device generator: held, so that tests seeding it stay exact.
+        let _rng = crate::device::rng_lock();
         let device = Device::flex();
         let model = head(&device, 3);
         let cond = Tensor::<2>::ones([2, 3], &device);
