@@ -19,7 +19,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::scheduler::{denoise, Prediction, Scheduler};
+use crate::scheduler::{denoise, denoise_with_noise, Prediction, Scheduler};
 use crate::unet::{ConditionalUnet1d, UnetConfig};
 
 /// What the action head is trained with (paper §6 compares the ROIs of all four).
@@ -243,15 +243,13 @@ impl DiffusionHead {
         let b = cond.dims()[0];
         let device = cond.device();
         let shape = [b, self.horizon, self.action_dim];
-        let mut x = host_normal(shape, rng, &device);
-        for k in scheduler.timesteps() {
-            let eps = self
-                .unet
-                .forward(x.clone(), &vec![k as f32; b], cond.clone());
-            let z = host_normal(shape, rng, &device);
-            x = scheduler.step_with_noise(eps, k, x, Some(z));
-        }
-        x
+        let x_t = host_normal(shape, rng, &device);
+        denoise_with_noise(
+            scheduler,
+            x_t,
+            |x, k| self.unet.forward(x, &vec![k as f32; b], cond.clone()),
+            || Some(host_normal(shape, rng, &device)),
+        )
     }
 
     /// An action chunk for the objective the head was trained with: cond `[B, C]` →
@@ -294,7 +292,7 @@ impl DiffusionHead {
 }
 
 /// Standard normal values of `shape`, drawn on the host from `rng` and sent to `device`.
-pub fn host_normal<R: Rng + ?Sized>(shape: [usize; 3], rng: &mut R, device: &Device) -> Tensor<3> {
+fn host_normal<R: Rng + ?Sized>(shape: [usize; 3], rng: &mut R, device: &Device) -> Tensor<3> {
     let v: Vec<f32> = (0..shape.iter().product::<usize>())
         .map(|_| rng.sample::<f32, _>(StandardNormal))
         .collect();

@@ -346,12 +346,23 @@ impl Scheduler for DdimScheduler {
 pub fn denoise(
     scheduler: &dyn Scheduler,
     x_t: Tensor<3>,
+    eps_model: impl FnMut(Tensor<3>, usize) -> Tensor<3>,
+) -> Tensor<3> {
+    denoise_with_noise(scheduler, x_t, eps_model, || None)
+}
+
+/// [`denoise`] with each step's noise `z` from `noise` (`None`: the device generator), called
+/// once per step whether or not the step uses it.
+pub fn denoise_with_noise(
+    scheduler: &dyn Scheduler,
+    x_t: Tensor<3>,
     mut eps_model: impl FnMut(Tensor<3>, usize) -> Tensor<3>,
+    mut noise: impl FnMut() -> Option<Tensor<3>>,
 ) -> Tensor<3> {
     let mut x = x_t;
     for k in scheduler.timesteps() {
         let eps = eps_model(x.clone(), k);
-        x = scheduler.step(eps, k, x);
+        x = scheduler.step_with_noise(eps, k, x, noise());
     }
     x
 }
