@@ -12,7 +12,8 @@
 //! Kill points are drawn uniformly over the uninterrupted run's duration from a generator
 //! seeded per verb, so a run is repeatable in what it tries, though not in where each kill
 //! lands (that depends on the machine's speed; the checks do not). At least [`KILLS`] kills
-//! land per verb. The counts are printed (`cargo test -- --nocapture`).
+//! land per verb, [`SIM_KILLS`] for the simulator's verbs. The counts are printed
+//! (`cargo test -- --nocapture`).
 
 mod support;
 
@@ -30,6 +31,11 @@ use support::weights;
 const KILLS: usize = 20;
 /// Kills per round before a round is let finish (so every round ends).
 const KILLS_PER_ROUND: usize = 8;
+/// Kills that must land for `sim collect` and `sim rerender`: one round. Each of their starts
+/// also starts the Python sim server and its MuJoCo scene, so 20 kills made `sim rerender`
+/// alone the longest test of the suite (993 s of the binary's 1 186 s, beside a training run;
+/// docs/decisions.md).
+const SIM_KILLS: usize = KILLS_PER_ROUND;
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
@@ -135,12 +141,13 @@ struct Tally {
     starts: usize,
 }
 
-/// Kills and restarts a verb until [`KILLS`] kills have landed, in rounds: each round starts
+/// Kills and restarts a verb until `kills` kills have landed, in rounds: each round starts
 /// from `fresh()`, is killed at random points (at most [`KILLS_PER_ROUND`] times) and restarted
 /// with `args(true)` until a start finishes, then `finished()` checks the output. After every
 /// kill, `after_kill()` checks what must hold at any instant.
 fn torture(
     verb: &str,
+    kills: usize,
     seed: u64,
     clean: Duration,
     args: &dyn Fn(bool) -> Vec<String>,
@@ -150,7 +157,7 @@ fn torture(
 ) -> Tally {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut tally = Tally::default();
-    while tally.kills < KILLS {
+    while tally.kills < kills {
         tally.rounds += 1;
         fresh();
         let mut resume = false;
@@ -332,6 +339,7 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     let feats = dir.path().join("push.features");
     let tally = torture(
         "features",
+        KILLS,
         1,
         clean,
         &|_| features_args(&data, &feats),
@@ -374,6 +382,7 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     write_config(&cfg, &data, &want_feats, &run, steps);
     let tally = torture(
         "train",
+        KILLS,
         2,
         clean,
         &|resume| train(&cfg, resume && run.join("latest").exists()),
@@ -434,6 +443,7 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     let earlier_rois = std::cell::RefCell::new(Vec::new());
     let tally = torture(
         "extract",
+        KILLS,
         3,
         clean,
         &|_| extract(&rois),
@@ -517,6 +527,7 @@ fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
     let parts = dir.path().join("lift.hdf5.parts");
     let tally = torture(
         "sim collect",
+        SIM_KILLS,
         4,
         clean,
         &|_| collect(&out, 3),
@@ -533,7 +544,7 @@ fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
         },
         &|| finished_as("sim collect", &out, &want, dir.path()),
     );
-    assert!(tally.kills >= KILLS);
+    assert!(tally.kills >= SIM_KILLS);
 }
 
 /// `sim rerender` under the harness (the real simulator): three Lift demos re-rendered on
@@ -615,6 +626,7 @@ fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
 
     let tally = torture(
         "sim rerender",
+        SIM_KILLS,
         5,
         clean,
         &|_| rerender(&out),
@@ -630,5 +642,5 @@ fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
         },
         &|| finished_as("sim rerender", &out, &want, dir.path()),
     );
-    assert!(tally.kills >= KILLS);
+    assert!(tally.kills >= SIM_KILLS);
 }
