@@ -141,13 +141,13 @@ struct Tally {
     starts: usize,
 }
 
-/// Kills and restarts a verb until `kills` kills have landed, in rounds: each round starts
-/// from `fresh()`, is killed at random points (at most [`KILLS_PER_ROUND`] times) and restarted
-/// with `args(true)` until a start finishes, then `finished()` checks the output. After every
-/// kill, `after_kill()` checks what must hold at any instant.
+/// Kills and restarts a verb until [`KILLS`] kills have landed ([`SIM_KILLS`] for `sim …`), in
+/// rounds: each round starts from `fresh()`, is killed at random points (at most
+/// [`KILLS_PER_ROUND`] times) and restarted with `args(true)` until a start finishes, then
+/// `finished()` checks the output. After every kill, `after_kill()` checks what must hold at
+/// any instant.
 fn torture(
     verb: &str,
-    kills: usize,
     seed: u64,
     clean: Duration,
     args: &dyn Fn(bool) -> Vec<String>,
@@ -155,6 +155,11 @@ fn torture(
     after_kill: &dyn Fn(),
     finished: &dyn Fn(),
 ) -> Tally {
+    let kills = if verb.starts_with("sim ") {
+        SIM_KILLS
+    } else {
+        KILLS
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut tally = Tally::default();
     while tally.kills < kills {
@@ -339,7 +344,6 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     let feats = dir.path().join("push.features");
     let tally = torture(
         "features",
-        KILLS,
         1,
         clean,
         &|_| features_args(&data, &feats),
@@ -382,7 +386,6 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     write_config(&cfg, &data, &want_feats, &run, steps);
     let tally = torture(
         "train",
-        KILLS,
         2,
         clean,
         &|resume| train(&cfg, resume && run.join("latest").exists()),
@@ -443,7 +446,6 @@ fn features_train_and_extract_survive_sigkill_and_resume_to_the_same_bytes() {
     let earlier_rois = std::cell::RefCell::new(Vec::new());
     let tally = torture(
         "extract",
-        KILLS,
         3,
         clean,
         &|_| extract(&rois),
@@ -527,7 +529,6 @@ fn sim_collect_survives_sigkill_and_resumes_to_the_same_bytes() {
     let parts = dir.path().join("lift.hdf5.parts");
     let tally = torture(
         "sim collect",
-        SIM_KILLS,
         4,
         clean,
         &|_| collect(&out, 3),
@@ -626,7 +627,6 @@ fn sim_rerender_survives_sigkill_and_resumes_from_its_parts() {
 
     let tally = torture(
         "sim rerender",
-        SIM_KILLS,
         5,
         clean,
         &|_| rerender(&out),
