@@ -1,8 +1,8 @@
 //! Hostile input, proven: seeded mutations of real files of every format the project reads
-//! (an HDF5 dataset chunked with gzip, with LZF and contiguous, an ROI file, safetensors, a
-//! PyTorch `.pth`, an `.npz`, experiment TOMLs, and each file of a LeRobot v3 folder: info.json,
-//! the tasks, episodes and data parquet, the AV1 video) are fed to `seeker check`, which reads
-//! every value with the readers the other verbs use.
+//! (an HDF5 dataset chunked with gzip, with LZF and contiguous, one written by h5py, an ROI
+//! file, safetensors, a PyTorch `.pth`, an `.npz`, experiment TOMLs, and each file of a
+//! LeRobot v3 folder: info.json, the tasks, episodes and data parquet, the AV1 video) are fed
+//! to `seeker check`, which reads every value with the readers the other verbs use.
 //!
 //! Every case must end in `ok` or in a one-line `error: …` with exit status 1: never a
 //! signal (a panic aborts nothing here, but a crash in C code or an allocation failure
@@ -87,6 +87,13 @@ fn seeds(dir: &Path) -> Vec<(&'static str, PathBuf)> {
     let npz = dir.join("tasks.npz");
     seeker_vision::npz::write_npz(&npz, &[("lift the cube", &[4], &[1.0, 2.0, 3.0, 4.0])]).unwrap();
     let pth = root.join("crates/seeker-model/tests/fixtures/authors/wrapped.pth");
+    // A robomimic file as h5py writes it: variable-length string attributes and filter keys.
+    let h5py_dir = dir.join("h5py");
+    std::fs::create_dir_all(&h5py_dir).unwrap();
+    support::run_python(&[
+        root.join("scripts/fixtures/make_robomimic.py").as_os_str(),
+        h5py_dir.as_os_str(),
+    ]);
     vec![
         ("dataset", gz),
         ("dataset", lzf),
@@ -98,6 +105,8 @@ fn seeds(dir: &Path) -> Vec<(&'static str, PathBuf)> {
         ("config", root.join("configs/seeker.toml")),
         ("config", root.join("configs/policy/seeker.toml")),
         ("config", root.join("configs/policy/dp3_seeker.toml")),
+        // Last, so the cases above keep their mutations.
+        ("dataset", h5py_dir.join("valid_gzip_auto.hdf5")),
     ]
 }
 

@@ -239,6 +239,37 @@ pub(crate) fn check_declared_size(
     Ok(())
 }
 
+/// Refuses, before a chunk buffer is allocated, chunks whose decoded size the file cannot
+/// hold: a size that overflows, or more than [`MAX_EXPANSION`] times the array's stored bytes
+/// (plus [`SLACK_BYTES`]). An honest chunk decodes from bytes stored in the file; a damaged
+/// chunk dimension asks for gigabytes per chunk of a small array.
+fn check_chunk_size(
+    path: &Path,
+    key: &str,
+    ds: &hdf5::Dataset,
+    chunk: &[usize],
+    esize: usize,
+) -> Result<()> {
+    let bytes = chunk
+        .iter()
+        .try_fold(esize.max(1) as u64, |n, &d| n.checked_mul(d as u64));
+    let stored = ds.storage_size();
+    let limit = stored
+        .saturating_mul(MAX_EXPANSION)
+        .saturating_add(SLACK_BYTES);
+    match bytes {
+        Some(bytes) if bytes <= limit => Ok(()),
+        _ => Err(DataError::layout(
+            path,
+            key,
+            format!(
+                "declares chunks of {chunk:?} ({} bytes each) but stores {stored} bytes; the file is damaged",
+                bytes.map_or("overflowing".to_string(), |b| b.to_string())
+            ),
+        )),
+    }
+}
+
 /// A per-frame array in an HDF5 file, read by row ranges.
 #[derive(Clone, Debug)]
 pub struct StoredArray {
@@ -298,6 +329,9 @@ impl StoredArray {
         let filters = ds.filters();
         let compression = describe_filters(&filters);
         let chunk_shape = ds.chunk();
+        if let Some(chunk) = &chunk_shape {
+            check_chunk_size(path, key, &ds, chunk, dtype_h5.size())?;
+        }
 
         let mut path_kind = ReadPath::Hdf5;
         let mut chunked = None;

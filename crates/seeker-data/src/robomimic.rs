@@ -605,6 +605,38 @@ impl Dataset {
         }
     }
 
+    /// The string attribute `name` of every demo group, in [`Dataset::demos`] order, read in
+    /// one go (one child process in the `seeker` binary, [`crate::h5::isolated`], rather than
+    /// one per demo). No key-map fallback: for attributes a writer of this project stored.
+    pub fn demo_string_attrs(&self, name: &str) -> Vec<Option<String>> {
+        let demos = &self.inner.demos;
+        let Some(file) = self.hdf5_file() else {
+            return vec![None; demos.len()];
+        };
+        // Each demo's answer: `[0]` when it has no such string, else `[1, bytes…]`.
+        let answers = crate::h5::isolated(self.path(), || {
+            let answers = demos.iter().map(|d| {
+                let bytes = file
+                    .group(&format!("data/{}", d.name))
+                    .ok()
+                    .and_then(|g| g.attr(name).ok())
+                    .and_then(|a| string_attr_bytes(&a));
+                match bytes {
+                    Some(b) => [&[1u8][..], &b].concat(),
+                    None => vec![0],
+                }
+            });
+            Some(answers.collect())
+        })
+        .unwrap_or_default();
+        (0..demos.len())
+            .map(|i| match answers.get(i).map(Vec::as_slice) {
+                Some([1, bytes @ ..]) => Some(lossy(bytes).trim_end_matches('\0').to_string()),
+                _ => None,
+            })
+            .collect()
+    }
+
     /// The underlying HDF5 file (for writers that add keys next to it); `None` for a
     /// LeRobot folder.
     pub(crate) fn hdf5_file(&self) -> Option<&hdf5::File> {
@@ -806,11 +838,34 @@ fn check_frame_key(path: &Path, key: &str, ds: &hdf5::Dataset, t: usize) -> Resu
     Ok(())
 }
 
-/// Every dataset below `group`, as paths relative to it (`agentview_image`, `a/b`).
+/// How deep [`collect_dataset_keys`] follows groups: robomimic's keys are one or two deep.
+const MAX_GROUP_DEPTH: usize = 16;
+
+/// Every dataset below `group`, as paths relative to it (`agentview_image`, `a/b`). A link
+/// back to a group on the way down (a damaged file's cycle) and groups nested deeper than
+/// [`MAX_GROUP_DEPTH`] are not followed: such a file would otherwise be walked until memory
+/// runs out.
 fn collect_dataset_keys(group: &hdf5::Group, prefix: &str, out: &mut Vec<String>) {
+    let mut ancestors = Vec::new();
+    collect_keys_below(group, prefix, &mut ancestors, out);
+}
+
+fn collect_keys_below(
+    group: &hdf5::Group,
+    prefix: &str,
+    ancestors: &mut Vec<hdf5::LocationToken>,
+    out: &mut Vec<String>,
+) {
+    let Ok(token) = group.loc_info().map(|info| info.token) else {
+        return;
+    };
+    if ancestors.contains(&token) || ancestors.len() >= MAX_GROUP_DEPTH {
+        return;
+    }
     let Ok(names) = group.member_names() else {
         return;
     };
+    ancestors.push(token);
     for name in names {
         let rel = if prefix.is_empty() {
             name.clone()
@@ -820,9 +875,10 @@ fn collect_dataset_keys(group: &hdf5::Group, prefix: &str, out: &mut Vec<String>
         if group.dataset(&name).is_ok() {
             out.push(rel);
         } else if let Ok(sub) = group.group(&name) {
-            collect_dataset_keys(&sub, &rel, out);
+            collect_keys_below(&sub, &rel, ancestors, out);
         }
     }
+    ancestors.pop();
 }
 
 /// Text as stored, invalid UTF-8 replaced: a damaged file's bytes must not reach a message (or a
@@ -833,20 +889,27 @@ fn lossy(bytes: &[u8]) -> String {
 
 /// Reads a string attribute however h5py stored it (variable-length UTF-8 or ASCII, or
 /// fixed-length bytes).
-/// Variable-length reads are [`crate::h5::watched`]: libhdf5 1.10 can loop on a damaged heap.
+/// Variable-length reads are [`crate::h5::isolated`]: libhdf5 1.10 can corrupt memory or loop
+/// on a damaged heap.
 pub(crate) fn read_string_attr(attr: &hdf5::Attribute) -> Option<String> {
     let path = PathBuf::from(attr.filename());
-    crate::h5::watched(&path, || {
-        if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
-            return Some(lossy(s.as_bytes()));
-        }
-        if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
-            return Some(lossy(s.as_bytes()));
-        }
-        attr.read_scalar::<FixedAscii<65536>>()
-            .ok()
-            .map(|s| lossy(s.as_bytes()).trim_end_matches('\0').to_string())
-    })
+    let bytes = crate::h5::isolated(&path, || string_attr_bytes(attr).map(|b| vec![b]))?;
+    let text = lossy(bytes.first()?);
+    Some(text.trim_end_matches('\0').to_string())
+}
+
+/// [`read_string_attr`]'s bytes, read in this process: for use inside
+/// [`crate::h5::isolated`].
+fn string_attr_bytes(attr: &hdf5::Attribute) -> Option<Vec<u8>> {
+    if let Ok(s) = attr.read_scalar::<VarLenUnicode>() {
+        return Some(s.as_bytes().to_vec());
+    }
+    if let Ok(s) = attr.read_scalar::<VarLenAscii>() {
+        return Some(s.as_bytes().to_vec());
+    }
+    attr.read_scalar::<FixedAscii<65536>>()
+        .ok()
+        .map(|s| s.as_bytes().to_vec())
 }
 
 /// Reads `mask/<name>` string lists; a list naming a demo the file lacks is a problem.
@@ -877,21 +940,23 @@ fn read_filter_keys(
             ));
             continue;
         }
-        let list: Option<Vec<String>> = crate::h5::watched(path, || {
+        let list: Option<Vec<String>> = crate::h5::isolated(path, || {
             ds.read_raw::<VarLenUnicode>()
-                .map(|v| v.iter().map(|s| lossy(s.as_bytes())).collect())
+                .map(|v| v.iter().map(|s| s.as_bytes().to_vec()).collect())
                 .or_else(|_| {
                     ds.read_raw::<VarLenAscii>()
-                        .map(|v| v.iter().map(|s| lossy(s.as_bytes())).collect())
+                        .map(|v| v.iter().map(|s| s.as_bytes().to_vec()).collect())
                 })
                 .or_else(|_| {
-                    ds.read_raw::<FixedAscii<256>>().map(|v| {
-                        v.iter()
-                            .map(|s| lossy(s.as_bytes()).trim_end_matches('\0').to_string())
-                            .collect()
-                    })
+                    ds.read_raw::<FixedAscii<256>>()
+                        .map(|v| v.iter().map(|s| s.as_bytes().to_vec()).collect())
                 })
                 .ok()
+        })
+        .map(|list| {
+            list.iter()
+                .map(|s| lossy(s).trim_end_matches('\0').to_string())
+                .collect()
         });
         match list {
             Some(list) => {

@@ -435,9 +435,10 @@ impl RoiFile {
         let path = path.as_ref();
         let ds = Dataset::open(path).or_else(|_| Dataset::open_sidecar(path))?;
         let mut provenance: Option<(String, Provenance)> = None;
-        for (i, d) in ds.demos().iter().enumerate() {
+        let texts = ds.demo_string_attrs(ATTR);
+        for (d, text) in ds.demos().iter().zip(texts) {
             let key = format!("data/{}.attrs[{ATTR}]", d.name);
-            let text = ds.demo_string_attr(i, ATTR).ok_or_else(|| {
+            let text = text.ok_or_else(|| {
                 DataError::layout(
                     path,
                     &key,

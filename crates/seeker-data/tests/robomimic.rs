@@ -3,6 +3,8 @@
 
 mod common;
 
+use std::path::{Path, PathBuf};
+
 use common::*;
 use seeker_data::{Dataset, Dtype, ReadPath, WindowConfig, WindowReader};
 
@@ -258,4 +260,64 @@ fn a_truncated_chunk_is_an_error_not_a_panic() {
             assert!(failures > 0, "damaged chunks must not decode silently");
         }
     }
+}
+
+/// A copy of the LZF fixture in a temporary folder, open for writing with the hdf5 crate.
+fn writable_copy(dir: &Path) -> (PathBuf, hdf5::File) {
+    let path = dir.join("copy.hdf5");
+    std::fs::copy(fixture("valid_lzf.hdf5"), &path).unwrap();
+    let file = hdf5::File::open_rw(&path).unwrap();
+    (path, file)
+}
+
+#[test]
+fn a_group_linked_into_itself_is_walked_once() {
+    // A damaged file's link back to an ancestor group made key discovery recurse until memory
+    // ran out (found by the hostile-input run on an h5py-written file).
+    let dir = tempfile::tempdir().unwrap();
+    let (path, file) = writable_copy(dir.path());
+    let obs = file.group("data/demo_0/obs").unwrap();
+    obs.link_hard("/data/demo_0", "loop").unwrap();
+    drop((obs, file));
+    let ds = Dataset::open(&path).unwrap();
+    let keys: Vec<String> = ds
+        .arrays(0)
+        .unwrap()
+        .iter()
+        .map(|a| a.key().to_string())
+        .collect();
+    assert!(
+        keys.iter().any(|k| k == "data/demo_0/obs/agentview_image"),
+        "{keys:?}"
+    );
+    assert!(
+        !keys.iter().any(|k| k.contains("/loop")),
+        "the link back is not followed: {keys:?}"
+    );
+}
+
+#[test]
+fn chunks_larger_than_the_file_could_hold_are_refused_before_allocating() {
+    // 1 x 8192 x 8192 x 3 bytes per chunk (201 MB), none stored, for a 7-frame array.
+    let dir = tempfile::tempdir().unwrap();
+    let (path, file) = writable_copy(dir.path());
+    let obs = file.group("data/demo_0/obs").unwrap();
+    obs.new_dataset::<u8>()
+        .shape((7.., 24.., 32.., 3..))
+        .chunk((1, 8192, 8192, 3))
+        .create("frontview_image")
+        .unwrap();
+    drop((obs, file));
+    let ds = Dataset::open(&path).unwrap();
+    let e = ds.array(0, "obs/frontview_image").unwrap_err().to_string();
+    assert!(
+        e.contains("obs/frontview_image")
+            && e.contains(
+                "declares chunks of [1, 8192, 8192, 3] (201326592 bytes each) but stores 0 bytes"
+            ),
+        "{e}"
+    );
+    assert!(!e.contains('\n'));
+    // Its honest neighbours still read.
+    assert!(ds.array(0, "obs/agentview_image").is_ok());
 }
