@@ -144,7 +144,8 @@ pub(crate) fn isolated(
         return read();
     }
     // Under the HDF5 lock, so no other thread is inside libhdf5 when the child is forked.
-    hdf5::sync::sync(|| match in_child(read) {
+    let limit = std::time::Duration::from_secs(HANG_SECONDS);
+    hdf5::sync::sync(|| match in_child(read, limit) {
         Ok(strings) => strings,
         Err(why) => {
             eprintln!(
@@ -157,9 +158,12 @@ pub(crate) fn isolated(
     })
 }
 
-/// [`isolated`]'s fork: `Err` says how the child failed. Where no pipe or child can be made,
-/// `read` runs here.
-fn in_child(read: impl FnOnce() -> Option<Vec<Vec<u8>>>) -> Result<Option<Vec<Vec<u8>>>, String> {
+/// [`isolated`]'s fork, waiting at most `limit` for the child: `Err` says how the child
+/// failed. Where no pipe or child can be made, `read` runs here.
+fn in_child(
+    read: impl FnOnce() -> Option<Vec<Vec<u8>>>,
+    limit: std::time::Duration,
+) -> Result<Option<Vec<Vec<u8>>>, String> {
     let mut fds = [0 as libc::c_int; 2];
     // SAFETY: pipe2 writes two descriptors into `fds`.
     if unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) } != 0 {
@@ -204,7 +208,7 @@ fn in_child(read: impl FnOnce() -> Option<Vec<Vec<u8>>>) -> Result<Option<Vec<Ve
     }
     // SAFETY: the parent's copy of the write end; the child holds its own.
     unsafe { libc::close(tx) };
-    let received = read_until_eof(rx, std::time::Duration::from_secs(HANG_SECONDS));
+    let received = read_until_eof(rx, limit);
     // SAFETY: `rx` is ours; `pid` is our child, killed if it hung and reaped either way.
     let status = unsafe {
         libc::close(rx);
@@ -218,7 +222,10 @@ fn in_child(read: impl FnOnce() -> Option<Vec<Vec<u8>>>) -> Result<Option<Vec<Ve
         status
     };
     let Some(bytes) = received else {
-        return Err(format!("libhdf5 stopped answering (over {HANG_SECONDS} s)"));
+        return Err(format!(
+            "libhdf5 stopped answering (over {:.1} s)",
+            limit.as_secs_f64()
+        ));
     };
     if libc::WIFSIGNALED(status) {
         return Err(format!(
@@ -343,14 +350,22 @@ mod tests {
     }
 
     #[test]
-    fn a_forked_read_returns_the_strings_and_a_dying_one_says_how() {
-        let got = in_child(|| Some(vec![b"demo_0".to_vec(), b"demo_1".to_vec()]));
+    fn a_forked_read_returns_the_strings_and_a_dying_or_hung_one_says_how() {
+        let limit = std::time::Duration::from_secs(HANG_SECONDS);
+        let got = in_child(|| Some(vec![b"demo_0".to_vec(), b"demo_1".to_vec()]), limit);
         assert_eq!(got, Ok(Some(vec![b"demo_0".to_vec(), b"demo_1".to_vec()])));
-        assert_eq!(in_child(|| None), Ok(None));
-        let aborted = in_child(|| std::process::abort());
+        assert_eq!(in_child(|| None, limit), Ok(None));
+        let aborted = in_child(|| std::process::abort(), limit);
         assert_eq!(
             aborted,
             Err(format!("libhdf5 crashed (signal {})", libc::SIGABRT))
         );
+        let hung = in_child(
+            || loop {
+                std::thread::sleep(std::time::Duration::from_secs(1));
+            },
+            std::time::Duration::from_millis(300),
+        );
+        assert_eq!(hung, Err("libhdf5 stopped answering (over 0.3 s)".into()));
     }
 }
