@@ -189,6 +189,20 @@ const MAX_EXPANSION: u64 = 1100;
 /// Declared bytes allowed beyond that: small arrays, fill values of unwritten chunks.
 const SLACK_BYTES: u64 = 64 << 20;
 
+/// Bytes of `dims` elements of `esize` bytes; `None` if that overflows.
+fn bytes_of(dims: &[usize], esize: usize) -> Option<u64> {
+    dims.iter()
+        .try_fold(esize.max(1) as u64, |n, &d| n.checked_mul(d as u64))
+}
+
+/// The most bytes `stored` bytes of an honest file decode to: [`MAX_EXPANSION`] times them
+/// plus [`SLACK_BYTES`].
+fn most_bytes_from(stored: u64) -> u64 {
+    stored
+        .saturating_mul(MAX_EXPANSION)
+        .saturating_add(SLACK_BYTES)
+}
+
 /// Refuses, before anything is allocated, an array whose declared shape its file cannot hold:
 /// a size that overflows, more than [`MAX_EXPANSION`] times its stored bytes, or contiguous
 /// data that runs past the end of the file. Damaged and hostile files declare such shapes
@@ -201,10 +215,7 @@ pub(crate) fn check_declared_size(
     raw: &File,
     esize: usize,
 ) -> Result<()> {
-    let declared = shape
-        .iter()
-        .try_fold(esize.max(1) as u64, |n, &d| n.checked_mul(d as u64));
-    let Some(declared) = declared else {
+    let Some(declared) = bytes_of(shape, esize) else {
         return Err(DataError::layout(
             path,
             key,
@@ -212,11 +223,7 @@ pub(crate) fn check_declared_size(
         ));
     };
     let stored = ds.storage_size();
-    if declared
-        > stored
-            .saturating_mul(MAX_EXPANSION)
-            .saturating_add(SLACK_BYTES)
-    {
+    if declared > most_bytes_from(stored) {
         return Err(DataError::layout(
             path,
             key,
@@ -250,15 +257,10 @@ fn check_chunk_size(
     chunk: &[usize],
     esize: usize,
 ) -> Result<()> {
-    let bytes = chunk
-        .iter()
-        .try_fold(esize.max(1) as u64, |n, &d| n.checked_mul(d as u64));
+    let bytes = bytes_of(chunk, esize);
     let stored = ds.storage_size();
-    let limit = stored
-        .saturating_mul(MAX_EXPANSION)
-        .saturating_add(SLACK_BYTES);
     match bytes {
-        Some(bytes) if bytes <= limit => Ok(()),
+        Some(bytes) if bytes <= most_bytes_from(stored) => Ok(()),
         _ => Err(DataError::layout(
             path,
             key,
