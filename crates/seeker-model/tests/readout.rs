@@ -318,7 +318,6 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     let device = Device::flex().autodiff();
     let grid = 4;
     let np = grid * grid;
-    let mut r = tiny(5, grid).with_steps(1).with_heads(1).init(&device);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let tok: Vec<f32> = (0..np * 5).map(|_| rng.random_range(-6.0..6.0)).collect();
     let tokens = |grad: bool| {
@@ -331,22 +330,28 @@ fn the_box_bottleneck_pools_inside_the_box_with_the_full_gradient() {
     };
     let task = Tensor::<2>::from_floats([[0.9, -0.4, 0.5, 0.1, -0.8, 0.2]], &device);
     let state = Tensor::<2>::from_floats([[0.1, 0.7, -0.3]], &device);
-    let plain = r
-        .forward(tokens(false), task.clone(), state.clone(), None)
-        .unwrap();
     let bn = RoiConfig {
         top_p: 0.2,
         drop_heads: 0,
         ..RoiConfig::default()
     };
-    let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
-    let weights = values(plain.head_weights.clone());
-    let inside = roi_cells(&maps, &weights, (grid, grid), &bn).unwrap();
-    let n_in = inside.iter().filter(|v| **v).count();
-    assert!(
-        n_in > 0 && n_in < np,
-        "the test needs a box smaller than the grid: {n_in}"
-    );
+    // The initialisation draws from burn's process-wide generator, which the other tests of
+    // this binary draw from at the same time: it cannot be seeded here. Some draws (1 run in
+    // 6 here) give a box that is the whole 4 × 4 grid; the test needs a smaller box, and
+    // draws again until it has one.
+    let (mut r, plain, inside) = (0..40)
+        .find_map(|_| {
+            let r = tiny(5, grid).with_steps(1).with_heads(1).init(&device);
+            let plain = r
+                .forward(tokens(false), task.clone(), state.clone(), None)
+                .unwrap();
+            let maps: Vec<f32> = plain.head_maps.clone().into_data().try_to_vec().unwrap();
+            let weights = values(plain.head_weights.clone());
+            let inside = roi_cells(&maps, &weights, (grid, grid), &bn).unwrap();
+            let n_in = inside.iter().filter(|v| **v).count();
+            (n_in > 0 && n_in < np).then_some((r, plain, inside))
+        })
+        .expect("40 initialisations gave no box smaller than the grid");
     let key: Vec<f32> = inside.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
     let key = Tensor::<1>::from_floats(key.as_slice(), &device).reshape([1, np]);
 
