@@ -37,7 +37,7 @@ mkdir -p "$D" "$OUT"
 if $S inspect "$SOURCE" | grep -q agentview_depth; then
   [ -e "${P}_depth.hdf5" ] || ln "$SOURCE" "${P}_depth.hdf5"
 else
-  [ -f "${P}_depth.hdf5" ] || $S sim rerender --dataset "$SOURCE" --out "${P}_depth.hdf5" --keep-table --depth
+  [ -f "${P}_depth.hdf5" ] || $S sim rerender --dataset "$SOURCE" --out "${P}_depth.hdf5" --keep-table --depth --workers "$WORKERS"
 fi
 [ -f "$P.points_crop.hdf5" ] || $S pointcloud --dataset "${P}_depth.hdf5" --out "$P.points_crop.hdf5"
 case " $ROWS " in *" dp3_seeker "*)

@@ -62,7 +62,7 @@ $S sim collect --task $TASK --episodes "$TRAIN_EP" --out "$P.hdf5" --workers "$W
 if [ -n "$TRAIN_SET" ]; then
   case $TRAIN_SET in tex25) ;; *) echo "TRAIN_SET is tex25 or empty, not $TRAIN_SET" >&2; exit 2 ;; esac
   [ -f "${P}_$TRAIN_SET.hdf5" ] || $S sim rerender --dataset "$P.hdf5" --out "${P}_$TRAIN_SET.hdf5" \
-    --table-texture-every 4
+    --table-texture-every 4 --workers "$WORKERS"
   P="${P}_$TRAIN_SET"; FEATURES=""   # the re-render's own ROIs, caches and tokens
 fi
 [ -z "$NEEDS_SEEKER" ] || [ -f "$P.seeker.rois.hdf5" ] || $S extract --checkpoint "$SEEKER" --dataset "$P.hdf5" --weights $W \

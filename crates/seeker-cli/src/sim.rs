@@ -49,6 +49,9 @@ pub struct RerenderArgs {
     /// Side of the square depth image (DP3: 84).
     #[arg(long, default_value_t = 84)]
     pub depth_size: u32,
+    /// Parallel simulator processes, each rendering whole demos.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
     #[command(flatten)]
     pub server: ServerArgs,
     /// Print the report as JSON.
@@ -314,6 +317,7 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
             every,
             Some(textures),
             None,
+            args.workers,
             &args.server,
             args.json,
         )?;
@@ -333,6 +337,7 @@ fn rerender_cmd(args: RerenderArgs) -> Result<ExitCode> {
         args.table_texture_every,
         textures,
         args.depth.then_some(args.depth_size),
+        args.workers,
         &args.server,
         args.json,
     )?;
@@ -345,6 +350,7 @@ fn rerender_run(
     every: usize,
     textures: Option<seeker_sim::background::TableTextures>,
     depth: Option<u32>,
+    workers: usize,
     server: &ServerArgs,
     json: bool,
 ) -> Result<()> {
@@ -359,6 +365,7 @@ fn rerender_run(
         every,
         textures,
         depth,
+        workers,
     };
     let report = seeker_sim::background::rerender(&config, &server.config(), &Bar(bar.clone()))
         .with_context(|| format!("re-rendering {}", dataset.display()))?;

@@ -16,6 +16,7 @@
 //! texture, and keeps it over resets (`set_table_texture`).
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use rand::seq::SliceRandom;
@@ -28,6 +29,7 @@ use crate::client::{ServerConfig, SimClient};
 use crate::collect::Progress;
 use crate::error::{Result, SimError};
 use crate::task::Task;
+use crate::workers::run_workers;
 
 /// Which of the two disjoint texture sets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -158,6 +160,8 @@ pub struct RerenderConfig {
     pub textures: Option<TableTextures>,
     /// Also render depth of this side for every camera (DP3's 84), over any depth stored.
     pub depth: Option<u32>,
+    /// Parallel simulator processes, each rendering whole demos.
+    pub workers: usize,
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -177,7 +181,8 @@ pub struct RerenderReport {
 /// model its seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
 ///
 /// Resumable: each demo is written atomically as its own part file (`OUT.parts/demo_<r>.hdf5`)
-/// as soon as it is rendered; a rerun renders only the demos without one, then merges the
+/// as soon as it is rendered (by `workers` servers, a demo each at a time); a rerun renders
+/// only the demos without one, then merges the
 /// parts into OUT in file order and removes the folder. The folder's manifest names the source
 /// and the settings, and a rerun with others is refused.
 pub fn rerender(
@@ -195,6 +200,9 @@ pub fn rerender(
         return Err(SimError::Invalid(
             "a re-render keeping the table must add depth (--depth)".into(),
         ));
+    }
+    if config.workers == 0 {
+        return Err(SimError::Invalid("--workers must be at least 1".into()));
     }
     if config.depth == Some(0) {
         return Err(SimError::Invalid("--depth-size must be at least 1".into()));
@@ -292,41 +300,60 @@ pub fn rerender(
     let missing: Vec<usize> = (0..demos)
         .filter(|&r| !demo_part(&parts, r).exists())
         .collect();
-    let mut done = demos - missing.len();
+    let done = demos - missing.len();
     progress.demo_done(done, demos);
     if !missing.is_empty() {
-        let mut client = SimClient::spawn(server)?;
-        client.make(
-            task.name(),
-            None,
-            &view.cameras,
-            view.image_size as u32,
-            view.depth_size,
-            true,
-        )?;
-        for &r in &missing {
-            let label = match &config.textures {
-                Some(textures) => {
-                    let tex = texture_of_demo(r, config.every, n_tex);
-                    textures.apply(&mut client, tex)?;
-                    Some(textures.label(tex).to_string())
-                }
-                None => None,
-            };
-            render_part(
-                &ds,
-                r,
-                &mut client,
-                &view,
-                config.textures.is_some(),
-                label.as_deref(),
-                &env_out,
-                &demo_part(&parts, r),
-            )?;
-            done += 1;
-            progress.demo_done(done, demos);
-        }
-        client.close();
+        // Demos are handed out one at a time; each worker renders into its own part files.
+        let next = AtomicUsize::new(0);
+        let finished = AtomicUsize::new(done);
+        let worker = |abort: &AtomicBool| -> Result<()> {
+            let ds = Dataset::open(&config.dataset)?;
+            let mut client: Option<SimClient> = None;
+            while !abort.load(Ordering::SeqCst) {
+                let Some(&r) = missing.get(next.fetch_add(1, Ordering::SeqCst)) else {
+                    break;
+                };
+                let c = match client.as_mut() {
+                    Some(c) => c,
+                    None => {
+                        let mut c = SimClient::spawn(server)?;
+                        c.make(
+                            task.name(),
+                            None,
+                            &view.cameras,
+                            view.image_size as u32,
+                            view.depth_size,
+                            true,
+                        )?;
+                        client.insert(c)
+                    }
+                };
+                let label = match &config.textures {
+                    Some(textures) => {
+                        let tex = texture_of_demo(r, config.every, n_tex);
+                        textures.apply(c, tex)?;
+                        Some(textures.label(tex).to_string())
+                    }
+                    None => None,
+                };
+                render_part(
+                    &ds,
+                    r,
+                    c,
+                    &view,
+                    config.textures.is_some(),
+                    label.as_deref(),
+                    &env_out,
+                    &demo_part(&parts, r),
+                )?;
+                progress.demo_done(finished.fetch_add(1, Ordering::SeqCst) + 1, demos);
+            }
+            if let Some(c) = client {
+                c.close();
+            }
+            Ok(())
+        };
+        run_workers(config.workers.clamp(1, missing.len()), "re-render", worker)?;
     }
 
     // The merge: every part in file order, then the source's filter keys under the new names.

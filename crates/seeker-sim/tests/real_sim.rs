@@ -467,6 +467,8 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
             every: 1,
             textures: Some(train),
             depth: None,
+            // Two servers, a demo each: every demo still gets its own texture.
+            workers: 2,
         },
         &server(),
         &(),
@@ -540,6 +542,7 @@ fn table_textures_rerender_the_demos_and_shuffle_the_evaluation() {
         every: 4,
         textures: None,
         depth,
+        workers: 1,
     };
     let err = rerender(&keep(None), &server(), &())
         .unwrap_err()
