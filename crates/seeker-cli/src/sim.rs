@@ -7,6 +7,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use seeker_sim::background::RerenderConfig;
 use seeker_sim::collect::{collect, CollectConfig, Progress};
 use seeker_sim::eval::EvalConfig;
 use seeker_sim::{Expert, Policy, ServerConfig, Task};
@@ -311,16 +312,15 @@ fn collect_cmd(args: CollectArgs) -> Result<ExitCode> {
                 .unwrap_or_default();
             args.out.with_file_name(format!("{stem}_tex{used}.hdf5"))
         });
-        rerender_run(
-            &args.out,
-            &out,
+        let config = RerenderConfig {
+            dataset: args.out.clone(),
+            out,
             every,
-            Some(textures),
-            None,
-            args.workers,
-            &args.server,
-            args.json,
-        )?;
+            textures: Some(textures),
+            depth: None,
+            workers: args.workers,
+        };
+        rerender_run(&config, &args.server, args.json)?;
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -331,43 +331,26 @@ fn rerender_cmd(args: RerenderArgs) -> Result<ExitCode> {
     } else {
         Some(args.textures.load(seeker_sim::background::Split::Train)?)
     };
-    rerender_run(
-        &args.dataset,
-        &args.out,
-        args.table_texture_every,
+    let config = RerenderConfig {
+        dataset: args.dataset,
+        out: args.out,
+        every: args.table_texture_every,
         textures,
-        args.depth.then_some(args.depth_size),
-        args.workers,
-        &args.server,
-        args.json,
-    )?;
+        depth: args.depth.then_some(args.depth_size),
+        workers: args.workers,
+    };
+    rerender_run(&config, &args.server, args.json)?;
     Ok(ExitCode::SUCCESS)
 }
 
-fn rerender_run(
-    dataset: &std::path::Path,
-    out: &std::path::Path,
-    every: usize,
-    textures: Option<seeker_sim::background::TableTextures>,
-    depth: Option<u32>,
-    workers: usize,
-    server: &ServerArgs,
-    json: bool,
-) -> Result<()> {
+fn rerender_run(config: &RerenderConfig, server: &ServerArgs, json: bool) -> Result<()> {
+    let dataset = &config.dataset;
     let demos = seeker_data::Dataset::open(dataset)?.demos().len();
     let bar = ProgressBar::new(demos as u64).with_style(
         ProgressStyle::with_template("  re-render {bar:30} {pos}/{len} demos [{elapsed_precise}]")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let config = seeker_sim::background::RerenderConfig {
-        dataset: dataset.to_path_buf(),
-        out: out.to_path_buf(),
-        every,
-        textures,
-        depth,
-        workers,
-    };
-    let report = seeker_sim::background::rerender(&config, &server.config(), &Bar(bar.clone()))
+    let report = seeker_sim::background::rerender(config, &server.config(), &Bar(bar.clone()))
         .with_context(|| format!("re-rendering {}", dataset.display()))?;
     bar.finish_and_clear();
     if json {
@@ -379,8 +362,8 @@ fn rerender_run(
             report.demos,
             report.frames,
             report.textures_used.len(),
-            every,
-            depth.map_or(String::new(), |d| format!(", with {d} px depth")),
+            config.every,
+            config.depth.map_or(String::new(), |d| format!(", with {d} px depth")),
             report.seconds
         );
     } else {
@@ -389,7 +372,7 @@ fn rerender_run(
             report.out,
             report.demos,
             report.frames,
-            depth.unwrap_or(0),
+            config.depth.unwrap_or(0),
             report.seconds
         );
     }
