@@ -4,7 +4,8 @@
 # The test binaries are built once (`cargo test --no-run`), then run in two lanes at once, a
 # package set each, every binary from its package's folder as `cargo test` runs it. Most long
 # tests keep one core busy (a single learning test, the simulator's processes), so one lane
-# alone leaves the other core idle. A lane's output is printed when the lane ends.
+# alone leaves the other core idle. A line is printed as each binary ends, and a lane's whole
+# output when the lane ends.
 #   SEEKER_TEST_LANES=1 scripts/test.sh     # one lane: the binaries one after another
 #   scripts/test.sh -- --nocapture          # arguments after -- go to every test binary
 set -euo pipefail
@@ -32,8 +33,8 @@ for line in open(sys.argv[1]):
         print(m["manifest_path"].rsplit("/", 2)[-2], m["executable"])
 PY
 
-# Runs every test binary of the packages given, in order; prints nothing, writes the lane's
-# log and one line per failed binary into $logs/failed.
+# Runs every test binary of the packages given, in order: prints one line per binary, writes
+# the lane's log and one line per failed binary into $logs/failed.
 run_lane() {
   local lane=$1; shift
   local pkg name exe
@@ -41,9 +42,12 @@ run_lane() {
     while read -r name exe; do
       [ "$name" = "$pkg" ] || continue
       echo "== $pkg: $(basename "$exe")" >> "$logs/lane$lane.log"
+      t=$SECONDS; verdict=ok
       if ! (cd "crates/$pkg" && "$exe" ${args[@]+"${args[@]}"} < /dev/null) >> "$logs/lane$lane.log" 2>&1; then
-        echo "$pkg: $(basename "$exe")" >> "$logs/failed"
+        echo "$pkg: $(basename "$exe")" >> "$logs/failed"; verdict=FAILED
       fi
+      # One line as each binary ends, so that a run cut short still shows how far it got.
+      echo "test.sh: lane $lane: $pkg $(basename "$exe") $verdict in $((SECONDS - t)) s"
     done < "$logs/binaries"
   done
 }
