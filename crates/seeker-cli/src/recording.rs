@@ -24,6 +24,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use re_sdk_types::{archetypes, components, datatypes};
 
 use crate::viz::{cell_at, DemoView};
 
@@ -34,7 +35,7 @@ pub type Logged = std::collections::BTreeMap<String, usize>;
 pub fn write(d: &DemoView, camera: &str, path: &Path) -> Result<Logged> {
     let temp = seeker_data::atomic::TempPath::new(path)?;
     let logged = {
-        let rec = rerun::RecordingStreamBuilder::new("seeker_viz")
+        let rec = re_sdk::RecordingStreamBuilder::new("seeker_viz")
             .save(temp.path())
             .with_context(|| format!("{}: cannot start a rerun recording", path.display()))?;
         let logged = log_demo(&rec, d, camera)?;
@@ -46,9 +47,9 @@ pub fn write(d: &DemoView, camera: &str, path: &Path) -> Result<Logged> {
     Ok(logged)
 }
 
-fn log_demo(rec: &rerun::RecordingStream, d: &DemoView, camera: &str) -> Result<Logged> {
+fn log_demo(rec: &re_sdk::RecordingStream, d: &DemoView, camera: &str) -> Result<Logged> {
     let mut logged = Logged::new();
-    let mut log = |entity: String, what: &dyn rerun::AsComponents| -> Result<()> {
+    let mut log = |entity: String, what: &dyn re_sdk::AsComponents| -> Result<()> {
         rec.log(entity.as_str(), what)
             .with_context(|| format!("rerun: logging {entity}"))?;
         *logged.entry(entity).or_default() += 1;
@@ -59,14 +60,14 @@ fn log_demo(rec: &rerun::RecordingStream, d: &DemoView, camera: &str) -> Result<
         let (w, h) = (frame.width(), frame.height());
         log(
             format!("{camera}/image"),
-            &rerun::Image::from_rgb24(frame.data().to_vec(), [w as u32, h as u32]),
+            &archetypes::Image::from_rgb24(frame.data().to_vec(), [w as u32, h as u32]),
         )?;
         let boxed = |b: &seeker_data::image::BoxPx, rgb: [u8; 3], label: &str| {
-            rerun::Boxes2D::from_mins_and_sizes(
+            archetypes::Boxes2D::from_mins_and_sizes(
                 [(b.x_min, b.y_min)],
                 [(b.x_max - b.x_min, b.y_max - b.y_min)],
             )
-            .with_colors([rerun::Color::from_rgb(rgb[0], rgb[1], rgb[2])])
+            .with_colors([components::Color::from_rgb(rgb[0], rgb[1], rgb[2])])
             .with_labels([label.to_string()])
         };
         log(
@@ -98,16 +99,16 @@ fn log_demo(rec: &rerun::RecordingStream, d: &DemoView, camera: &str) -> Result<
             }
             log(
                 format!("{camera}/attention"),
-                &rerun::Image::from_l8(grey, [w as u32, h as u32]),
+                &archetypes::Image::from_l8(grey, [w as u32, h as u32]),
             )?;
             if mask.is_some() {
                 log(
                     format!("{camera}/mask"),
-                    &rerun::SegmentationImage::new(
+                    &archetypes::SegmentationImage::new(
                         kept,
-                        rerun::components::ImageFormat::segmentation(
+                        components::ImageFormat::segmentation(
                             [w as u32, h as u32],
-                            rerun::datatypes::ChannelDatatype::U8,
+                            datatypes::ChannelDatatype::U8,
                         ),
                     ),
                 )?;
@@ -126,23 +127,23 @@ fn log_demo(rec: &rerun::RecordingStream, d: &DemoView, camera: &str) -> Result<
                             .collect();
                         log(
                             format!("heads/{k}/map"),
-                            &rerun::Image::from_l8(px, [gw as u32, gh as u32]),
+                            &archetypes::Image::from_l8(px, [gw as u32, gh as u32]),
                         )?;
                     }
                     if let Some(v) = weights.get(k) {
                         log(
                             format!("heads/{k}/weight"),
-                            &rerun::Scalars::single(*v as f64),
+                            &archetypes::Scalars::single(*v as f64),
                         )?;
                     }
                 }
             }
         }
         if let Some(v) = d.keyframe.as_ref().and_then(|k| k.get(t)) {
-            log("keyframe".into(), &rerun::Scalars::single(*v as f64))?;
+            log("keyframe".into(), &archetypes::Scalars::single(*v as f64))?;
         }
         if let Some(s) = d.stages.as_ref().and_then(|s| s.get(t)) {
-            log("stage".into(), &rerun::Scalars::single(*s as f64))?;
+            log("stage".into(), &archetypes::Scalars::single(*s as f64))?;
         }
     }
     Ok(logged)
@@ -150,7 +151,7 @@ fn log_demo(rec: &rerun::RecordingStream, d: &DemoView, camera: &str) -> Result<
 
 /// A recording of closed-loop episodes, shared by the evaluation's workers.
 pub struct RolloutRecording {
-    rec: rerun::RecordingStream,
+    rec: re_sdk::RecordingStream,
     temp: seeker_data::atomic::TempPath,
     path: std::path::PathBuf,
     logged: std::sync::Mutex<Logged>,
@@ -159,7 +160,7 @@ pub struct RolloutRecording {
 impl RolloutRecording {
     pub fn create(path: &Path) -> Result<Self> {
         let temp = seeker_data::atomic::TempPath::new(path)?;
-        let rec = rerun::RecordingStreamBuilder::new("seeker_eval")
+        let rec = re_sdk::RecordingStreamBuilder::new("seeker_eval")
             .save(temp.path())
             .with_context(|| format!("{}: cannot start a rerun recording", path.display()))?;
         Ok(RolloutRecording {
@@ -179,7 +180,7 @@ impl RolloutRecording {
     fn log_episode(&self, ep: &seeker_sim::rollout::Episode) -> Result<()> {
         let mut counts = Logged::new();
         let root = format!("seed_{}", ep.seed);
-        let mut log = |entity: String, what: &dyn rerun::AsComponents| -> Result<()> {
+        let mut log = |entity: String, what: &dyn re_sdk::AsComponents| -> Result<()> {
             self.rec
                 .log(entity.as_str(), what)
                 .with_context(|| format!("rerun: logging {entity}"))?;
@@ -192,7 +193,7 @@ impl RolloutRecording {
                 if f.image.len() == f.height * f.width * 3 && !f.image.is_empty() {
                     log(
                         format!("{root}/{camera}/image"),
-                        &rerun::Image::from_rgb24(
+                        &archetypes::Image::from_rgb24(
                             f.image.clone(),
                             [f.width as u32, f.height as u32],
                         ),
@@ -202,23 +203,23 @@ impl RolloutRecording {
             if let Some(b) = step.roi_box {
                 log(
                     format!("{root}/agentview/roi"),
-                    &rerun::Boxes2D::from_mins_and_sizes(
+                    &archetypes::Boxes2D::from_mins_and_sizes(
                         [(b[0], b[1])],
                         [(b[2] - b[0], b[3] - b[1])],
                     )
-                    .with_colors([rerun::Color::from_rgb(255, 230, 0)]),
+                    .with_colors([components::Color::from_rgb(255, 230, 0)]),
                 )?;
             }
-            log(format!("{root}/action"), &rerun::Scalars::new(step.action))?;
+            log(format!("{root}/action"), &archetypes::Scalars::new(step.action))?;
             if let Some(stage) = step.stage {
                 log(
                     format!("{root}/stage"),
-                    &rerun::Scalars::single(stage as u8 as f64),
+                    &archetypes::Scalars::single(stage as u8 as f64),
                 )?;
             }
             if t + 1 == ep.steps.len() {
                 let success = if ep.success { 1.0 } else { 0.0 };
-                log(format!("{root}/success"), &rerun::Scalars::single(success))?;
+                log(format!("{root}/success"), &archetypes::Scalars::single(success))?;
             }
         }
         let mut logged = self

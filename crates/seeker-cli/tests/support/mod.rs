@@ -237,12 +237,12 @@ pub fn frames_of(path: &Path) -> Vec<image::RgbaImage> {
 /// Rows logged per entity path of an `.rrd` (rerun's own properties left out).
 #[allow(dead_code)] // only the rerun tests read recordings
 pub fn rrd_rows(path: &Path) -> std::collections::BTreeMap<String, usize> {
-    use rerun::external::re_log_encoding::DecoderApp;
+    use re_log_encoding::DecoderApp;
     let file = std::io::BufReader::new(std::fs::File::open(path).unwrap());
     let mut rows = std::collections::BTreeMap::new();
     for msg in DecoderApp::decode_lazy(file) {
-        if let rerun::log::LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
-            let chunk = rerun::log::Chunk::from_arrow_msg(&arrow).unwrap();
+        if let re_sdk::log::LogMsg::ArrowMsg(_, arrow) = msg.unwrap() {
+            let chunk = re_sdk::log::Chunk::from_arrow_msg(&arrow).unwrap();
             let entity = chunk.entity_path().to_string();
             let entity = entity.trim_start_matches('/');
             if !entity.starts_with("__") {
