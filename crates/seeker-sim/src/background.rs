@@ -181,10 +181,10 @@ pub struct RerenderReport {
 /// model its seed builds (the `seed` attribute `sim collect` writes), as collection rendered it.
 ///
 /// Resumable: each demo is written atomically as its own part file (`OUT.parts/demo_<r>.hdf5`)
-/// as soon as it is rendered (by `workers` servers, a demo each at a time); a rerun renders
-/// only the demos without one, then merges the
-/// parts into OUT in file order and removes the folder. The folder's manifest names the source
-/// and the settings, and a rerun with others is refused.
+/// as soon as it is rendered (by `workers` servers, each taking the next demo); a rerun
+/// renders only the demos without one, then merges the parts into OUT in file order and
+/// removes the folder. The folder's manifest names the source and the settings, and a rerun
+/// with others is refused.
 pub fn rerender(
     config: &RerenderConfig,
     server: &ServerConfig,
