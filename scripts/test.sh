@@ -37,7 +37,7 @@ PY
 # the lane's log and one line per failed binary into $logs/failed.
 run_lane() {
   local lane=$1; shift
-  local pkg name exe
+  local pkg name exe t verdict
   for pkg in "$@"; do
     while read -r name exe; do
       [ "$name" = "$pkg" ] || continue
@@ -50,6 +50,7 @@ run_lane() {
       echo "test.sh: lane $lane: $pkg $(basename "$exe") $verdict in $((SECONDS - t)) s"
     done < "$logs/binaries"
   done
+  echo $((SECONDS - start)) > "$logs/lane$lane.end"
 }
 
 start=$SECONDS
@@ -61,10 +62,12 @@ else
   a=$!
   run_lane 2 ${lane_packages[1]} &
   b=$!
-  wait $a; echo "--- lane 1 (${lane_packages[0]}) ended after $((SECONDS - start)) s"
-  cat "$logs/lane1.log"
-  wait $b; echo "--- lane 2 (${lane_packages[1]}) ended after $((SECONDS - start)) s"
-  cat "$logs/lane2.log"
+  wait $a || echo "lane 1 stopped early" >> "$logs/failed"
+  wait $b || echo "lane 2 stopped early" >> "$logs/failed"
+  for lane in 1 2; do
+    echo "--- lane $lane (${lane_packages[lane - 1]}) ended after $(cat "$logs/lane$lane.end" 2>/dev/null || echo '?') s"
+    cat "$logs/lane$lane.log"
+  done
 fi
 # Every lane's package has binaries, and every package with binaries is in a lane.
 for pkg in ${lane_packages[0]} ${lane_packages[1]}; do
