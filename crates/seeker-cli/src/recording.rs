@@ -210,7 +210,10 @@ impl RolloutRecording {
                     .with_colors([components::Color::from_rgb(255, 230, 0)]),
                 )?;
             }
-            log(format!("{root}/action"), &archetypes::Scalars::new(step.action))?;
+            log(
+                format!("{root}/action"),
+                &archetypes::Scalars::new(step.action),
+            )?;
             if let Some(stage) = step.stage {
                 log(
                     format!("{root}/stage"),
@@ -219,7 +222,10 @@ impl RolloutRecording {
             }
             if t + 1 == ep.steps.len() {
                 let success = if ep.success { 1.0 } else { 0.0 };
-                log(format!("{root}/success"), &archetypes::Scalars::single(success))?;
+                log(
+                    format!("{root}/success"),
+                    &archetypes::Scalars::single(success),
+                )?;
             }
         }
         let mut logged = self
