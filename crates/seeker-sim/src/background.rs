@@ -29,7 +29,7 @@ use crate::client::{ServerConfig, SimClient};
 use crate::collect::Progress;
 use crate::error::{Result, SimError};
 use crate::task::Task;
-use crate::workers::run_workers;
+use crate::workers::{run_workers, Restarting};
 
 /// Which of the two disjoint texture sets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -308,49 +308,47 @@ pub fn rerender(
         let finished = AtomicUsize::new(done);
         let worker = |abort: &AtomicBool| -> Result<()> {
             let ds = Dataset::open(&config.dataset)?;
-            let mut client: Option<SimClient> = None;
+            // Started on its first demo; a fault ends the re-render (no retries): a rerun
+            // resumes from the parts.
+            let mut sim = Restarting::new(0, || {
+                let mut c = SimClient::spawn(server)?;
+                c.make(
+                    task.name(),
+                    None,
+                    &view.cameras,
+                    view.image_size as u32,
+                    view.depth_size,
+                    true,
+                )?;
+                Ok(c)
+            });
             while !abort.load(Ordering::SeqCst) {
                 let Some(&r) = missing.get(next.fetch_add(1, Ordering::SeqCst)) else {
                     break;
                 };
-                let c = match client.as_mut() {
-                    Some(c) => c,
-                    None => {
-                        let mut c = SimClient::spawn(server)?;
-                        c.make(
-                            task.name(),
-                            None,
-                            &view.cameras,
-                            view.image_size as u32,
-                            view.depth_size,
-                            true,
-                        )?;
-                        client.insert(c)
-                    }
-                };
-                let label = match &config.textures {
-                    Some(textures) => {
-                        let tex = texture_of_demo(r, config.every, n_tex);
-                        textures.apply(c, tex)?;
-                        Some(textures.label(tex).to_string())
-                    }
-                    None => None,
-                };
-                render_part(
-                    &ds,
-                    r,
-                    c,
-                    &view,
-                    config.textures.is_some(),
-                    label.as_deref(),
-                    &env_out,
-                    &demo_part(&parts, r),
-                )?;
+                sim.run(|c| {
+                    let label = match &config.textures {
+                        Some(textures) => {
+                            let tex = texture_of_demo(r, config.every, n_tex);
+                            textures.apply(c, tex)?;
+                            Some(textures.label(tex).to_string())
+                        }
+                        None => None,
+                    };
+                    render_part(
+                        &ds,
+                        r,
+                        c,
+                        &view,
+                        config.textures.is_some(),
+                        label.as_deref(),
+                        &env_out,
+                        &demo_part(&parts, r),
+                    )
+                })?;
                 progress.demo_done(finished.fetch_add(1, Ordering::SeqCst) + 1, demos);
             }
-            if let Some(c) = client {
-                c.close();
-            }
+            sim.close();
             Ok(())
         };
         run_workers(config.workers.clamp(1, missing.len()), "re-render", worker)?;
